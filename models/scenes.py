@@ -1,0 +1,186 @@
+"""Scenes: obstacles (spheres and axis-aligned boxes), the shipped benchmark scenes, random
+obstacle fields, and a batched analytic signed distance in torch (used for guidance,
+polish and as a prefilter; the collision verdict is Coal's, see `verify`)."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+
+class UnknownSceneError(KeyError):
+    """Raised for a scene name that is not shipped."""
+
+
+class SceneFormatError(ValueError):
+    """Raised for an obstacle or scene description that does not parse."""
+
+
+@dataclass(frozen=True)
+class Sphere:
+    center: tuple[float, ...]
+    radius: float
+
+    def to_dict(self) -> dict:
+        return {"type": "sphere", "center": list(self.center), "radius": self.radius}
+
+
+@dataclass(frozen=True)
+class Box:
+    """Axis-aligned box; `size` holds the full edge lengths."""
+
+    center: tuple[float, ...]
+    size: tuple[float, ...]
+
+    def to_dict(self) -> dict:
+        return {"type": "box", "center": list(self.center), "size": list(self.size)}
+
+
+Obstacle = Sphere | Box
+
+
+def obstacle_from_dict(d: dict, dim: int) -> Obstacle:
+    kind = d.get("type")
+    center = tuple(float(c) for c in d.get("center", ()))
+    if len(center) != dim:
+        raise SceneFormatError(f"obstacle center must have {dim} coordinates, got {len(center)}")
+    if kind == "sphere":
+        radius = float(d["radius"])
+        if not radius > 0:
+            raise SceneFormatError("sphere radius must be > 0")
+        return Sphere(center, radius)
+    if kind == "box":
+        size = tuple(float(s) for s in d["size"])
+        if len(size) != dim or not all(s > 0 for s in size):
+            raise SceneFormatError(f"box size must be {dim} positive edge lengths")
+        return Box(center, size)
+    raise SceneFormatError(f"unknown obstacle type {kind!r} (expected 'sphere' or 'box')")
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A named set of obstacles in a `dim`-dimensional workspace.
+
+    extra_obstacles are the benchmark's unseen objects; they are not part of `obstacles`
+    unless `with_extra()` adds them.
+    """
+
+    name: str
+    dim: int
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    obstacles: tuple[Obstacle, ...]
+    extra_obstacles: tuple[Obstacle, ...] = field(default=())
+
+    def with_obstacles(self, extra: Iterable[Obstacle], name: str | None = None) -> "Scene":
+        return replace(self, name=name or self.name, obstacles=self.obstacles + tuple(extra))
+
+    def with_extra(self) -> "Scene":
+        return replace(self, name=f"{self.name}+extra", obstacles=self.obstacles + self.extra_obstacles,
+                       extra_obstacles=())
+
+    def tensors(self, device: str | torch.device = "cpu", dtype=torch.float32) -> "ObstacleTensors":
+        return ObstacleTensors.from_obstacles(self.obstacles, self.dim, device, dtype)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "dim": self.dim, "workspace": {"low": list(self.low), "high": list(self.high)},
+                "obstacles": [o.to_dict() for o in self.obstacles],
+                "extra_obstacles": [o.to_dict() for o in self.extra_obstacles]}
+
+
+def scene_from_dict(d: dict) -> Scene:
+    dim = int(d["dim"])
+    ws = d.get("workspace", {"low": [-1.0] * dim, "high": [1.0] * dim})
+    return Scene(
+        name=str(d.get("name", "custom")),
+        dim=dim,
+        low=tuple(float(x) for x in ws["low"]),
+        high=tuple(float(x) for x in ws["high"]),
+        obstacles=tuple(obstacle_from_dict(o, dim) for o in d.get("obstacles", [])),
+        extra_obstacles=tuple(obstacle_from_dict(o, dim) for o in d.get("extra_obstacles", [])),
+    )
+
+
+def scene_names() -> list[str]:
+    folder = resources.files("models") / "data" / "scenes"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
+
+
+def load_scene(name: str) -> Scene:
+    path = resources.files("models") / "data" / "scenes" / f"{name}.json"
+    if not path.is_file():
+        raise UnknownSceneError(f"unknown scene {name!r}; known: {', '.join(scene_names())}")
+    return scene_from_dict(json.loads(path.read_text()))
+
+
+def empty_scene(dim: int) -> Scene:
+    return Scene(name="empty", dim=dim, low=(-1.0,) * dim, high=(1.0,) * dim, obstacles=())
+
+
+def random_scene(dim: int, rng: np.random.Generator, n_min: int = 4, n_max: int = 12) -> Scene:
+    """A random obstacle field like the benchmark scenes: spheres and boxes in [-0.85, 0.85]^dim.
+
+    Used for the scene-agnostic prior: each expert context gets a fresh field, so the model
+    learns smooth, diverse detours rather than one scene's corridors.
+    """
+    count = int(rng.integers(n_min, n_max + 1))
+    obstacles: list[Obstacle] = []
+    for _ in range(count):
+        center = tuple(float(c) for c in rng.uniform(-0.85, 0.85, size=dim))
+        if rng.random() < 0.6:
+            obstacles.append(Sphere(center, float(rng.uniform(0.08, 0.2))))
+        else:
+            obstacles.append(Box(center, tuple(float(s) for s in rng.uniform(0.1, 0.4, size=dim))))
+    return Scene(name="random", dim=dim, low=(-1.0,) * dim, high=(1.0,) * dim, obstacles=tuple(obstacles))
+
+
+@dataclass(frozen=True)
+class ObstacleTensors:
+    """Obstacles packed for batched signed distance.
+
+    sphere_centers (S, d), sphere_radii (S,), box_centers (B, d), box_half_sizes (B, d)
+    """
+
+    sphere_centers: torch.Tensor
+    sphere_radii: torch.Tensor
+    box_centers: torch.Tensor
+    box_half_sizes: torch.Tensor
+
+    @staticmethod
+    def from_obstacles(obstacles: Sequence[Obstacle], dim: int, device="cpu", dtype=torch.float32) -> "ObstacleTensors":
+        spheres = [o for o in obstacles if isinstance(o, Sphere)]
+        boxes = [o for o in obstacles if isinstance(o, Box)]
+        kw = dict(device=device, dtype=dtype)
+        return ObstacleTensors(
+            sphere_centers=torch.tensor([s.center for s in spheres], **kw).reshape(-1, dim),
+            sphere_radii=torch.tensor([s.radius for s in spheres], **kw).reshape(-1),
+            box_centers=torch.tensor([b.center for b in boxes], **kw).reshape(-1, dim),
+            box_half_sizes=torch.tensor([b.size for b in boxes], **kw).reshape(-1, dim) * 0.5,
+        )
+
+    @property
+    def count(self) -> int:
+        return self.sphere_radii.shape[0] + self.box_centers.shape[0]
+
+
+def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
+    """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).
+
+    Negative inside an obstacle. +inf when there are no obstacles. Exact for spheres and
+    axis-aligned boxes (a test holds it to Coal).
+    """
+    best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
+    if obstacles.sphere_radii.numel():
+        diff = points.unsqueeze(-2) - obstacles.sphere_centers  # (..., S, d)
+        d_sph = diff.norm(dim=-1) - obstacles.sphere_radii
+        best = torch.minimum(best, d_sph.min(dim=-1).values)
+    if obstacles.box_centers.numel():
+        q = (points.unsqueeze(-2) - obstacles.box_centers).abs() - obstacles.box_half_sizes  # (..., B, d)
+        outside = q.clamp(min=0.0).norm(dim=-1)
+        inside = q.max(dim=-1).values.clamp(max=0.0)
+        best = torch.minimum(best, (outside + inside).min(dim=-1).values)
+    return best

@@ -1,0 +1,121 @@
+"""Quintic B-splines: the final-trajectory fit (DESIGN 2.1), the expert via-point spline
+(DESIGN 2.2) and time scaling within velocity/acceleration/jerk limits (DESIGN 2.5).
+
+Both splines are linear in their data for fixed knots, so each is built once as a constant
+matrix and applied to a whole batch with one matrix product.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import torch
+from scipy.interpolate import BSpline, make_interp_spline
+
+DEGREE = 5
+
+
+def clamped_knots(n_ctrl: int, degree: int = DEGREE) -> np.ndarray:
+    """Clamped uniform knot vector on [0, 1] for `n_ctrl` control points."""
+    interior = np.linspace(0.0, 1.0, n_ctrl - degree + 1)[1:-1]
+    return np.concatenate([np.zeros(degree + 1), interior, np.ones(degree + 1)])
+
+
+@lru_cache(maxsize=64)
+def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
+    """Basis matrix (length, n_ctrl) of the `order`-th phase derivative at s = linspace(0, 1, length)."""
+    knots_arr = np.asarray(knots)
+    n_ctrl = len(knots_arr) - DEGREE - 1
+    spline = BSpline(knots_arr, np.eye(n_ctrl), DEGREE, extrapolate=False)
+    if order:
+        spline = spline.derivative(order)
+    s = np.linspace(0.0, 1.0, length)
+    values = spline(s)
+    # extrapolate=False gives nan exactly at s=1 for some scipy versions: evaluate just inside
+    values[-1] = spline(np.nextafter(1.0, 0.0))
+    return values
+
+
+@dataclass(frozen=True)
+class QuinticFit:
+    """Constrained weighted least-squares quintic fit to the three sampled channels.
+
+    Minimises |S - Q|^2 + a |S' - Q'|^2 + b |S'' - Q''|^2 over the control points, with
+    S, S', S'' at s = 0 and s = 1 equal to the channels' endpoint values. The solution is
+    `control = operator @ [Q; Q'; Q'']`, one (n_ctrl, 3H) matrix for all samples and axes.
+    """
+
+    horizon: int
+    n_ctrl: int
+    weight_velocity: float
+    weight_acceleration: float
+    knots: tuple[float, ...] = field(repr=False)
+    operator: np.ndarray = field(repr=False)
+
+    @staticmethod
+    def build(horizon: int = 64, n_ctrl: int = 32, weight_velocity: float = 1e-2,
+              weight_acceleration: float = 1e-4) -> "QuinticFit":
+        if n_ctrl < 2 * 3 + 1 or n_ctrl > horizon:
+            raise ValueError(f"n_ctrl must be in [7, horizon], got {n_ctrl}")
+        knots = tuple(clamped_knots(n_ctrl))
+        b0, b1, b2 = (_basis(knots, horizon, k) for k in range(3))
+        design = np.vstack([b0, np.sqrt(weight_velocity) * b1, np.sqrt(weight_acceleration) * b2])
+        data_weights = np.concatenate([np.ones(horizon), np.full(horizon, np.sqrt(weight_velocity)),
+                                       np.full(horizon, np.sqrt(weight_acceleration))])
+        # Equality constraints: S, S', S'' at both ends equal the channels' end samples.
+        constraints = np.vstack([b0[0], b1[0], b2[0], b0[-1], b1[-1], b2[-1]])
+        select = np.zeros((6, 3 * horizon))
+        for row, (channel, k) in enumerate([(0, 0), (1, 0), (2, 0), (0, -1), (1, -1), (2, -1)]):
+            select[row, channel * horizon + (k % horizon)] = 1.0
+        # KKT system [[2 A^T A, C^T], [C, 0]] [c; mu] = [2 A^T W y; E y]
+        kkt = np.block([[2 * design.T @ design, constraints.T], [constraints, np.zeros((6, 6))]])
+        rhs = np.vstack([2 * design.T * data_weights, select])
+        solution = np.linalg.solve(kkt, rhs)
+        return QuinticFit(horizon, n_ctrl, weight_velocity, weight_acceleration, knots, solution[:n_ctrl])
+
+    def fit(self, q: torch.Tensor, qd: torch.Tensor, qdd: torch.Tensor) -> torch.Tensor:
+        """Control points (N, n_ctrl, d) from channels (N, H, d) in physical phase units."""
+        stacked = torch.cat([q, qd, qdd], dim=1)  # (N, 3H, d)
+        op = torch.as_tensor(self.operator, dtype=q.dtype, device=q.device)
+        return torch.einsum("ch,nhd->ncd", op, stacked)
+
+    def basis(self, length: int, order: int, like: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(_basis(self.knots, length, order), dtype=like.dtype, device=like.device)
+
+    def evaluate(self, control: torch.Tensor, length: int, orders: tuple[int, ...] = (0, 1, 2)) -> list[torch.Tensor]:
+        """S^(k) at `length` evenly spaced phases for each k in `orders`; each (N, length, d)."""
+        return [torch.einsum("lc,ncd->nld", self.basis(length, k, control), control) for k in orders]
+
+
+# ---------------------------------------------------------------------------------------
+# Expert via-point splines
+# ---------------------------------------------------------------------------------------
+
+@lru_cache(maxsize=16)
+def via_point_operators(n_via: int, length: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matrices (length, n_via + 2) mapping [start, via_1..via_n, goal] to the interpolating
+    rest-to-rest quintic spline's S, S', S'' at `length` evenly spaced phases."""
+    nodes = np.linspace(0.0, 1.0, n_via + 2)
+    rest = [(1, np.zeros(n_via + 2)), (2, np.zeros(n_via + 2))]
+    spline = make_interp_spline(nodes, np.eye(n_via + 2), k=DEGREE, bc_type=(rest, rest))
+    s = np.linspace(0.0, 1.0, length)
+    return spline(s), spline.derivative(1)(s), spline.derivative(2)(s)
+
+
+# ---------------------------------------------------------------------------------------
+# Time scaling
+# ---------------------------------------------------------------------------------------
+
+def minimum_duration(d1: torch.Tensor, d2: torch.Tensor, d3: torch.Tensor, max_velocity: torch.Tensor,
+                     max_acceleration: torch.Tensor, max_jerk: torch.Tensor,
+                     margin: float = 1.0, floor: float = 1e-3) -> torch.Tensor:
+    """Shortest duration T (N,) with |S'|/T <= v, |S''|/T^2 <= a, |S'''|/T^3 <= j per axis.
+
+    d1, d2, d3: phase derivatives (N, L, d) on a dense grid; limits (d,). `margin` >= 1
+    covers the peaks between grid points.
+    """
+    t_vel = (d1.abs() / max_velocity).amax(dim=(1, 2))
+    t_acc = (d2.abs() / max_acceleration).amax(dim=(1, 2)).sqrt()
+    t_jerk = (d3.abs() / max_jerk).amax(dim=(1, 2)).pow(1.0 / 3.0)
+    return (torch.stack([t_vel, t_acc, t_jerk]).amax(dim=0) * margin).clamp(min=floor)
