@@ -1,0 +1,116 @@
+"""The motion field: a 1-D temporal U-Net over the H waypoints predicting the u, v, w fields
+for the position, velocity and acceleration channels at once (DESIGN 2.3)."""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    dof: int
+    horizon: int = 64
+    base_channels: int = 24
+    channel_mults: tuple[int, ...] = (1, 2, 4)
+    embed_dim: int = 64
+    kernel_size: int = 5
+    groups: int = 8
+
+    @property
+    def state_channels(self) -> int:
+        return 3 * self.dof
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "NetworkConfig":
+        d = dict(d)
+        d["channel_mults"] = tuple(d["channel_mults"])
+        return NetworkConfig(**d)
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / (half - 1))
+        args = 1000.0 * t[:, None] * freqs[None]  # flow time in [0, 1] spread over the frequencies
+        return torch.cat([args.sin(), args.cos()], dim=-1)
+
+
+class ConvBlock(nn.Sequential):
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
+        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+
+
+class ResidualBlock(nn.Module):
+    """Two conv blocks; the (time, condition) embedding is added between them."""
+
+    def __init__(self, c_in: int, c_out: int, embed_dim: int, kernel: int, groups: int):
+        super().__init__()
+        self.first = ConvBlock(c_in, c_out, kernel, groups)
+        self.second = ConvBlock(c_out, c_out, kernel, groups)
+        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        h = self.first(x) + self.embed(emb)[:, :, None]
+        return self.second(h) + self.skip(x)
+
+
+class TemporalUNet(nn.Module):
+    """f_theta(X_t, t, c): X_t (B, 3d, H), t (B,), c = normalised [start, goal] (B, 2d) -> (B, 3d, H)."""
+
+    def __init__(self, config: NetworkConfig):
+        super().__init__()
+        self.config = config
+        e = config.embed_dim
+        self.time_embed = nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 2 * e), nn.Mish(), nn.Linear(2 * e, e))
+        self.cond_embed = nn.Sequential(nn.Linear(2 * config.dof, 2 * e), nn.Mish(), nn.Linear(2 * e, e))
+        widths = [config.base_channels * m for m in config.channel_mults]
+        k, g = config.kernel_size, config.groups
+        self.inp = nn.Conv1d(config.state_channels, widths[0], k, padding=k // 2)
+        self.down = nn.ModuleList()
+        c = widths[0]
+        for i, w in enumerate(widths):
+            last = i == len(widths) - 1
+            self.down.append(nn.ModuleList([
+                ResidualBlock(c, w, e, k, g),
+                nn.Identity() if last else nn.Conv1d(w, w, 3, stride=2, padding=1),
+            ]))
+            c = w
+        self.mid = ResidualBlock(c, c, e, k, g)
+        self.up = nn.ModuleList()
+        for i, w in reversed(list(enumerate(widths[:-1]))):
+            self.up.append(nn.ModuleList([
+                nn.ConvTranspose1d(c, c, 4, stride=2, padding=1),
+                ResidualBlock(c + w, w, e, k, g),
+            ]))
+            c = w
+        self.out = nn.Sequential(ConvBlock(c, c, k, g), nn.Conv1d(c, config.state_channels, 1))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        emb = self.time_embed(t) + self.cond_embed(cond)
+        h = self.inp(x)
+        skips = []
+        for block, downsample in self.down:
+            h = block(h, emb)
+            skips.append(h)
+            h = downsample(h)
+        h = self.mid(h, emb)
+        skips.pop()  # the deepest level feeds the middle block directly
+        for upsample, block in self.up:
+            h = upsample(h)
+            h = block(torch.cat([h, skips.pop()], dim=1), emb)
+        return self.out(h)
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

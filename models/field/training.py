@@ -1,0 +1,180 @@
+"""Training of the motion field: a thin driver composing the dataset, the probability path
+and the network (DESIGN 2.3). Adam, EMA of the weights, gradient clipping, validation loss
+per channel on held-out contexts, best EMA checkpoint kept, deterministic seed."""
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..robots import Robot
+from .checkpoint import Normalisation
+from .network import NetworkConfig, TemporalUNet, parameter_count
+from .path import ProbabilityPath
+
+CHANNELS = ("position", "velocity", "acceleration")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 3000
+    batch_size: int = 128
+    learning_rate: float = 3e-4
+    weight_decay: float = 0.0
+    ema_decay: float = 0.995
+    grad_clip: float = 1.0
+    validation_fraction: float = 0.1
+    validate_every: int = 250
+    seed: int = 0
+    reverse_augment: bool = True
+    base_channels: int = 24
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    """Normalised states X (N, 3d, H) and conditions c (N, 2d), split by context."""
+
+    train_x: torch.Tensor
+    train_c: torch.Tensor
+    val_x: torch.Tensor
+    val_c: torch.Tensor
+    normalisation: Normalisation
+
+
+def channel_scales(values: np.ndarray) -> np.ndarray:
+    """Per-axis RMS of a phase-derivative channel (N, H, d) -> (d,), floored away from zero."""
+    return np.maximum(np.sqrt((values.astype(np.float64) ** 2).mean(axis=(0, 1))), 1e-3)
+
+
+def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, context: np.ndarray,
+                 config: TrainConfig) -> TrainingData:
+    """Split by context (validation contexts never seen in training), optionally add the
+    reversed trajectories, measure channel scales on the training split, encode."""
+    rng = np.random.default_rng(config.seed)
+    contexts = np.unique(context)
+    n_val = max(1, int(round(config.validation_fraction * len(contexts)))) if len(contexts) > 1 else 0
+    val_contexts = rng.choice(contexts, size=n_val, replace=False) if n_val else np.array([], dtype=context.dtype)
+    is_val = np.isin(context, val_contexts)
+
+    def split(mask: np.ndarray):
+        parts = [q[mask], qd[mask], qdd[mask]]
+        if config.reverse_augment:
+            # Reversal: swap start and goal, reverse Q and Q'', reverse and negate Q'.
+            parts = [np.concatenate([parts[0], parts[0][:, ::-1]]),
+                     np.concatenate([parts[1], -parts[1][:, ::-1]]),
+                     np.concatenate([parts[2], parts[2][:, ::-1]])]
+        return parts
+
+    train, val = split(~is_val), split(is_val)
+    half = 0.5 * (robot.upper - robot.lower)
+    norm = Normalisation(robot.lower.astype(float), robot.upper.astype(float),
+                         channel_scales(train[1] / half), channel_scales(train[2] / half))
+
+    def encode(parts):
+        tq, tqd, tqdd = (torch.as_tensor(np.ascontiguousarray(p), dtype=torch.float32) for p in parts)
+        x = norm.encode(tq, tqd, tqdd)
+        cond = torch.cat([x[:, :robot.dof, 0], x[:, :robot.dof, -1]], dim=1)
+        return x.contiguous(), cond.contiguous()
+
+    tx, tc = encode(train)
+    vx, vc = encode(val) if len(val[0]) else (tx[:0], tc[:0])
+    return TrainingData(tx, tc, vx, vc, norm)
+
+
+def flow_matching_loss(network: TemporalUNet, path: ProbabilityPath, x1: torch.Tensor, cond: torch.Tensor,
+                       generator: torch.Generator | None = None,
+                       noise: torch.Tensor | None = None, t: torch.Tensor | None = None) -> torch.Tensor:
+    """Per-channel mean squared error (3,) of the predicted field against the path's target."""
+    if noise is None:
+        noise = torch.randn(x1.shape, generator=generator, dtype=x1.dtype)
+    if t is None:
+        t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype)
+    sample = path.sample(noise, x1, t)
+    err = (network(sample.x_t, sample.t, cond) - sample.target).pow(2)
+    d = x1.shape[1] // 3
+    return torch.stack([err[:, i * d:(i + 1) * d].mean() for i in range(3)])
+
+
+@dataclass(frozen=True)
+class TrainingOutcome:
+    network: TemporalUNet  # best EMA weights
+    normalisation: Normalisation
+    metrics: dict
+
+
+def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config: TrainConfig,
+                horizon: int, progress: bool = True) -> TrainingOutcome:
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels)
+    network = TemporalUNet(net_config)
+    ema = copy.deepcopy(network).requires_grad_(False)
+    optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate,
+                                                   total_steps=config.steps, pct_start=0.05)
+    # Fixed validation noise and times so checkpoints are compared on the same draws.
+    val_gen = torch.Generator().manual_seed(config.seed + 1)
+    val_noise = torch.randn(data.val_x.shape, generator=val_gen)
+    val_t = torch.rand(data.val_x.shape[0], generator=val_gen)
+
+    def validate(model: TemporalUNet) -> list[float]:
+        if not len(data.val_x):
+            return [float("nan")] * 3
+        model.eval()
+        with torch.no_grad():
+            losses = torch.zeros(3)
+            for i in range(0, len(data.val_x), 512):
+                sl = slice(i, i + 512)
+                losses += flow_matching_loss(model, path, data.val_x[sl], data.val_c[sl],
+                                             noise=val_noise[sl], t=val_t[sl]) * len(data.val_x[sl])
+        return (losses / len(data.val_x)).tolist()
+
+    history, best = [], {"total": float("inf")}
+    best_state = copy.deepcopy(ema.state_dict())
+    started = time.perf_counter()
+    n = len(data.train_x)
+    bar = tqdm(range(1, config.steps + 1), desc="train", disable=not progress, dynamic_ncols=True)
+    running = None
+    for step in bar:
+        network.train()
+        idx = torch.randint(0, n, (config.batch_size,), generator=generator)
+        losses = flow_matching_loss(network, path, data.train_x[idx], data.train_c[idx], generator=generator)
+        loss = losses.sum()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(network.parameters(), config.grad_clip)
+        optimiser.step()
+        schedule.step()
+        with torch.no_grad():
+            decay = min(config.ema_decay, (1 + step) / (10 + step))
+            for pe, p in zip(ema.parameters(), network.parameters()):
+                pe.lerp_(p, 1.0 - decay)
+            for be, b in zip(ema.buffers(), network.buffers()):
+                be.copy_(b)
+        running = loss.item() if running is None else 0.98 * running + 0.02 * loss.item()
+        if step % config.validate_every == 0 or step == config.steps:
+            val = validate(ema)
+            total = float(np.nansum(val))
+            history.append({"step": step, "train": running, "val": dict(zip(CHANNELS, val))})
+            if total < best["total"]:
+                best = {"total": total, "step": step, "val": dict(zip(CHANNELS, val))}
+                best_state = copy.deepcopy(ema.state_dict())
+            bar.set_postfix(train=f"{running:.4f}", val=f"{total:.4f}", best=best["step"])
+    ema.load_state_dict(best_state)
+    ema.eval()
+    metrics = {
+        "parameters": parameter_count(ema),
+        "train_size": n,
+        "val_size": len(data.val_x),
+        "time_s": round(time.perf_counter() - started, 1),
+        "best_step": best.get("step"),
+        "val_loss": best.get("val"),
+        "final_train_loss": running,
+        "history": history,
+        "config": asdict(config),
+    }
+    return TrainingOutcome(ema, data.normalisation, metrics)

@@ -1,0 +1,271 @@
+"""The planner pipeline, no HTTP: PlanRequest -> check endpoints -> sample -> fit -> polish ->
+time -> verify -> rank -> PlanResult. Each stage is a small function with typed hand-offs,
+so the baselines can enter the same pipeline after their own sampling stage."""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .field.checkpoint import LoadedModel
+from .polish import PolishConfig, polish
+from .requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+                       TrajectoryResult)
+from .robots import Robot, get_robot
+from .sampler import GuidanceWeights, sample_trajectories
+from .scenes import Obstacle, ObstacleTensors, load_scene
+from .splines import QuinticFit, minimum_duration
+from .verify import CollisionChecker, check_limits, positions_within_limits, verify_endpoints
+
+# Peaks of |S'|, |S''|, |S'''| between the dense grid points used for timing: 1% covers them.
+TIMING_MARGIN = 1.01
+TIMING_GRID = 512
+
+
+class PlanInputError(ValueError):
+    """A request that is well-formed but cannot be planned as asked (wrong dimension, ...)."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class Channels:
+    """Sampled channels in physical phase units: Q, Q', Q'' each (N, H, d)."""
+
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
+
+
+@dataclass(frozen=True)
+class DynamicLimits:
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+@dataclass(frozen=True)
+class Timed:
+    """A timed batch at the requested length: durations (N,), q/qd/qdd/jerk (N, L, d)."""
+
+    duration: torch.Tensor
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
+    jerk: torch.Tensor
+
+
+def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
+    def one(explicit, default, scale, name):
+        if explicit is not None:
+            values = np.asarray(explicit, dtype=float)
+            if values.shape != (robot.dof,):
+                raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values, got {values.size}")
+            if not np.all(values > 0):
+                raise PlanInputError(f"limits.{name}", "must be > 0")
+            return values
+        return default * scale
+
+    return DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
+                         one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale, "max_acceleration"),
+                         one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+
+
+def request_obstacles(request: PlanRequest, dim: int) -> tuple[Obstacle, ...]:
+    obstacles = tuple(load_scene(request.scene).obstacles) if request.scene else ()
+    for i, o in enumerate(request.obstacles):
+        if len(o.center) != dim:
+            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {request.robot}")
+    return obstacles + tuple(request.obstacles)
+
+
+def endpoint_status(robot: Robot, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray) -> PlanStatus | None:
+    """Start/goal out of limits or in collision, answered before any sampling."""
+    if not robot.within_limits(start):
+        return PlanStatus.START_OUT_OF_LIMITS
+    if not robot.within_limits(goal):
+        return PlanStatus.GOAL_OUT_OF_LIMITS
+    hits = checker.points_in_collision(np.stack([start, goal]))
+    if hits[0]:
+        return PlanStatus.START_IN_COLLISION
+    if hits[1]:
+        return PlanStatus.GOAL_IN_COLLISION
+    return None
+
+
+def guidance_weights(card_defaults: dict, guidance: Guidance) -> GuidanceWeights:
+    base = GuidanceWeights(**{k: v for k, v in card_defaults.items() if k in GuidanceWeights.__dataclass_fields__})
+    overrides = {k: v for k, v in (("collision", guidance.collision), ("smoothness", guidance.smoothness),
+                                   ("prior", guidance.prior), ("start_fraction", guidance.start_fraction)) if v is not None}
+    return GuidanceWeights(**{**base.__dict__, **overrides})
+
+
+def sample_channels(model: LoadedModel, robot: Robot, start: np.ndarray, goal: np.ndarray, batch: int,
+                    checker_obstacles, weights: GuidanceWeights, steps: int, solver: Solver,
+                    generator: torch.Generator) -> Channels:
+    norm = model.normalisation
+    as_t = lambda v: torch.as_tensor(v, dtype=torch.float32, device=model.device)
+    start_n, goal_n = norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal))
+    x1, _ = sample_trajectories(model, start_n, goal_n, batch, checker_obstacles, robot.collision_radius,
+                                weights, steps, solver, generator)
+    q, qd, qdd = norm.decode(x1)
+    return Channels(q.float().cpu(), qd.float().cpu(), qdd.float().cpu())
+
+
+def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
+                      duration: float | None) -> Timed:
+    """Shortest duration within the limits (or the requested one), evaluated at `length`."""
+    dense = fit.evaluate(control, max(TIMING_GRID, 4 * length), (1, 2, 3))
+    as_t = lambda v: torch.as_tensor(v, dtype=control.dtype)
+    if duration is None:
+        T = minimum_duration(*dense, as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk),
+                             margin=TIMING_MARGIN)
+    else:
+        T = torch.full((control.shape[0],), float(duration), dtype=control.dtype)
+    s0, s1, s2, s3 = fit.evaluate(control, length, (0, 1, 2, 3))
+    Tc = T[:, None, None]
+    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3)
+
+
+def trajectory_costs(timed: Timed) -> np.ndarray:
+    """jerk integral (int |q'''|^2 dt, trapezoid) + path length, per trajectory."""
+    T = timed.duration
+    L = timed.q.shape[1]
+    dt = (T / (L - 1))[:, None]
+    sq = timed.jerk.pow(2).sum(dim=-1)
+    jerk_integral = (0.5 * (sq[:, 1:] + sq[:, :-1]) * dt).sum(dim=1)
+    length = (timed.q[:, 1:] - timed.q[:, :-1]).norm(dim=-1).sum(dim=1)
+    return (jerk_integral + length).numpy().astype(float)
+
+
+@dataclass(frozen=True)
+class Verified:
+    trajectories: tuple[TrajectoryResult, ...]  # in sample order
+    order: np.ndarray  # ranking: valid by cost first, then invalid by cost
+
+
+def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
+                    start: np.ndarray, goal: np.ndarray) -> Verified:
+    q = timed.q.double().numpy()
+    qd, qdd = timed.qd.double().numpy(), timed.qdd.double().numpy()
+    T = timed.duration.double().numpy()
+    dt = T / (q.shape[1] - 1)
+    collision = checker.check(q)
+    lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk)
+    in_bounds = positions_within_limits(robot, q)
+    ends_ok = verify_endpoints(q, start, goal)
+    costs = trajectory_costs(timed)
+    within = lim.within_limits & in_bounds
+    valid = collision.collision_free & within & ends_ok
+    t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
+    trajectories = tuple(
+        TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], bool(collision.collision_free[i]),
+                         float(collision.min_clearance[i]), bool(within[i]), float(lim.limit_ratio[i]),
+                         float(costs[i]), bool(valid[i]))
+        for i in range(q.shape[0]))
+    order = np.lexsort((costs, ~valid))
+    return Verified(trajectories, order)
+
+
+def select_returned(verified: Verified, mode: ReturnMode) -> tuple[tuple[TrajectoryResult, ...], int | None]:
+    ranked = [verified.trajectories[i] for i in verified.order]
+    valid = [t for t in ranked if t.valid]
+    if mode is ReturnMode.ALL:
+        chosen = ranked
+    elif mode is ReturnMode.BEST:
+        chosen = valid[:1]
+    else:
+        chosen = valid
+    return tuple(chosen), (0 if chosen and chosen[0].valid else None)
+
+
+def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: QuinticFit, obstacles_t,
+           limits: DynamicLimits, start: np.ndarray, goal: np.ndarray, length: int, polish_config: PolishConfig,
+           duration: float | None) -> tuple[Verified, dict[str, float]]:
+    """fit -> polish -> time -> verify -> rank, shared by the learned planner and the baselines."""
+    t0 = time.perf_counter()
+    control = fit.fit(channels.q.double(), channels.qd.double(), channels.qdd.double()).float()
+    lower = torch.as_tensor(robot.lower, dtype=torch.float32)
+    upper = torch.as_tensor(robot.upper, dtype=torch.float32)
+    control = polish(control, fit, obstacles_t, robot.collision_radius, lower, upper, polish_config)
+    t1 = time.perf_counter()
+    timed = time_trajectories(fit, control.double(), length, limits, duration)
+    verified = verify_and_rank(robot, checker, timed, limits, start, goal)
+    t2 = time.perf_counter()
+    return verified, {"polish": (t1 - t0) * 1e3, "verification": (t2 - t1) * 1e3}
+
+
+def _empty_result(status: PlanStatus, model: LoadedModel, started: float) -> PlanResult:
+    total = (time.perf_counter() - started) * 1e3
+    return PlanResult(status, None, (), 0, 0, model_info(model), {"sampling": 0.0, "verification": 0.0, "total": total})
+
+
+def model_info(model: LoadedModel) -> ModelInfo:
+    return ModelInfo(model.id, model.robot, model.scene, model.sha256)
+
+
+def validate_request(model: LoadedModel, request: PlanRequest) -> Robot:
+    robot = get_robot(request.robot)
+    if model.robot != robot.name:
+        raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
+    for name in ("start", "goal"):
+        values = getattr(request, name)
+        if len(values) != robot.dof:
+            raise PlanInputError(name, f"needs {robot.dof} values for robot {robot.name}, got {len(values)}")
+        if not np.all(np.isfinite(values)):
+            raise PlanInputError(name, "values must be finite")
+    return robot
+
+
+def _fit_for(model: LoadedModel) -> QuinticFit:
+    return _FITS.setdefault(model.horizon, QuinticFit.build(model.horizon))
+
+
+_FITS: dict[int, QuinticFit] = {}
+
+
+def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
+    started = time.perf_counter()
+    robot = validate_request(model, request)
+    start = np.asarray(request.start, dtype=float)
+    goal = np.asarray(request.goal, dtype=float)
+    limits = resolve_limits(robot, request.limits)
+    obstacles = request_obstacles(request, robot.dof)
+    checker = CollisionChecker(robot, obstacles)
+    status = endpoint_status(robot, checker, start, goal)
+    if status is not None:
+        return _empty_result(status, model, started)
+
+    rec = model.recommended
+    solver = request.solver or Solver(rec.get("solver", "rk4"))
+    steps = request.steps or int(rec.get("steps", 30))
+    polish_iterations = request.polish_iterations if request.polish_iterations is not None else int(rec.get("polish_iterations", 30))
+    weights = guidance_weights(rec.get("guidance", {}), request.guidance)
+    seed = request.seed if request.seed is not None else int.from_bytes(os.urandom(4), "little")
+    generator = torch.Generator().manual_seed(seed)
+    deadline = started + request.timeout_s if request.timeout_s else None
+
+    obstacles_t = ObstacleTensors.from_obstacles(obstacles, robot.dof)
+    channels = sample_channels(model, robot, start, goal, request.num_trajectories,
+                               ObstacleTensors.from_obstacles(obstacles, robot.dof, model.device),
+                               weights, steps, solver, generator)
+    t_sampled = time.perf_counter()
+    if deadline is not None and t_sampled > deadline:
+        return _empty_result(PlanStatus.TIMED_OUT, model, started)
+    verified, stage_ms = finish(robot, checker, channels, _fit_for(model), obstacles_t, limits, start, goal,
+                                request.length, PolishConfig(iterations=polish_iterations), request.duration)
+    if deadline is not None and time.perf_counter() > deadline:
+        return _empty_result(PlanStatus.TIMED_OUT, model, started)
+    returned, best = select_returned(verified, request.return_mode)
+    num_valid = sum(t.valid for t in verified.trajectories)
+    total = (time.perf_counter() - started) * 1e3
+    timing = {"sampling": (t_sampled - started) * 1e3 + stage_ms["polish"], "verification": stage_ms["verification"],
+              "total": total}
+    return PlanResult(PlanStatus.SUCCESS if num_valid else PlanStatus.NO_VALID_TRAJECTORY, best, returned,
+                      len(verified.trajectories), num_valid, model_info(model), timing)

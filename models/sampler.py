@@ -1,0 +1,184 @@
+"""Guided sampling (DESIGN 2.4): ODE solvers over a field callable, the posterior field that
+adds cost guidance to the learned prior, and endpoint inpainting.
+
+The solvers know only `field(x, t) -> dx/dt`; guidance wraps the prior field into the
+posterior field. t = 0 is noise, t = 1 a trajectory. The whole batch is one tensor.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .field.checkpoint import LoadedModel
+from .requests import Solver
+from .scenes import ObstacleTensors, signed_distance
+from .splines import QuinticFit, _basis, clamped_knots
+
+Field = Callable[[torch.Tensor, float], torch.Tensor]
+Projection = Callable[[torch.Tensor, float], torch.Tensor]
+
+EVALUATIONS_PER_STEP = {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}
+
+
+def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
+              project: Projection | None = None) -> torch.Tensor:
+    """Integrate dx/dt = field(x, t) from t = 0 to 1 in `steps` equal steps.
+
+    `project(x, t)` runs after every step (endpoint inpainting)."""
+    dt = 1.0 / steps
+    x = x0
+    for i in range(steps):
+        t = i * dt
+        if solver is Solver.EULER:
+            x = x + dt * field(x, t)
+        elif solver is Solver.MIDPOINT:
+            k1 = field(x, t)
+            x = x + dt * field(x + 0.5 * dt * k1, t + 0.5 * dt)
+        elif solver is Solver.RK4:
+            k1 = field(x, t)
+            k2 = field(x + 0.5 * dt * k1, t + 0.5 * dt)
+            k3 = field(x + 0.5 * dt * k2, t + 0.5 * dt)
+            k4 = field(x + dt * k3, t + dt)
+            x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        else:  # pragma: no cover - Solver is an enum
+            raise ValueError(f"unknown solver {solver}")
+        if project is not None:
+            x = project(x, t + dt)
+    return x
+
+
+@dataclass(frozen=True)
+class Condition:
+    """Normalised start and goal (d,) each, and the network's condition tensor (B, 2d)."""
+
+    start: torch.Tensor
+    goal: torch.Tensor
+    batch: int
+
+    @property
+    def tensor(self) -> torch.Tensor:
+        return torch.cat([self.start, self.goal]).expand(self.batch, -1)
+
+
+@dataclass(frozen=True)
+class GuidanceWeights:
+    """lambda values; collision is a speed in normalised units per unit of flow time."""
+
+    collision: float = 1.0
+    smoothness: float = 0.0
+    consistency: float = 0.0
+    prior: float = 1.0
+    start_fraction: float = 0.25
+    clip: float = 1.0
+    margin: float = 0.03
+
+
+@lru_cache(maxsize=8)
+def _smoothing_operators(horizon: int, n_ctrl: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares projection of a per-waypoint signal onto a coarse quintic spline, and
+    that spline's first and second phase derivatives, each (H, H). Guidance uses them so the
+    position gradient and the gradients applied to Q' and Q'' are one smooth, consistent field."""
+    knots = tuple(clamped_knots(n_ctrl))
+    b0, b1, b2 = (_basis(knots, horizon, k) for k in range(3))
+    pinv = np.linalg.pinv(b0)
+    return b0 @ pinv, b1 @ pinv, b2 @ pinv
+
+
+def inpaint_endpoints(x0: torch.Tensor, condition: Condition) -> Projection:
+    """Projection setting waypoint 0 and H-1 to their values on the path at time t:
+    positions (1 - t) e + t (start | goal), velocity and acceleration channels (1 - t) e."""
+    d = condition.start.shape[0]
+
+    def project(x: torch.Tensor, t: float) -> torch.Tensor:
+        x = x.clone()
+        x[:, :, [0, -1]] = (1.0 - t) * x0[:, :, [0, -1]]
+        x[:, :d, 0] += t * condition.start
+        x[:, :d, -1] += t * condition.goal
+        return x
+
+    return project
+
+
+class PosteriorField:
+    """F(X, t) = prior * f_theta(X, t, c) - sum_j lambda_j grad C_j(X1_hat),
+    X1_hat = X + (1 - t) f_theta: costs are evaluated on the one-step estimate of the end
+    point and the gradient is applied to X (no back-propagation through the network)."""
+
+    def __init__(self, model: LoadedModel, condition: Condition, obstacles: ObstacleTensors,
+                 collision_radius: float, weights: GuidanceWeights):
+        self.model = model
+        self.cond = condition.tensor
+        self.obstacles = obstacles
+        self.radius = collision_radius
+        self.weights = weights
+        self.evaluations = 0
+        horizon = model.horizon
+        dtype = torch.float32
+        ops = _smoothing_operators(horizon)
+        self._smooth = [torch.as_tensor(o, dtype=dtype, device=model.device) for o in ops]
+        self._guided = obstacles.count > 0 and weights.collision > 0 or weights.smoothness > 0 or weights.consistency > 0
+
+    def prior(self, x: torch.Tensor, t: float) -> torch.Tensor:
+        self.evaluations += 1
+        tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
+        with torch.inference_mode():
+            return self.model.network(x, tt, self.cond)
+
+    def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
+        f = self.prior(x, t)
+        w = self.weights
+        out = w.prior * f
+        if self._guided and t >= w.start_fraction - 1e-9:
+            out = out - self.cost_gradient(x + (1.0 - t) * f)
+        return out
+
+    def cost_gradient(self, x1: torch.Tensor) -> torch.Tensor:
+        """Weighted cost gradient (B, 3d, H) in normalised state units."""
+        w = self.weights
+        norm = self.model.normalisation
+        d = x1.shape[1] // 3
+        grad = torch.zeros_like(x1)
+        if w.collision > 0 and self.obstacles.count:
+            qn = x1[:, :d].detach().transpose(1, 2).clone().requires_grad_(True)  # (B, H, d)
+            with torch.enable_grad():
+                q = norm.decode(torch.cat([qn.transpose(1, 2), x1[:, d:]], dim=1))[0]
+                clearance = signed_distance(q, self.obstacles) - self.radius
+                hinge = torch.relu(w.margin - clearance).sum()
+                (g,) = torch.autograd.grad(hinge, qn)
+            # Unit-length direction per waypoint (clipped), then one smooth field for Q, Q', Q''.
+            g = g / g.norm(dim=-1, keepdim=True).clamp(min=1e-12) * g.norm(dim=-1, keepdim=True).clamp(max=w.clip)
+            g = g.nan_to_num(0.0)
+            s0, s1, s2 = self._smooth
+            vs = torch.as_tensor(norm.velocity_scale, dtype=x1.dtype, device=x1.device)
+            acs = torch.as_tensor(norm.acceleration_scale, dtype=x1.dtype, device=x1.device)
+            gq = torch.einsum("hk,bkd->bhd", s0, g)
+            gv = torch.einsum("hk,bkd->bhd", s1, g) / vs
+            ga = torch.einsum("hk,bkd->bhd", s2, g) / acs
+            grad += w.collision * torch.cat([gq, gv, ga], dim=-1).transpose(1, 2)
+        if w.smoothness > 0:
+            grad[:, 2 * d:] += w.smoothness * x1[:, 2 * d:]
+        if w.consistency > 0:
+            # Q' against the finite difference of Q (both in normalised units).
+            h = x1.shape[-1]
+            vs = torch.as_tensor(norm.velocity_scale, dtype=x1.dtype, device=x1.device)[None, :, None]
+            fd = torch.gradient(x1[:, :d], spacing=1.0 / (h - 1), dim=-1)[0] / vs
+            grad[:, d:2 * d] += w.consistency * (x1[:, d:2 * d] - fd)
+        return grad
+
+
+def sample_trajectories(model: LoadedModel, start_n: torch.Tensor, goal_n: torch.Tensor, batch: int,
+                        obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights,
+                        steps: int, solver: Solver, generator: torch.Generator | None = None) -> tuple[torch.Tensor, int]:
+    """Draw `batch` normalised states X1 (B, 3d, H) from the posterior field; also return the
+    number of network evaluations."""
+    d = start_n.shape[0]
+    condition = Condition(start_n, goal_n, batch)
+    x0 = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
+    project = inpaint_endpoints(x0, condition)
+    field = PosteriorField(model, condition, obstacles, collision_radius, weights)
+    x1 = integrate(field, project(x0, 0.0), steps, solver, project)
+    return x1, field.evaluations

@@ -1,0 +1,190 @@
+"""`flowmp` command line: serve, generate, train, calibrate, plan, bench.
+
+Each subcommand parses its arguments here, at the edge, and calls into `models` (or the
+service) with explicit parameters."""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .app import create_app
+    from .settings import Settings
+
+    settings = Settings(host=args.host, port=args.port, checkpoint_dir=args.checkpoints, device=args.device)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from models.experts import generate_dataset, summary
+    from models.robots import get_robot
+
+    robot = get_robot(args.robot)
+    out = Path(args.out or f"runs/datasets/{args.robot}-{args.scene}.npz")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    data = generate_dataset(robot, args.scene, contexts=args.contexts, per_context=args.per_context, seed=args.seed,
+                            horizon=args.horizon, n_via=args.n_via, workers=args.workers, progress=not args.quiet)
+    data.metadata["command"] = "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    data.metadata["generation_time_s"] = round(time.perf_counter() - started, 1)
+    data.save(out)
+    print(summary(data))
+    print(f"wrote {out} ({data.metadata['generation_time_s']} s)")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from models.experts import ExpertSet
+    from models.field.checkpoint import file_sha256, save_checkpoint
+    from models.field.path import get_path
+    from models.field.training import TrainConfig, prepare_data, train_field
+    from models.robots import get_robot
+
+    torch.set_num_threads(args.threads) if args.threads else None
+    data = ExpertSet.load(args.dataset)
+    meta = data.metadata
+    robot = get_robot(meta["robot"])
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
+                         base_channels=args.base_channels, validate_every=args.validate_every)
+    prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, config)
+    outcome = train_field(robot, prepared, get_path(args.path), config, horizon=data.q.shape[1],
+                          progress=not args.quiet)
+    scene = meta.get("scene")
+    model_id = args.id or f"{robot.name}-{scene}"
+    card = {
+        "robot": robot.name,
+        "scene": scene,
+        "path": args.path,
+        "objective": "flow_matching",
+        "normalisation": outcome.normalisation.to_dict(),
+        "dataset": {"file": Path(args.dataset).name, "sha256": file_sha256(Path(args.dataset)),
+                    **{k: meta.get(k) for k in ("trajectories", "contexts", "contexts_solved", "per_context", "seed",
+                                                "command", "code_version", "n_via")}},
+        "training": outcome.metrics | {"command": "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])},
+        "recommended": {"solver": "rk4", "steps": 30, "polish_iterations": 30,
+                        "guidance": {"collision": 1.0, "start_fraction": 0.25},
+                        "chosen_by": "default (not yet calibrated)"},
+    }
+    path = save_checkpoint(Path(args.out), model_id, outcome.network, card)
+    print(f"wrote {path}: best step {outcome.metrics['best_step']}, val loss {outcome.metrics['val_loss']}, "
+          f"{outcome.metrics['time_s']} s")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from models.calibration import calibrate_card
+
+    report = calibrate_card(Path(args.card), queries=args.queries, seed=args.seed, progress=not args.quiet)
+    print(json.dumps(report, indent=1))
+    return 0
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    from models.planner import plan
+    from models.registry import ModelRegistry
+    from service.schemas import PlanRequestBody, to_plan_request, to_response_body
+
+    body = PlanRequestBody.model_validate_json(Path(args.request).read_text())
+    registry = ModelRegistry.from_directory(args.checkpoints, device=args.device)
+    request = to_plan_request(body)
+    model = registry.select(request.robot, request.scene, request.model)
+    result = plan(model, request)
+    response = to_response_body(result, request_id="local")
+    text = response.model_dump_json(indent=1) if args.full else json.dumps(
+        {"status": response.status, "num_valid": response.num_valid, "num_sampled": response.num_sampled,
+         "best": response.best, "timing_ms": response.timing_ms.model_dump(), "model": response.model.model_dump(),
+         "best_trajectory": None if response.best is None else {
+             k: getattr(response.trajectories[response.best], k)
+             for k in ("duration", "min_clearance", "limit_ratio", "cost")}}, indent=1)
+    print(text)
+    return 0 if result.num_valid else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from .benchmark import run_benchmark
+
+    return run_benchmark(quick=args.quick, out_dir=Path(args.out), queries=args.queries, seed=args.seed,
+                         scenes=args.scenes)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flowmp", description="FlowMP motion-planning service and tools")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("serve", help="start the HTTP service with the shipped (or given) checkpoints")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--checkpoints", type=Path, default=None, help="checkpoint folder (default: shipped)")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when present)")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("generate", help="generate an expert dataset with CMA-ES via-points")
+    p.add_argument("--robot", required=True)
+    p.add_argument("--scene", required=True, help="a shipped scene name, or 'random' for random obstacle fields")
+    p.add_argument("--contexts", type=int, default=600)
+    p.add_argument("--per-context", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--horizon", type=int, default=64)
+    p.add_argument("--n-via", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--out", default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_generate)
+
+    p = sub.add_parser("train", help="train a motion field on a dataset; writes .safetensors + JSON card")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--out", default="models/checkpoints")
+    p.add_argument("--id", default=None)
+    p.add_argument("--path", default="linear")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=128)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--base-channels", type=int, default=24)
+    p.add_argument("--validate-every", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("calibrate", help="measure solvers/steps/polish on held-out queries; write the card's recommendation")
+    p.add_argument("card")
+    p.add_argument("--queries", type=int, default=30)
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("plan", help="run one plan request from a JSON file locally (no server)")
+    p.add_argument("request")
+    p.add_argument("--checkpoints", type=Path, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--full", action="store_true", help="print the whole response")
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("bench", help="run the benchmark; writes bench/RESULTS.md, CSV and PNG")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default="bench")
+    p.add_argument("--queries", type=int, default=None)
+    p.add_argument("--seed", type=int, default=2026)
+    p.add_argument("--scenes", nargs="*", default=None)
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
