@@ -1,0 +1,369 @@
+"""Verification: torch signed distance vs Coal, the Coal collision checker, Ruckig limit
+checks, endpoints and the combined report. Real Coal and Ruckig, no mocks."""
+from __future__ import annotations
+
+import coal
+import numpy as np
+import pytest
+import ruckig
+import torch
+
+from models.robots import get_robot
+from models.scenes import Box, Sphere, load_scene, signed_distance
+from models.splines import QuinticFit, minimum_duration, via_point_operators
+from models.verify import (CollisionChecker, CollisionReport, LimitReport, Verdict, _ruckig_duration,
+                           check_limits, coal_geometry, combine, positions_within_limits, verify_endpoints)
+
+ROBOT2 = get_robot("point_mass_2d")
+ROBOT3 = get_robot("point_mass_3d")
+
+
+def _robot(dim):
+    return ROBOT2 if dim == 2 else ROBOT3
+
+
+def _tf(p):
+    tf = coal.Transform3s()
+    tf.setTranslation(np.asarray(p, dtype=np.float64))
+    return tf
+
+
+def _coal_signed_distance(points: np.ndarray, obstacles, dim: int) -> np.ndarray:
+    """min over obstacles of coal.distance between a point (zero-radius sphere) and each one."""
+    point = coal.Sphere(0.0)
+    req, res = coal.DistanceRequest(), coal.DistanceResult()
+    geoms = [coal_geometry(o, dim) for o in obstacles]
+    tfs = [_tf(c) for _, c in geoms]
+    out = np.full(len(points), np.inf)
+    for i, p in enumerate(points):
+        p3 = np.zeros(3)
+        p3[:dim] = p
+        tp = _tf(p3)
+        for (g, _), tg in zip(geoms, tfs):
+            res.clear()
+            out[i] = min(out[i], coal.distance(point, tp, g, tg, req, res))
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# 1. analytic signed distance vs Coal
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name, count", [("dense2d", 2000), ("spheres3d", 2000), ("maze2d", 1000)])
+def test_torch_signed_distance_matches_coal(name, count):
+    scene = load_scene(name).with_extra()
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-1.0, 1.0, size=(count, scene.dim))
+    torch_d = signed_distance(torch.as_tensor(points, dtype=torch.float32), scene.tensors()).double().numpy()
+    torch_d64 = signed_distance(torch.as_tensor(points), scene.tensors(dtype=torch.float64)).numpy()
+    coal_d = _coal_signed_distance(points, scene.obstacles, scene.dim)
+    outside = coal_d > 0
+    assert outside.sum() > 0.5 * count and (~outside).sum() > 0.02 * count  # both cases sampled
+    # outside: exact distances
+    np.testing.assert_allclose(torch_d[outside], coal_d[outside], atol=1e-5)
+    np.testing.assert_allclose(torch_d64[outside], coal_d[outside], atol=1e-9)
+    # inside: same verdict; on this Coal build sphere/sphere and sphere/box penetration depth
+    # is exact as well (2-D boxes get a z edge >= their other edges, see coal_geometry)
+    assert np.all(torch_d64[~outside] <= 1e-12)
+    np.testing.assert_allclose(torch_d64[~outside], coal_d[~outside], atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------
+# 2. points_in_collision vs the analytic verdict
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["dense2d", "spheres3d", "maze2d", "narrow_passage2d"])
+def test_points_in_collision_matches_analytic_sign(name):
+    scene = load_scene(name)
+    robot = _robot(scene.dim)
+    checker = CollisionChecker(robot, scene.obstacles)
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1.0, 1.0, size=(4000, scene.dim))
+    clearance = signed_distance(torch.as_tensor(points), scene.tensors(dtype=torch.float64)).numpy() - robot.collision_radius
+    keep = np.abs(clearance) > 1e-4
+    hit = checker.points_in_collision(points[keep])
+    expected = clearance[keep] < 0
+    assert expected.sum() > 50
+    np.testing.assert_array_equal(hit, expected)
+    # boundary: the robot's radius counts
+    np.testing.assert_allclose(checker.clearance(points), clearance, atol=1e-12)
+
+
+def test_points_in_collision_near_boundary():
+    checker = CollisionChecker(ROBOT2, [Sphere((0.0, 0.0), 0.2), Box((0.5, 0.0), (0.2, 0.4))])
+    r = ROBOT2.collision_radius
+    eps = 1e-6
+    points = np.array([[0.2 + r - eps, 0.0], [0.2 + r + eps, 0.0],          # sphere, +x
+                       [0.4 - r + eps, 0.1], [0.4 - r - eps, 0.1],          # box, -x face
+                       [0.6 + r * np.sqrt(0.5) - eps, 0.2 + r * np.sqrt(0.5) - eps],  # box corner
+                       [0.6 + r * np.sqrt(0.5) + eps, 0.2 + r * np.sqrt(0.5) + eps]])
+    np.testing.assert_array_equal(checker.points_in_collision(points), [True, False, True, False, True, False])
+
+
+# ---------------------------------------------------------------------------------------
+# 3. check(): dense path checking
+# ---------------------------------------------------------------------------------------
+
+def _line(a, b, length):
+    s = np.linspace(0.0, 1.0, length)[:, None]
+    return np.asarray(a, float) + s * (np.asarray(b, float) - np.asarray(a, float))
+
+
+def test_check_line_through_obstacle_and_free_line():
+    checker = CollisionChecker(ROBOT2, [Sphere((0.0, 0.0), 0.2)])
+    through = _line((-0.5, 0.0), (0.5, 0.0), 11)      # waypoints every 0.1; x = -0.2 is waypoint 3
+    free = _line((-0.5, 0.5), (0.5, 0.5), 11)
+    report = checker.check(np.stack([through, free]))
+    assert isinstance(report, CollisionReport)
+    np.testing.assert_array_equal(report.collision_free, [False, True])
+    # the robot's sphere first touches at x = -0.21, inside segment 2 (x from -0.3 to -0.2)
+    np.testing.assert_array_equal(report.first_collision, [2, -1])
+    np.testing.assert_allclose(report.min_clearance, [-0.21, 0.29], atol=1e-12)
+
+
+def test_check_first_collision_at_waypoint_counts_to_incoming_segment():
+    checker = CollisionChecker(ROBOT2, [Sphere((0.0, 0.0), 0.2)])
+    # segment 1 (x -0.3 -> -0.2095) gets 19 sub-steps; the last one before waypoint 2 is at
+    # x = -0.2143 (free), so waypoint 2 itself is the first colliding point
+    q = np.array([[-0.5, 0.0], [-0.3, 0.0], [-0.2095, 0.0], [-0.2095, 0.5]])
+    assert checker.points_in_collision(q).tolist() == [False, False, True, False]
+    assert checker.check(q[None]).first_collision[0] == 1
+    # waypoint 0 in collision: segment 0
+    assert checker.check(np.array([[[-0.1, 0.0], [-0.1, 0.5]]])).first_collision[0] == 0
+
+
+def test_check_substeps_catch_corner_between_far_waypoints():
+    checker = CollisionChecker(ROBOT2, [Box((0.0, 0.0), (0.2, 0.2))])
+    # the line x + y = -0.19 cuts the corner (-0.1, -0.1) of the box by 0.01 / sqrt(2)
+    a, b = np.array([-0.6, 0.41]), np.array([0.41, -0.6])
+    assert not checker.points_in_collision(np.stack([a, b])).any()
+    report = checker.check(np.stack([a, b])[None])
+    assert not report.collision_free[0] and report.first_collision[0] == 0
+    # the same segment shifted away by 2 * radius is free, and its clearance is the corner's
+    shift = 0.03 * np.sqrt(0.5)
+    report = checker.check((np.stack([a, b]) - shift)[None])
+    assert report.collision_free[0]
+    expected = (0.03 - 0.01 / np.sqrt(2)) - ROBOT2.collision_radius
+    assert abs(report.min_clearance[0] - expected) < 2 * ROBOT2.check_step ** 2  # sampled near the corner
+
+
+def test_dense_points_respect_check_step():
+    checker = CollisionChecker(ROBOT2, [Sphere((0.0, 0.0), 0.2)])
+    rng = np.random.default_rng(3)
+    q = np.cumsum(rng.normal(0, 0.05, size=(5, 20, 2)), axis=1)
+    q[:, 3] = q[:, 2]  # a zero-length segment
+    points, traj, seg = checker.dense_points(q)
+    for i in range(5):
+        p = points[traj == i]
+        assert np.all(np.linalg.norm(np.diff(p, axis=0), axis=1) <= ROBOT2.check_step + 1e-12)
+        np.testing.assert_array_equal(p[0], q[i, 0])
+        np.testing.assert_array_equal(p[-1], q[i, -1])
+        # every waypoint is among the checked points
+        assert all(np.any(np.all(p == w, axis=1)) for w in q[i])
+        assert np.all(np.diff(seg[traj == i]) >= 0)
+
+
+@pytest.mark.parametrize("name", ["dense2d", "spheres3d", "maze2d"])
+def test_check_matches_brute_force(name):
+    """The prefilters change nothing: same verdict, first segment and min clearance as
+    Coal on every dense point."""
+    scene = load_scene(name)
+    robot = _robot(scene.dim)
+    checker = CollisionChecker(robot, scene.obstacles)
+    rng = np.random.default_rng(4)
+    n, length = 16, 32
+    s = np.linspace(0, 1, length)[None, :, None]
+    a = rng.uniform(-0.9, 0.9, (n, 1, scene.dim))
+    b = rng.uniform(-0.9, 0.9, (n, 1, scene.dim))
+    q = a + s * (b - a) + rng.normal(0, 0.15, (n, 1, scene.dim)) * np.sin(np.pi * s)
+    q[:4] = q[:4] * 0.2 + 0.8 * q[:4].mean(axis=1, keepdims=True)  # some short paths
+    report = checker.check(q)
+    points, traj, seg = checker.dense_points(q)
+    hit = checker.points_in_collision(points)
+    clear = checker.clearance(points)
+    for i in range(n):
+        mine = traj == i
+        hits = np.flatnonzero(hit & mine)
+        assert report.collision_free[i] == (len(hits) == 0)
+        assert report.first_collision[i] == (seg[hits[0]] if len(hits) else -1)
+        assert report.min_clearance[i] == pytest.approx(clear[mine].min(), abs=1e-12)
+    assert 0 < report.collision_free.sum() < n
+
+
+def test_check_empty_scene_and_3d():
+    empty = CollisionChecker(ROBOT2, [])
+    rep = empty.check(_line((-1, -1), (1, 1), 8)[None])
+    assert rep.collision_free[0] and rep.min_clearance[0] == np.inf and rep.first_collision[0] == -1
+    checker = CollisionChecker(ROBOT3, [Sphere((0.0, 0.0, 0.0), 0.3)])
+    q = np.stack([_line((-0.5, 0, 0), (0.5, 0, 0), 6), _line((-0.5, 0.5, 0.5), (0.5, 0.5, 0.5), 6)])
+    rep = checker.check(q)
+    np.testing.assert_array_equal(rep.collision_free, [False, True])
+    assert rep.first_collision[0] == 0  # x from -0.5 to -0.3 reaches -0.31
+
+
+def test_check_non_finite_path_is_not_free():
+    checker = CollisionChecker(ROBOT2, [Sphere((0.0, 0.0), 0.2)])
+    q = np.stack([_line((-0.5, 0.5), (0.5, 0.5), 8)] * 2)
+    q[1, 4] = np.nan
+    rep = checker.check(q)
+    np.testing.assert_array_equal(rep.collision_free, [True, False])
+    assert rep.first_collision[1] == 3
+
+
+# ---------------------------------------------------------------------------------------
+# 4. Ruckig limit checks
+# ---------------------------------------------------------------------------------------
+
+V, A, J = ROBOT2.max_velocity, ROBOT2.max_acceleration, ROBOT2.max_jerk
+
+
+def _timed_splines(n=25, length=64, v=V, a=A, j=J, speedup=1.0, seed=5):
+    """Rest-to-rest quintic splines start -> 3 via points -> goal, timed with
+    minimum_duration (dense grid 1024, margin 1.01), sampled at `length` waypoints."""
+    rng = np.random.default_rng(seed)
+    start, goal = np.array([-0.8, -0.6]), np.array([0.7, 0.8])
+    vias = rng.uniform(-0.8, 0.8, size=(n, 3, 2))
+    nodes = np.concatenate([np.broadcast_to(start, (n, 1, 2)), vias, np.broadcast_to(goal, (n, 1, 2))], axis=1)
+    ops = via_point_operators(3, 64)
+    channels = [torch.as_tensor(np.einsum("lk,nkd->nld", op, nodes)) for op in ops]
+    fit = QuinticFit.build(64, 32)
+    control = fit.fit(*channels)
+    d1, d2, d3 = fit.evaluate(control, 1024, (1, 2, 3))
+    lim = [torch.as_tensor(x, dtype=torch.float64) for x in (v, a, j)]
+    duration = minimum_duration(d1, d2, d3, *lim, margin=1.01) / speedup
+    s0, s1, s2 = fit.evaluate(control, length, (0, 1, 2))
+    tt = duration[:, None, None]
+    q, qd, qdd = s0.numpy(), (s1 / tt).numpy(), (s2 / tt ** 2).numpy()
+    return q, qd, qdd, (duration / (length - 1)).numpy(), start, goal
+
+
+def test_ruckig_accepts_timed_spline_and_rejects_sped_up():
+    q, qd, qdd, dt, start, goal = _timed_splines()
+    report = check_limits(q, qd, qdd, dt, V, A, J)
+    assert isinstance(report, LimitReport)
+    assert report.within_limits.all(), (report.failing_segment, report.verdict)
+    assert np.all(report.failing_segment == -1) and all(v is Verdict.OK for v in report.verdict)
+    assert np.all(report.limit_ratio <= 1.0) and np.all(report.limit_ratio > 0.5)
+    assert verify_endpoints(q, start, goal).all()
+
+    q, qd, qdd, dt, _, _ = _timed_splines(speedup=1.2)
+    report = check_limits(q, qd, qdd, dt, V, A, J)
+    assert not report.within_limits.any()
+    assert np.all(report.failing_segment >= 0) and np.all(report.failing_segment < q.shape[1] - 1)
+    assert np.all(report.limit_ratio > 1.0)
+    assert all(v in (Verdict.VELOCITY_LIMIT, Verdict.ACCELERATION_LIMIT, Verdict.JERK_LIMIT) for v in report.verdict)
+
+
+def test_ruckig_catches_jerk_between_waypoints():
+    """Only the jerk limit binds: every waypoint state is within v / a, Ruckig rejects."""
+    big = np.full(2, 100.0)
+    q, qd, qdd, dt, _, _ = _timed_splines(n=8, v=big, a=big, j=J)
+    assert check_limits(q, qd, qdd, dt, big, big, J).within_limits.all()
+    q, qd, qdd, dt, _, _ = _timed_splines(n=8, v=big, a=big, j=J, speedup=1.2)
+    assert np.all(np.abs(qd) <= big) and np.all(np.abs(qdd) <= big)
+    report = check_limits(q, qd, qdd, dt, big, big, J)
+    assert not report.within_limits.any()
+    assert all(v is Verdict.JERK_LIMIT for v in report.verdict)
+    assert np.all(report.limit_ratio > 1.0) and np.all(np.isfinite(report.limit_ratio))
+
+
+def test_waypoint_state_out_of_limits():
+    q, qd, qdd, dt, _, _ = _timed_splines(n=3)
+    qd = qd.copy(); qdd = qdd.copy()
+    qd[0, 10, 1] = 1.5           # velocity over the limit at waypoint 10 -> segment 9
+    qdd[1, 0, 0] = -2.5          # acceleration at waypoint 0 -> segment 0
+    qd[2, 20, 0] = np.nan        # non-finite: fails, no exception
+    report = check_limits(q, qd, qdd, dt, V, A, J)
+    np.testing.assert_array_equal(report.within_limits, [False, False, False])
+    np.testing.assert_array_equal(report.failing_segment, [9, 0, 19])
+    assert report.verdict == (Verdict.VELOCITY_LIMIT, Verdict.ACCELERATION_LIMIT, Verdict.VELOCITY_LIMIT)
+    assert report.limit_ratio[0] == pytest.approx(1.5) and report.limit_ratio[1] >= 1.25
+    assert report.limit_ratio[2] == np.inf
+    # position bounds, when given
+    q, qd, qdd, dt, _, _ = _timed_splines(n=2)
+    q[0, 30, 0] = 1.2
+    rep = check_limits(q, qd, qdd, dt, V, A, J, lower=-np.ones(2), upper=np.ones(2))
+    np.testing.assert_array_equal(rep.failing_segment, [29, -1])
+    assert rep.verdict == (Verdict.POSITION_LIMIT, Verdict.OK)
+
+
+def test_ruckig_adapter_handles_exceptions_and_errors():
+    otg, inp, traj = ruckig.Ruckig(2), ruckig.InputParameter(2), ruckig.Trajectory(2)
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.0, 1.0], [2.0, 2.0], [10.0, 10.0]
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [0.1, 0.0], [0.0, 0.0], [0.0, 0.0]
+    inp.minimum_duration = 2.0
+    assert _ruckig_duration(otg, inp, traj) == pytest.approx(2.0)
+    inp.minimum_duration = 0.0
+    inp.target_velocity = [1.5, 0.0]   # raises RuckigError on this build
+    assert _ruckig_duration(otg, inp, traj) is None
+    inp.target_velocity = [0.0, 0.0]
+    inp.current_position = [float("nan"), 0.0]
+    assert _ruckig_duration(otg, inp, traj) is None
+
+
+def test_rest_segments_and_per_trajectory_dt():
+    q = np.zeros((2, 5, 2)); q[1] = 0.3
+    zeros = np.zeros_like(q)
+    rep = check_limits(q, zeros, zeros, np.array([0.01, 0.2]), V, A, J)
+    assert rep.within_limits.all() and np.all(rep.limit_ratio == 0.0)
+    # a jump no motion can make in dt
+    q[1, 3] = 0.9
+    rep = check_limits(q, zeros, zeros, 0.05, V, A, J)
+    np.testing.assert_array_equal(rep.failing_segment, [-1, 2])
+    assert rep.verdict[1] is Verdict.VELOCITY_LIMIT and rep.limit_ratio[1] > 1
+    with pytest.raises(ValueError):
+        check_limits(q, zeros, zeros, np.array([0.1, 0.0]), V, A, J)
+
+
+# ---------------------------------------------------------------------------------------
+# 5. endpoints, position limits, combined report
+# ---------------------------------------------------------------------------------------
+
+def test_verify_endpoints():
+    start, goal = np.array([-0.5, 0.2]), np.array([0.6, -0.1])
+    q = np.stack([_line(start, goal, 16)] * 4)
+    q[1, 0, 0] += 5e-7
+    q[2, -1, 1] -= 2e-6
+    q[3, 0, 1] += 1e-3
+    np.testing.assert_array_equal(verify_endpoints(q, start, goal), [True, True, False, False])
+    np.testing.assert_array_equal(verify_endpoints(q, start, goal, tol=1e-2), [True] * 4)
+    starts = np.broadcast_to(start, (4, 2)).copy(); starts[3, 1] += 1e-3
+    np.testing.assert_array_equal(verify_endpoints(q, starts, goal), [True, True, False, True])
+
+
+def test_positions_within_limits_and_combine():
+    q = np.stack([_line((-0.9, 0.0), (0.9, 0.0), 8)] * 5)
+    q[1, 3, 1] = 1.0 + 1e-6
+    np.testing.assert_array_equal(positions_within_limits(ROBOT2, q), [True, False, True, True, True])
+    collision = CollisionReport(np.array([True, True, False, True, True]), np.array([0.1, 0.1, -0.02, 0.1, 0.1]),
+                                np.array([-1, -1, 4, -1, -1]))
+    limits = LimitReport(np.array([True, True, True, False, True]), np.array([0.9, 0.9, 0.9, 1.3, 0.9]),
+                         np.array([-1, -1, -1, 6, -1]),
+                         (Verdict.OK, Verdict.OK, Verdict.OK, Verdict.JERK_LIMIT, Verdict.OK))
+    endpoints = np.array([True, True, True, True, False])
+    reports = combine(collision, limits, endpoints, positions_ok=positions_within_limits(ROBOT2, q))
+    assert [r.verdict for r in reports] == [Verdict.OK, Verdict.POSITION_LIMIT, Verdict.COLLISION,
+                                           Verdict.JERK_LIMIT, Verdict.ENDPOINT]
+    assert [r.valid for r in reports] == [True, False, False, False, False]
+    assert reports[2].first_collision == 4 and reports[0].first_collision is None
+    assert reports[3].failing_segment == 6 and reports[3].limit_ratio == pytest.approx(1.3)
+    assert not reports[1].within_limits and reports[0].within_limits
+    assert isinstance(reports[0].min_clearance, float) and isinstance(reports[0].collision_free, bool)
+    assert combine(collision, limits, endpoints)[1].verdict is Verdict.OK
+    # a POSITION_LIMIT verdict from check_limits(lower=, upper=) ranks before the collision
+    limits_pos = LimitReport(np.array([False] * 5), np.full(5, 0.5), np.zeros(5, dtype=int),
+                             (Verdict.POSITION_LIMIT,) * 5)
+    reports = combine(collision, limits_pos, np.ones(5, dtype=bool))
+    assert all(r.verdict is Verdict.POSITION_LIMIT and not r.within_limits for r in reports)
+
+
+def test_end_to_end_in_dense2d():
+    scene = load_scene("dense2d")
+    checker = CollisionChecker(ROBOT2, scene.obstacles)
+    q, qd, qdd, dt, start, goal = _timed_splines(n=10)
+    reports = combine(checker.check(q), check_limits(q, qd, qdd, dt, V, A, J), verify_endpoints(q, start, goal),
+                      positions_within_limits(ROBOT2, q))
+    for r in reports:
+        assert r.valid == (r.collision_free and r.within_limits and r.endpoints_ok)
+        assert r.verdict in (Verdict.OK, Verdict.COLLISION, Verdict.POSITION_LIMIT)
