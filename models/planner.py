@@ -190,12 +190,16 @@ def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: Qui
            duration: float | None) -> tuple[Verified, dict[str, float]]:
     """fit -> polish -> time -> verify -> rank, shared by the learned planner and the baselines."""
     t0 = time.perf_counter()
-    control = fit.fit(channels.q.double(), channels.qd.double(), channels.qdd.double()).float()
+    q = channels.q.double().clone()
+    q[:, 0], q[:, -1] = torch.as_tensor(start), torch.as_tensor(goal)  # exact, not float32-rounded
+    control = fit.fit(q, channels.qd.double(), channels.qdd.double())
+    head, tail = control[:, :3], control[:, -3:]
     lower = torch.as_tensor(robot.lower, dtype=torch.float32)
     upper = torch.as_tensor(robot.upper, dtype=torch.float32)
-    control = polish(control, fit, obstacles_t, robot.collision_radius, lower, upper, polish_config)
+    control = polish(control.float(), fit, obstacles_t, robot.collision_radius, lower, upper, polish_config).double()
+    control[:, :3], control[:, -3:] = head, tail  # polish never moves these; keep their float64 values
     t1 = time.perf_counter()
-    timed = time_trajectories(fit, control.double(), length, limits, duration)
+    timed = time_trajectories(fit, control, length, limits, duration)
     verified = verify_and_rank(robot, checker, timed, limits, start, goal)
     t2 = time.perf_counter()
     return verified, {"polish": (t1 - t0) * 1e3, "verification": (t2 - t1) * 1e3}

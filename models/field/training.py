@@ -56,7 +56,7 @@ def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, c
     reversed trajectories, measure channel scales on the training split, encode."""
     rng = np.random.default_rng(config.seed)
     contexts = np.unique(context)
-    n_val = max(1, int(round(config.validation_fraction * len(contexts)))) if len(contexts) > 1 else 0
+    n_val = max(1, int(round(config.validation_fraction * len(contexts)))) if config.validation_fraction > 0 and len(contexts) > 1 else 0
     val_contexts = rng.choice(contexts, size=n_val, replace=False) if n_val else np.array([], dtype=context.dtype)
     is_val = np.isin(context, val_contexts)
 

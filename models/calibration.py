@@ -1,0 +1,94 @@
+"""Choose a checkpoint's recommended solver, step count and polish iterations by
+measurement (DESIGN 2.4, 2.5, 3): the cheapest setting whose success on held-out queries is
+within one point of 30 RK4 steps, compared at equal numbers of network evaluations."""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .field.checkpoint import load_checkpoint
+from .planner import plan
+from .queries import sample_queries
+from .requests import PlanRequest, Solver
+from .robots import get_robot
+from .sampler import EVALUATIONS_PER_STEP
+from .scenes import load_scene, random_scene
+
+SOLVER_GRID = {Solver.EULER: (2, 4, 6, 8, 12, 16), Solver.MIDPOINT: (2, 3, 4, 6, 8), Solver.RK4: (1, 2, 3, 4)}
+POLISH_GRID = (0, 10, 20, 30, 60)
+REFERENCE = (Solver.RK4, 30)
+
+
+def calibration_requests(card: dict, queries: int, seed: int) -> list[PlanRequest]:
+    """Held-out queries in the card's scene; for the scene-agnostic prior, each query in its
+    own random obstacle field (passed as request obstacles)."""
+    robot = get_robot(card["robot"])
+    rng = np.random.default_rng(seed)
+    requests = []
+    if card.get("scene") in (None, "random"):
+        for i in range(queries):
+            scene = random_scene(robot.dof, rng)
+            (query,) = sample_queries(robot, scene.obstacles, 1, seed=seed + i)
+            requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
+                                        obstacles=scene.obstacles))
+    else:
+        scene = load_scene(card["scene"])
+        for query in sample_queries(robot, scene.obstacles, queries, seed=seed):
+            requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
+                                        scene=scene.name))
+    return requests
+
+
+def measure(model, requests: list[PlanRequest], **options) -> dict:
+    successes, fractions, latencies = [], [], []
+    for i, request in enumerate(requests):
+        request = replace(request, seed=1000 + i, **options)
+        t = time.perf_counter()
+        result = plan(model, request)
+        latencies.append((time.perf_counter() - t) * 1e3)
+        successes.append(result.num_valid > 0)
+        fractions.append(result.num_valid / max(result.num_sampled, 1))
+    return {"success": float(np.mean(successes)), "fraction_valid": float(np.mean(fractions)),
+            "latency_ms_p50": float(np.median(latencies)), "latency_ms_mean": float(np.mean(latencies))}
+
+
+def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progress: bool = True) -> dict:
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    model = load_checkpoint(card_path)
+    card = json.loads(Path(card_path).read_text())
+    requests = calibration_requests(card, queries, seed)
+    plan(model, requests[0])  # warm-up
+    configs = [REFERENCE] + [(s, n) for s, steps in SOLVER_GRID.items() for n in steps]
+    rows = []
+    for solver, steps in tqdm(configs, desc=f"calibrate {model.id}", disable=not progress):
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30)
+        rows.append({"solver": solver.value, "steps": steps, "evaluations": steps * EVALUATIONS_PER_STEP[solver], **r})
+    reference = rows[0]
+    eligible = [r for r in rows[1:] if r["success"] >= reference["success"] - 0.01] or rows[:1]
+    chosen = min(eligible, key=lambda r: (r["evaluations"], -r["success"], -r["fraction_valid"]))
+    solver, steps = Solver(chosen["solver"]), chosen["steps"]
+    polish_rows = []
+    for iterations in tqdm(POLISH_GRID, desc="polish", disable=not progress):
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations)
+        polish_rows.append({"polish_iterations": iterations, **r})
+    best_polish = max(r["success"] for r in polish_rows)
+    polish_choice = min((r for r in polish_rows if r["success"] >= best_polish - 0.01),
+                        key=lambda r: r["polish_iterations"])
+    card["recommended"] = {
+        "solver": solver.value, "steps": steps, "polish_iterations": polish_choice["polish_iterations"],
+        "guidance": card.get("recommended", {}).get("guidance", {"collision": 1.0, "start_fraction": 0.25}),
+        "chosen_by": (f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
+                      f"evaluations within 1 point of the success of 30 RK4 steps, then fewest polish iterations "
+                      f"within 1 point of the best"),
+        "solver_table": rows,
+        "polish_table": polish_rows,
+    }
+    Path(card_path).write_text(json.dumps(card, indent=1))
+    return {k: v for k, v in card["recommended"].items() if k not in ("solver_table", "polish_table")} | {
+        "reference_rk4_30": reference, "chosen_row": chosen, "polish_row": polish_choice}

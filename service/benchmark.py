@@ -1,0 +1,294 @@
+"""`flowmp bench`: the point-robot benchmark of the first slice, run end to end on this
+machine. The learned planner is measured through the HTTP service (a real uvicorn server
+on 127.0.0.1, the project's client); OMPL RRT-Connect + simplification and the no-network
+control (bent lines + the same polish) run in-process on the same queries in the same run.
+
+Writes bench/RESULTS.md, bench/results.csv and bench/success_latency.png.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from models.baselines.ompl_rrt import plan_rrt_connect, resample_path
+from models.baselines.straight_lines import bent_lines
+from models.planner import DynamicLimits, finish, resolve_limits
+from models.polish import PolishConfig
+from models.queries import sample_queries
+from models.registry import ModelRegistry
+from models.requests import Limits
+from models.robots import get_robot
+from models.scenes import ObstacleTensors, load_scene
+from models.splines import QuinticFit, minimum_duration, via_point_operators
+from models.verify import CollisionChecker
+
+VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
+            for extra in (False, True)] + [("point_mass_3d", "spheres3d", False), ("point_mass_3d", "spheres3d", True)]
+BATCH = 25
+LENGTH = 64
+
+
+@dataclass
+class Row:
+    robot: str
+    scene: str
+    extra: bool
+    method: str
+    queries: int
+    success: float
+    fraction_valid: float
+    p50_ms: float
+    p95_ms: float
+    mean_jerk: float
+    note: str = ""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`flowmp serve` in a subprocess on a free loopback port."""
+
+    def __init__(self, checkpoints: Path | None = None):
+        self.port = _free_port()
+        args = [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"]
+        if checkpoints:
+            args += ["--checkpoints", str(checkpoints)]
+        self.proc = subprocess.Popen(args, cwd=Path(__file__).resolve().parents[1])
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self):
+        import httpx
+
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            try:
+                if httpx.get(self.url + "/health", timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None:
+                raise RuntimeError("the benchmark server exited during start-up")
+            time.sleep(0.5)
+        raise RuntimeError("the benchmark server did not become healthy in 120 s")
+
+    def __exit__(self, *exc):
+        self.proc.terminate()
+        self.proc.wait(timeout=30)
+
+
+def rms_jerk(t: np.ndarray, qdd: np.ndarray) -> float:
+    """Root-mean-square jerk magnitude of a timed trajectory (finite difference of qdd)."""
+    jerk = np.diff(qdd, axis=0) / np.diff(t)[:, None]
+    return float(np.sqrt((jerk**2).sum(axis=1).mean()))
+
+
+def _summary(robot, scene, extra, method, successes, fractions, latencies, jerks, note="") -> Row:
+    lat = np.asarray(latencies)
+    return Row(robot, scene, extra, method, len(successes), float(np.mean(successes)), float(np.mean(fractions)),
+               float(np.percentile(lat, 50)), float(np.percentile(lat, 95)),
+               float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"), note)
+
+
+def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, label: str) -> Row:
+    successes, fractions, latencies, jerks = [], [], [], []
+    for i, q in enumerate(tqdm(queries, desc=f"{scene}{'+extra' if extra_obstacles else ''} {label}", leave=False)):
+        t = time.perf_counter()
+        result = client.plan(robot=robot.name, start=q.start.tolist(), goal=q.goal.tolist(), scene=scene,
+                             obstacles=[o.to_dict() for o in extra_obstacles] or None, num_trajectories=BATCH,
+                             length=LENGTH, seed=i, return_mode="best", **options)
+        latencies.append((time.perf_counter() - t) * 1e3)
+        successes.append(result.num_valid > 0)
+        fractions.append(result.num_valid / max(result.num_sampled, 1))
+        best = result.best
+        jerks.append(rms_jerk(np.asarray(best.t), np.asarray(best.qdd)) if best is not None else np.nan)
+    return _summary(robot.name, scene, bool(extra_obstacles), label, successes, fractions, latencies, jerks,
+                    note="through HTTP, client wall time")
+
+
+def run_control(robot, obstacles, queries, polish_iterations: int) -> Row:
+    """25 bent straight lines + the same polish, in-process (no network at all)."""
+    fit = QuinticFit.build(64)
+    checker = CollisionChecker(robot, obstacles)
+    obstacles_t = ObstacleTensors.from_obstacles(obstacles, robot.dof)
+    limits = resolve_limits(robot, Limits())
+    successes, fractions, latencies, jerks = [], [], [], []
+    for i, q in enumerate(queries):
+        t = time.perf_counter()
+        channels = bent_lines(q.start, q.goal, BATCH, generator=np.random.default_rng(i))
+        verified, _ = finish(robot, checker, channels, fit, obstacles_t, limits, q.start, q.goal, LENGTH,
+                             PolishConfig(iterations=polish_iterations), None)
+        latencies.append((time.perf_counter() - t) * 1e3)
+        valid = [tr for tr in verified.trajectories if tr.valid]
+        successes.append(bool(valid))
+        fractions.append(len(valid) / BATCH)
+        best = verified.trajectories[verified.order[0]]
+        jerks.append(rms_jerk(best.t, best.qdd) if best.valid else np.nan)
+    return Row(robot.name, "", False, f"bent lines + polish {polish_iterations}", len(queries),
+               float(np.mean(successes)), float(np.mean(fractions)), float(np.percentile(latencies, 50)),
+               float(np.percentile(latencies, 95)), float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
+               "in-process, no network")
+
+
+def smooth_path(robot, path: np.ndarray, limits: DynamicLimits, n_via: int = 12):
+    """Rest-to-rest quintic through the simplified path resampled by arc length, timed with
+    the same rule as ours: the smoothing an engineer would put after OMPL."""
+    via = resample_path(path, n_via + 2)
+    d0, d1, d2 = via_point_operators(n_via, 1024)
+    ev = lambda m: torch.as_tensor(m @ via)[None]
+    s, s1, s2 = ev(d0), ev(d1), ev(d2)
+    s3 = torch.as_tensor(np.gradient(s2[0].numpy(), 1.0 / 1023, axis=0))[None]
+    as_t = lambda v: torch.as_tensor(v, dtype=torch.float64)
+    T = float(minimum_duration(s1, s2, s3, as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk),
+                               margin=1.01)[0])
+    t = np.linspace(0, T, 1024)
+    return t, s[0].numpy(), s2[0].numpy() / T**2
+
+
+def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, Row]:
+    checker = CollisionChecker(robot, obstacles)
+    limits = resolve_limits(robot, Limits())
+    raw_ok, smooth_ok, latencies, jerks = [], [], [], []
+    for i, q in enumerate(queries):
+        t = time.perf_counter()
+        path = plan_rrt_connect(robot, obstacles, q.start, q.goal, time_limit=time_limit, simplify=True, seed=i)
+        latencies.append((time.perf_counter() - t) * 1e3)
+        if path is None:
+            raw_ok.append(False); smooth_ok.append(False); jerks.append(np.nan)
+            continue
+        dense = resample_path(path, 512)
+        raw_ok.append(bool(checker.check(dense[None]).collision_free[0]))
+        ts, qs, qdds = smooth_path(robot, path, limits)
+        smooth_ok.append(bool(checker.check(qs[None]).collision_free[0]) and bool(np.all(np.abs(qs) <= 1)))
+        jerks.append(rms_jerk(ts, qdds))
+    base = dict(robot=robot.name, scene="", extra=False, queries=len(queries),
+                p50_ms=float(np.percentile(latencies, 50)), p95_ms=float(np.percentile(latencies, 95)))
+    raw = Row(method="OMPL RRT-Connect + simplify", success=float(np.mean(raw_ok)), fraction_valid=float(np.mean(raw_ok)),
+              mean_jerk=float("inf"), note=f"piecewise linear; time limit {time_limit} s", **base)
+    smooth = Row(method="OMPL + simplify + quintic smoothing", success=float(np.mean(smooth_ok)),
+                 fraction_valid=float(np.mean(smooth_ok)), mean_jerk=float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
+                 note="jerk of the smoothed, timed path; success = smoothed path still collision-free", **base)
+    return raw, smooth
+
+
+def machine_description() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, Python {platform.python_version()}"
+
+
+def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, scenes: list[str] | None) -> int:
+    from flowmp_client import FlowMPClient
+
+    n = queries or (10 if quick else 100)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    registry = ModelRegistry.from_directory(device="cpu")
+    variants = [v for v in VARIANTS if not scenes or v[1] in scenes]
+    rows: list[Row] = []
+    started = time.perf_counter()
+    with Server() as server, FlowMPClient(server.url, timeout=600) as client:
+        for robot_name, scene_name, extra in variants:
+            robot = get_robot(robot_name)
+            scene = load_scene(scene_name)
+            extra_obstacles = scene.extra_obstacles if extra else ()
+            obstacles = scene.obstacles + tuple(extra_obstacles)
+            qs = sample_queries(robot, obstacles, n, seed=seed + (1 if extra else 0))
+            model = registry.select(robot_name, scene_name)
+            rec = model.recommended
+            label_rec = f"FlowMP {rec.get('solver')}-{rec.get('steps')} (recommended)"
+            new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, {}, label_rec),
+                   run_flowmp(client, robot, scene_name, extra_obstacles, qs, {"solver": "rk4", "steps": 30},
+                              "FlowMP rk4-30 (paper)"),
+                   run_control(robot, obstacles, qs, int(rec.get("polish_iterations", 30))),
+                   *run_ompl(robot, obstacles, qs)]
+            for r in new:
+                r.scene, r.extra = scene_name, bool(extra)
+            rows.extend(new)
+            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
+    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
+    print((out_dir / "RESULTS.md").read_text())
+    return 0
+
+
+def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float):
+    fields = list(Row.__dataclass_fields__)
+    with open(out_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: getattr(r, k) for k in fields})
+    command = "flowmp bench" + (" --quick" if quick else "") + (f" --queries {n}" if n not in (10, 100) else "")
+    lines = ["# Benchmark results", "",
+             f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
+             f"Wall time of the run: {elapsed / 60:.1f} min.", "",
+             f"{n} start/goal queries per scene, drawn with a fixed seed from free space (at least 1.0 apart), "
+             f"never the training seed; {BATCH} trajectories of {LENGTH} waypoints per query. FlowMP rows go "
+             "through the HTTP service (latency = client wall time per request); the control and OMPL run "
+             "in-process. Success = at least one valid trajectory (Coal collision-free, Ruckig within limits, exact "
+             "endpoints); fraction valid = valid / 25; jerk = RMS jerk of the best trajectory (m/s^3).", "",
+             "| scene | extra obstacles | method | success | mean fraction valid | p50 ms | p95 ms | RMS jerk |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.scene} | {'yes' if r.extra else 'no'} | {r.method} | {100 * r.success:.0f}% | "
+                     f"{r.fraction_valid:.2f} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} |")
+    lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
+    for m in registry.models.values():
+        rec = m.recommended
+        lines.append(f"**{m.id}**: recommended {rec.get('solver')} x {rec.get('steps')} steps, polish "
+                     f"{rec.get('polish_iterations')} — {rec.get('chosen_by', '')}")
+        table = rec.get("solver_table")
+        if table:
+            lines += ["", "| solver | steps | network evaluations | success | fraction valid | p50 ms |", "|---|---|---|---|---|---|"]
+            for t in sorted(table, key=lambda t: (t["evaluations"], t["solver"])):
+                lines.append(f"| {t['solver']} | {t['steps']} | {t['evaluations']} | {100 * t['success']:.0f}% | "
+                             f"{t['fraction_valid']:.2f} | {t['latency_ms_p50']:.0f} |")
+        lines.append("")
+    (out_dir / "RESULTS.md").write_text("\n".join(lines) + "\n")
+    _plot(out_dir, rows)
+
+
+def _plot(out_dir: Path, rows: list[Row]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = list(dict.fromkeys((r.scene, r.extra) for r in rows))
+    methods = list(dict.fromkeys(r.method.split(" (")[0] if r.method.startswith("FlowMP") else r.method for r in rows))
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.5))
+    width = 0.8 / max(len(methods), 1)
+    for j, method in enumerate(methods):
+        sel = [next((r for r in rows if (r.scene, r.extra) == v and r.method.startswith(method)), None) for v in variants]
+        xs = np.arange(len(variants)) + j * width
+        axes[0].bar(xs, [100 * r.success if r else 0 for r in sel], width, label=method)
+        axes[1].bar(xs, [r.p50_ms if r else 0 for r in sel], width, label=method)
+    for ax, title in zip(axes, ("success (%)", "p50 latency (ms)")):
+        ax.set_xticks(np.arange(len(variants)) + 0.4 - width / 2)
+        ax.set_xticklabels([f"{s}{'+x' if e else ''}" for s, e in variants], rotation=30, ha="right")
+        ax.set_title(title)
+    axes[1].set_yscale("log")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(out_dir / "success_latency.png", dpi=110)
+    plt.close(fig)

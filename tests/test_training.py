@@ -1,0 +1,78 @@
+"""Training lowers the flow-matching loss; checkpoints round-trip through safetensors + card."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from models.field.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from models.field.path import get_path
+from models.field.training import TrainConfig, flow_matching_loss, prepare_data, train_field
+from models.robots import get_robot
+from models.splines import via_point_operators
+
+
+def tiny_expert_arrays(n_contexts=24, per_context=4, horizon=32, seed=0):
+    """Rest-to-rest quintic splines through random via-points (no obstacles)."""
+    rng = np.random.default_rng(seed)
+    d0, d1, d2 = via_point_operators(4, horizon)
+    starts = rng.uniform(-0.9, 0.9, size=(n_contexts, 2))
+    goals = rng.uniform(-0.9, 0.9, size=(n_contexts, 2))
+    line = np.linspace(0, 1, 6)[None, :, None]
+    base = starts[:, None] + line * (goals - starts)[:, None]
+    via = np.repeat(base, per_context, axis=0)
+    via[:, 1:-1] += rng.normal(0, 0.1, size=via[:, 1:-1].shape)
+    ev = lambda m: np.einsum("lk,nkd->nld", m, via).astype(np.float32)
+    return ev(d0), ev(d1), ev(d2), np.repeat(np.arange(n_contexts), per_context)
+
+
+def test_short_training_run_lowers_the_loss(tmp_path):
+    robot = get_robot("point_mass_2d")
+    q, qd, qdd, ctx = tiny_expert_arrays()
+    config = TrainConfig(steps=150, batch_size=32, learning_rate=2e-3, validate_every=50, base_channels=8,
+                         validation_fraction=0.2)
+    data = prepare_data(robot, q, qd, qdd, ctx, config)
+    # validation contexts are held out of training (reversal doubles both splits)
+    assert len(data.val_x) == 2 * 5 * 4 and len(data.train_x) == 2 * 19 * 4
+    path = get_path("linear")
+    torch.manual_seed(0)
+    from models.field.network import NetworkConfig, TemporalUNet
+    untrained = TemporalUNet(NetworkConfig(dof=2, horizon=32, base_channels=8))
+    g = torch.Generator().manual_seed(3)
+    noise, t = torch.randn(data.val_x.shape, generator=g), torch.rand(len(data.val_x), generator=g)
+    with torch.no_grad():
+        before = flow_matching_loss(untrained, path, data.val_x, data.val_c, noise=noise, t=t).sum().item()
+    outcome = train_field(robot, data, path, config, horizon=32, progress=False)
+    with torch.no_grad():
+        after = flow_matching_loss(outcome.network, path, data.val_x, data.val_c, noise=noise, t=t).sum().item()
+    assert after < 0.7 * before
+    assert set(outcome.metrics["val_loss"]) == {"position", "velocity", "acceleration"}
+
+    card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
+                                {"robot": robot.name, "scene": None, "path": "linear",
+                                 "normalisation": outcome.normalisation.to_dict(), "training": outcome.metrics})
+    loaded = load_checkpoint(card_path)
+    x = data.val_x[:4]
+    tt = torch.full((4,), 0.5)
+    with torch.no_grad():
+        assert torch.allclose(loaded.network(x, tt, data.val_c[:4]), outcome.network(x, tt, data.val_c[:4]))
+    assert json.loads(card_path.read_text())["sha256"] == loaded.sha256
+
+    # a tampered weights file is refused with a clear error, never silently loaded
+    weights = tmp_path / "tiny.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-8] + b"\0" * 8)
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(card_path)
+
+
+def test_normalisation_round_trips():
+    robot = get_robot("point_mass_2d")
+    q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
+    data = prepare_data(robot, q, qd, qdd, ctx, TrainConfig(reverse_augment=False, validation_fraction=0.0))
+    back = data.normalisation.decode(data.train_x)
+    order = np.argsort(np.arange(len(q)))
+    assert np.allclose(back[0].numpy(), q[order], atol=1e-5)
+    assert np.allclose(back[1].numpy(), qd[order], atol=1e-4)
+    # the scaled derivative channels have unit RMS on the training set
+    d = 2
+    assert torch.allclose(data.train_x[:, d:2 * d].pow(2).mean(dim=(0, 2)).sqrt(), torch.ones(2), atol=1e-3)
