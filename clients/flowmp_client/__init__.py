@@ -1,0 +1,33 @@
+"""flowmp-client: a light HTTP client for the FlowMP planning service (httpx + pydantic +
+numpy; never torch, and nothing from the service's own packages).
+
+    from flowmp_client import FlowMPClient, Sphere
+
+    with FlowMPClient("http://127.0.0.1:8000") as client:
+        result = client.plan(robot="point_mass_2d", start=[-0.9, -0.9], goal=[0.9, 0.9],
+                             obstacles=[Sphere([0.0, 0.0], 0.2)], seed=0)
+        if result.succeeded:
+            q = result.best.q          # (L, 2) positions, numpy
+            t = result.best.t          # (L,) seconds
+
+`AsyncFlowMPClient` is the asyncio twin. The exception tree is documented in
+`flowmp_client.errors`.
+"""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from ._protocol import DEFAULT_BASE_URL, build_plan_body  # noqa: E402
+from .client import AsyncFlowMPClient, FlowMPClient  # noqa: E402
+from .errors import (APIError, FlowMPError, FlowMPTimeout, NotFoundError, PayloadTooLargeError,  # noqa: E402
+                     ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError)
+from .records import Box, Health, ModelCard, ModelInfo, PlanResult, PlanStatus, Sphere, Timing, Trajectory  # noqa: E402
+
+__all__ = [
+    "__version__", "DEFAULT_BASE_URL",
+    "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
+    "Sphere", "Box",
+    "PlanResult", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+    "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
+    "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
+]

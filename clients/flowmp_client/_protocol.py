@@ -1,0 +1,161 @@
+"""What the sync and async clients share: building the JSON of a plan request, choosing the
+per-request timeout, parsing answers, and mapping HTTP statuses and httpx failures onto the
+client's exceptions. The clients themselves only do I/O."""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import httpx
+import numpy as np
+from pydantic import ValidationError
+
+from .errors import (APIError, FlowMPTimeout, NotFoundError, PayloadTooLargeError, ProtocolError, RejectedError,
+                     ServerError, ServiceUnavailableError, TransportError)
+from .records import Box, Health, ModelCard, PlanResult, Sphere
+
+DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+TIMEOUT_MARGIN_S = 5.0  # the HTTP timeout of a plan with timeout_s waits this much longer than the service
+RETURN_MODES = ("valid", "all", "best")
+
+
+def _jsonable(value: Any, name: str) -> Any:
+    """numpy arrays and scalars, tuples -> plain JSON values; non-finite floats are refused."""
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist(), name)
+    if isinstance(value, np.generic):
+        return _jsonable(value.item(), name)
+    if isinstance(value, bool) or value is None or isinstance(value, (str, int)):
+        return value
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: values must be finite, got {value}")
+        return value
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v, f"{name}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v, f"{name}[{i}]") for i, v in enumerate(value)]
+    raise TypeError(f"{name}: cannot send {type(value).__name__} as JSON")
+
+
+def _obstacle(o: Any, i: int) -> dict[str, Any]:
+    if isinstance(o, (Sphere, Box)):
+        o = o.to_dict()
+    if not isinstance(o, Mapping):
+        raise TypeError(f"obstacles[{i}]: expected Sphere, Box or a dict, got {type(o).__name__}")
+    return _jsonable(o, f"obstacles[{i}]")
+
+
+def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float],
+                    obstacles: Sequence[Any] | None = None, scene: str | None = None, model: str | None = None,
+                    num_trajectories: int | None = None, length: int | None = None, steps: int | None = None,
+                    solver: str | None = None, guidance: Mapping[str, float] | None = None,
+                    limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
+                    duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
+                    return_: str | None = None, timeout_s: float | None = None) -> dict[str, Any]:
+    """The POST /plan body (DESIGN 3). Options left None are omitted: the service's (or the
+    model card's) defaults apply. `return_mode` and `return_` both name the wire's "return"."""
+    if return_ is not None and return_mode is not None and return_ != return_mode:
+        raise ValueError(f"return_={return_!r} and return_mode={return_mode!r} disagree")
+    mode = return_mode if return_mode is not None else return_
+    if mode is not None and getattr(mode, "value", mode) not in RETURN_MODES:
+        raise ValueError(f"return mode must be one of {RETURN_MODES}, got {mode!r}")
+    body: dict[str, Any] = {"robot": robot, "start": _jsonable(start, "start"), "goal": _jsonable(goal, "goal")}
+    options = {"scene": scene, "model": model, "num_trajectories": num_trajectories, "length": length,
+               "steps": steps, "solver": getattr(solver, "value", solver), "guidance": guidance, "limits": limits,
+               "polish_iterations": polish_iterations, "duration": duration, "seed": seed,
+               "return": getattr(mode, "value", mode), "timeout_s": timeout_s}
+    body.update({k: _jsonable(v, k) for k, v in options.items() if v is not None})
+    if obstacles is not None:
+        body["obstacles"] = [_obstacle(o, i) for i, o in enumerate(obstacles)]
+    return body
+
+
+def plan_timeout(client_timeout: float | None, timeout_s: float | None) -> float | None:
+    """The HTTP timeout of one plan: the client's, stretched to outlast the service's own deadline."""
+    if client_timeout is None or timeout_s is None:
+        return client_timeout
+    return max(client_timeout, float(timeout_s) + TIMEOUT_MARGIN_S)
+
+
+@contextmanager
+def transport_errors() -> Iterator[None]:
+    """httpx failures without an HTTP answer -> TransportError / FlowMPTimeout."""
+    try:
+        yield
+    except httpx.TimeoutException as exc:
+        raise FlowMPTimeout(f"no answer in time: {exc}") from exc
+    except httpx.RequestError as exc:
+        try:
+            url = str(exc.request.url)
+        except RuntimeError:  # raised without a request attached
+            url = "the service"
+        raise TransportError(f"cannot reach {url}: {type(exc).__name__}: {exc}") from exc
+
+
+_BY_STATUS: dict[int, type[APIError]] = {400: RejectedError, 422: RejectedError, 404: NotFoundError,
+                                         413: PayloadTooLargeError, 503: ServiceUnavailableError}
+
+
+def error_for(response: httpx.Response) -> APIError:
+    """The exception for an error answer; understands the service's {"detail": [...]} shape,
+    FastAPI's {"detail": "..."} and plain text (e.g. from a proxy)."""
+    status = response.status_code
+    cls = _BY_STATUS.get(status) or (ServerError if status >= 500 else APIError)
+    details: list[dict[str, Any]] = []
+    request_id = response.headers.get("x-request-id")
+    reason = response.reason_phrase or f"HTTP {status}"
+    try:
+        payload = response.json()
+    except ValueError:
+        payload = None
+        text = response.text.strip()
+        if text:
+            reason = text[:500]
+    if isinstance(payload, Mapping):
+        request_id = payload.get("request_id") or request_id
+        detail = payload.get("detail")
+        if isinstance(detail, str):
+            reason = detail
+        elif isinstance(detail, list):
+            details = [d if isinstance(d, dict) else {"reason": str(d)} for d in detail]
+    field = None
+    if details:
+        first = details[0]
+        field = first.get("field")
+        reason = str(first.get("reason") or first.get("msg") or reason)
+    return cls(status, reason, field=field, details=details, request_id=request_id)
+
+
+def _json(response: httpx.Response) -> Any:
+    if response.status_code >= 400:
+        raise error_for(response)
+    try:
+        return response.json()
+    except ValueError as exc:
+        raise ProtocolError(f"HTTP {response.status_code} answer is not JSON: {response.text[:200]!r}") from exc
+
+
+def _parse(model, payload: Any, what: str):
+    try:
+        return model.model_validate(payload)
+    except ValidationError as exc:
+        raise ProtocolError(f"{what} does not follow the contract: {exc}") from exc
+
+
+def parse_plan(response: httpx.Response) -> PlanResult:
+    return _parse(PlanResult, _json(response), "the plan answer")
+
+
+def parse_health(response: httpx.Response) -> Health:
+    return _parse(Health, _json(response), "the health answer")
+
+
+def parse_models(response: httpx.Response) -> list[ModelCard]:
+    payload = _json(response)
+    cards = payload.get("models") if isinstance(payload, Mapping) else payload
+    if not isinstance(cards, list):
+        raise ProtocolError("the models answer has no list of models")
+    return [_parse(ModelCard, c, "a model card") for c in cards]

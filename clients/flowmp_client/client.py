@@ -1,0 +1,136 @@
+"""`FlowMPClient` and `AsyncFlowMPClient`: twins with the same keyword-only methods
+(`plan`, `health`, `models`, `close`, context managers). Request building, parsing and error
+mapping live in `_protocol`; these classes add only the I/O. Errors: see `errors`."""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, Union
+
+import httpx
+
+from . import __version__
+from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, plan_timeout,
+                        transport_errors)
+from .records import Box, Health, ModelCard, PlanResult, Sphere
+
+__all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL"]
+
+_HEADERS = {"user-agent": f"flowmp-client/{__version__}", "accept": "application/json"}
+
+Obstacles = Sequence[Union[Sphere, Box, Mapping[str, Any]]]  # Sphere / Box helpers or wire dicts
+
+
+class FlowMPClient:
+    """Blocking client.
+
+    >>> with FlowMPClient("http://127.0.0.1:8000") as client:
+    ...     result = client.plan(robot="point_mass_2d", start=[-0.9, -0.9], goal=[0.9, 0.9],
+    ...                          obstacles=[Sphere([0.0, 0.0], 0.2)], num_trajectories=8, seed=0)
+    ...     result.best.q  # (L, 2) numpy array
+
+    `timeout` (seconds, None = wait forever) bounds every request; a plan with `timeout_s`
+    waits at least that long plus a margin. `transport` is httpx's seam (e.g. a
+    `httpx.HTTPTransport(retries=2)` or an ASGI transport in tests).
+    """
+
+    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, timeout: float | None = 30.0,
+                 transport: httpx.BaseTransport | None = None, headers: Mapping[str, str] | None = None):
+        self.timeout = timeout
+        self._http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport,
+                                  headers={**_HEADERS, **(headers or {})})
+
+    @property
+    def base_url(self) -> str:
+        return str(self._http.base_url)
+
+    def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float], obstacles: Obstacles | None = None,
+             scene: str | None = None, model: str | None = None, num_trajectories: int | None = None,
+             length: int | None = None, steps: int | None = None, solver: str | None = None,
+             guidance: Mapping[str, float] | None = None, limits: Mapping[str, Any] | None = None,
+             polish_iterations: int | None = None, duration: float | None = None, seed: int | None = None,
+             return_mode: str | None = None, return_: str | None = None,
+             timeout_s: float | None = None) -> PlanResult:
+        """POST /plan. Options left None take the service's defaults (DESIGN 3)."""
+        body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
+                               num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
+                               guidance=guidance, limits=limits, polish_iterations=polish_iterations,
+                               duration=duration, seed=seed, return_mode=return_mode, return_=return_,
+                               timeout_s=timeout_s)
+        with transport_errors():
+            response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+        return parse_plan(response)
+
+    def health(self) -> Health:
+        """GET /health (answered even while the models load: see `Health.ready`)."""
+        with transport_errors():
+            response = self._http.get("/health")
+        return parse_health(response)
+
+    def models(self) -> list[ModelCard]:
+        """GET /models: the loaded checkpoints' cards."""
+        with transport_errors():
+            response = self._http.get("/models")
+        return parse_models(response)
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "FlowMPClient":
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+class AsyncFlowMPClient:
+    """The asyncio twin of `FlowMPClient`: same arguments, same methods, awaited."""
+
+    def __init__(self, base_url: str = DEFAULT_BASE_URL, *, timeout: float | None = 30.0,
+                 transport: httpx.AsyncBaseTransport | None = None, headers: Mapping[str, str] | None = None):
+        self.timeout = timeout
+        self._http = httpx.AsyncClient(base_url=base_url, timeout=timeout, transport=transport,
+                                       headers={**_HEADERS, **(headers or {})})
+
+    @property
+    def base_url(self) -> str:
+        return str(self._http.base_url)
+
+    async def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float],
+                   obstacles: Obstacles | None = None, scene: str | None = None, model: str | None = None,
+                   num_trajectories: int | None = None, length: int | None = None, steps: int | None = None,
+                   solver: str | None = None, guidance: Mapping[str, float] | None = None,
+                   limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
+                   duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
+                   return_: str | None = None, timeout_s: float | None = None) -> PlanResult:
+        """POST /plan. Options left None take the service's defaults (DESIGN 3)."""
+        body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
+                               num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
+                               guidance=guidance, limits=limits, polish_iterations=polish_iterations,
+                               duration=duration, seed=seed, return_mode=return_mode, return_=return_,
+                               timeout_s=timeout_s)
+        with transport_errors():
+            response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+        return parse_plan(response)
+
+    async def health(self) -> Health:
+        """GET /health (answered even while the models load: see `Health.ready`)."""
+        with transport_errors():
+            response = await self._http.get("/health")
+        return parse_health(response)
+
+    async def models(self) -> list[ModelCard]:
+        """GET /models: the loaded checkpoints' cards."""
+        with transport_errors():
+            response = await self._http.get("/models")
+        return parse_models(response)
+
+    async def close(self) -> None:
+        await self._http.aclose()
+
+    aclose = close
+
+    async def __aenter__(self) -> "AsyncFlowMPClient":
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()

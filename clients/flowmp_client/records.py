@@ -1,0 +1,163 @@
+"""Typed records of the client: obstacle helpers to send, and the parsed answers.
+
+Trajectory arrays are numpy: `t` (L,), `q`, `qd`, `qdd` (L, d), float64, in seconds and the
+robot's units. Scalars the service cannot write as JSON numbers come back as null and are
+restored: min_clearance +inf (no obstacles), limit_ratio +inf (Ruckig failed), cost +inf.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum
+from typing import Annotated, Any, Sequence
+
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
+
+__all__ = ["Sphere", "Box", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere obstacle: `center` in the robot's workspace coordinates, `radius` > 0."""
+
+    center: Sequence[float]
+    radius: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "sphere", "center": [float(c) for c in self.center], "radius": float(self.radius)}
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box obstacle: `size` holds the full edge lengths."""
+
+    center: Sequence[float]
+    size: Sequence[float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"type": "box", "center": [float(c) for c in self.center], "size": [float(s) for s in self.size]}
+
+
+class PlanStatus(str, Enum):
+    SUCCESS = "SUCCESS"
+    NO_VALID_TRAJECTORY = "NO_VALID_TRAJECTORY"
+    START_IN_COLLISION = "START_IN_COLLISION"
+    GOAL_IN_COLLISION = "GOAL_IN_COLLISION"
+    START_OUT_OF_LIMITS = "START_OUT_OF_LIMITS"
+    GOAL_OUT_OF_LIMITS = "GOAL_OUT_OF_LIMITS"
+    TIMED_OUT = "TIMED_OUT"
+
+
+def _array(value: Any) -> np.ndarray:
+    return np.array(value, dtype=np.float64)  # JSON null (non-finite on the server) -> nan
+
+
+def _inf_if_null(value: Any) -> Any:
+    return math.inf if value is None else value
+
+
+FloatArray = Annotated[np.ndarray, BeforeValidator(_array), PlainSerializer(lambda a: a.tolist(), return_type=list),
+                       WithJsonSchema({"type": "array"})]
+Unbounded = Annotated[float, BeforeValidator(_inf_if_null)]
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="ignore", arbitrary_types_allowed=True)
+
+
+class Trajectory(_Record):
+    duration: float
+    t: FloatArray
+    q: FloatArray
+    qd: FloatArray
+    qdd: FloatArray
+    collision_free: bool
+    min_clearance: Unbounded
+    within_limits: bool
+    limit_ratio: Unbounded
+    cost: Unbounded
+    valid: bool
+
+    @property
+    def dof(self) -> int:
+        return int(self.q.shape[1]) if self.q.ndim == 2 else 0
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Trajectory):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=True) if k in _ARRAYS
+                   else getattr(self, k) == getattr(other, k) for k in type(self).model_fields)
+
+    __hash__ = None  # arrays are not hashable
+
+
+_ARRAYS = frozenset({"t", "q", "qd", "qdd"})
+
+
+class ModelInfo(_Record):
+    id: str
+    robot: str
+    scene: str | None = None
+    sha256: str
+
+
+class Timing(_Record):
+    """Milliseconds spent by the service."""
+
+    sampling: float
+    verification: float
+    total: float
+
+
+class PlanResult(_Record):
+    """The answer of POST /plan. `trajectories` are ranked (valid ones by cost first);
+    `best_index` is the wire's `best`, `best` the trajectory it points at."""
+
+    status: PlanStatus
+    best_index: int | None = Field(alias="best")
+    trajectories: list[Trajectory]
+    num_sampled: int
+    num_valid: int
+    model: ModelInfo
+    timing_ms: Timing
+    request_id: str
+
+    @property
+    def best(self) -> Trajectory | None:
+        if self.best_index is None or not 0 <= self.best_index < len(self.trajectories):
+            return None
+        return self.trajectories[self.best_index]
+
+    @property
+    def succeeded(self) -> bool:
+        return self.status is PlanStatus.SUCCESS
+
+    @property
+    def valid_trajectories(self) -> list[Trajectory]:
+        return [t for t in self.trajectories if t.valid]
+
+
+class Health(_Record):
+    status: str  # "ok" | "degraded"
+    device: str
+    models: list[str]
+    version: str
+    ready: bool = True
+    errors: list[str] = []
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+class ModelCard(BaseModel):
+    """A checkpoint's card from GET /models; keys beyond these stay available as attributes."""
+
+    model_config = ConfigDict(frozen=True, extra="allow")
+
+    id: str
+    robot: str
+    scene: str | None = None
+    sha256: str
+    recommended: dict[str, Any] = {}

@@ -1,0 +1,261 @@
+"""The FastAPI application: `create_app(settings)` wires the routers, the lifespan that loads
+the model registry once (off the event loop, after the server already answers /health), the
+ASGI middleware (request id + metrics + last-resort error guard, body-size limit) and the
+exception handlers that give every error the same JSON shape:
+
+    {"detail": [{"field": "start", "reason": "...", ...}], "request_id": "..."}
+
+Status codes (DESIGN 3): malformed input 422, unknown robot / scene / model 404, oversized
+body 413, not ready 503. Nothing answers 500: an unexpected exception is logged with its
+traceback and answered 422 (the planner failed on this input) or 503 (anything else).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import re
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from importlib import metadata
+from pathlib import Path
+
+import torch
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from models.planner import PlanInputError
+from models.registry import NoModelError, UnknownModelError
+from models.robots import UnknownRobotError
+from models.scenes import SceneFormatError, UnknownSceneError
+
+from .routers import health, models, plan
+from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
+from .routers.metrics import Metrics
+from .schemas import error_body, validation_items
+from .settings import Settings, get_settings
+
+log = logging.getLogger("flowmp.service")
+
+DRAIN_LIMIT_BYTES = 64 << 20  # an oversized body is read and dropped up to this, so the client sees the 413
+_REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+
+
+def service_version() -> str:
+    try:
+        return metadata.version("flowmp")
+    except metadata.PackageNotFoundError:  # running from a source tree
+        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
+        try:
+            import tomllib
+
+            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
+        except Exception:
+            return "0+unknown"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    state = ServiceState(settings=settings, version=service_version(), metrics=Metrics())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        torch.set_num_threads(settings.resolved_torch_threads())
+        state.executor = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="flowmp-plan")
+        loading = asyncio.create_task(state.load(), name="flowmp-load-models")
+        try:
+            yield
+        finally:
+            if not loading.done():
+                loading.cancel()
+            executor, state.executor = state.executor, None
+            executor.shutdown(wait=False, cancel_futures=True)
+
+    app = FastAPI(
+        title="FlowMP planning service",
+        version=state.version,
+        summary="Smooth, dynamically feasible, collision-free trajectories sampled from a learned motion field "
+                "and verified with Coal and Ruckig.",
+        lifespan=lifespan,
+    )
+    app.state.flowmp = state
+    for router in (plan.router, models.router, health.router):
+        app.include_router(router)
+    _add_exception_handlers(app)
+    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestContextMiddleware, metrics=state.metrics)  # added last = outermost
+    return app
+
+
+# --- errors --------------------------------------------------------------------------------
+
+def _request_id(request: Request) -> str | None:
+    return request.scope.get("state", {}).get("request_id")
+
+
+def _error(request: Request, status: int, items: list[dict], headers: dict | None = None) -> JSONResponse:
+    return JSONResponse(error_body(items, _request_id(request)), status_code=status, headers=headers)
+
+
+def _message(exc: BaseException) -> str:
+    # KeyError subclasses (UnknownRobotError, ...) would print their message in quotes
+    return str(exc.args[0]) if exc.args else type(exc).__name__
+
+
+def _add_exception_handlers(app: FastAPI) -> None:
+    async def validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        items = validation_items(list(exc.errors()))
+        content_type = request.headers.get("content-type", "")
+        if "json" not in content_type and any(i["field"] == "body" for i in items):
+            for i in items:
+                if i["field"] == "body":
+                    i["reason"] += f" (the body must be a JSON object sent as application/json, got {content_type!r})"
+        return _error(request, 422, items)
+
+    async def plan_input(request: Request, exc: PlanInputError) -> JSONResponse:
+        return _error(request, 422, [{"field": exc.field, "reason": exc.reason, "type": "plan_input"}])
+
+    async def scene_format(request: Request, exc: SceneFormatError) -> JSONResponse:
+        return _error(request, 422, [{"field": "obstacles", "reason": _message(exc), "type": "scene_format"}])
+
+    def not_found(field: str):
+        async def handler(request: Request, exc: Exception) -> JSONResponse:
+            return _error(request, 404, [{"field": field, "reason": _message(exc), "type": "not_found"}])
+        return handler
+
+    async def not_ready(request: Request, exc: ServiceNotReady) -> JSONResponse:
+        return _error(request, 503, [{"field": None, "reason": _message(exc), "type": "not_ready"}],
+                      headers={"Retry-After": "1"})
+
+    async def plan_failed(request: Request, exc: PlanFailed) -> JSONResponse:
+        return _error(request, exc.status_code, [{"field": None, "reason": _message(exc), "type": "plan_failed"}])
+
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        status = exc.status_code if exc.status_code < 500 else 503
+        reason = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
+        return _error(request, status, [{"field": "body" if status in (400, 413) else None, "reason": reason,
+                                         "type": "http"}], headers=getattr(exc, "headers", None))
+
+    app.add_exception_handler(RequestValidationError, validation)
+    app.add_exception_handler(PlanInputError, plan_input)
+    app.add_exception_handler(SceneFormatError, scene_format)
+    app.add_exception_handler(UnknownRobotError, not_found("robot"))
+    app.add_exception_handler(UnknownSceneError, not_found("scene"))
+    app.add_exception_handler(UnknownModelError, not_found("model"))
+    app.add_exception_handler(NoModelError, not_found("robot"))
+    app.add_exception_handler(ServiceNotReady, not_ready)
+    app.add_exception_handler(PlanFailed, plan_failed)
+    app.add_exception_handler(StarletteHTTPException, http_error)
+
+
+# --- ASGI middleware -----------------------------------------------------------------------
+
+async def _send_json(send: Send, status: int, body: dict, headers: list[tuple[bytes, bytes]] = ()) -> None:
+    payload = json.dumps(body, separators=(",", ":")).encode()
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(payload)).encode()),
+                            *headers]})
+    await send({"type": "http.response.body", "body": payload})
+
+
+class RequestContextMiddleware:
+    """Outermost: gives each request an id (X-Request-ID, echoed, or a fresh one), records its
+    status and latency in the metrics, and turns any exception that escaped the app into a
+    logged 503 instead of a 500."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics):
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        offered = headers.get(b"x-request-id", b"").decode("latin-1")
+        request_id = offered if _REQUEST_ID.match(offered) else uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = request_id
+        started = time.perf_counter()
+        status = {"code": 0}
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+                message = dict(message, headers=[*message.get("headers", []),
+                                                 (b"x-request-id", request_id.encode())])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        except Exception:
+            log.exception("request %s %s %s: unhandled error", request_id, scope.get("method"), scope.get("path"))
+            if status["code"] == 0:
+                status["code"] = 503
+                await _send_json(send, 503, error_body(
+                    [{"field": None, "reason": f"internal error, logged as request {request_id}; please report it",
+                      "type": "internal"}], request_id), [(b"x-request-id", request_id.encode())])
+        finally:
+            self.metrics.observe_request(scope.get("method", ""), scope.get("path", ""), status["code"] or 503,
+                                         time.perf_counter() - started)
+
+
+class BodySizeLimitMiddleware:
+    """413 for a body over `max_body_bytes`: at once when Content-Length says so, else when the
+    streamed bytes pass the limit. The body is buffered (it is at most the limit) and replayed
+    to the app; an oversized one is drained first (up to DRAIN_LIMIT_BYTES) so the client can
+    read the answer instead of a reset connection."""
+
+    def __init__(self, app: ASGIApp, max_body_bytes: int):
+        self.app = app
+        self.limit = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope.get("headers") or [])
+        declared = headers.get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            await self._reject(scope, receive, send, 0)
+            return
+        chunks, size, more = [], 0, True
+        while more:
+            message = await receive()
+            if message["type"] != "http.request":  # client went away
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            more = message.get("more_body", False)
+            if size > self.limit:
+                await self._reject(scope, receive, send, size if more else -1)
+                return
+            chunks.append(chunk)
+        body = b"".join(chunks)
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send, drained: int) -> None:
+        while 0 <= drained < DRAIN_LIMIT_BYTES:
+            message = await receive()
+            if message["type"] != "http.request":
+                return
+            drained += len(message.get("body", b""))
+            if not message.get("more_body", False):
+                break
+        request_id = scope.get("state", {}).get("request_id")
+        await _send_json(send, 413, error_body(
+            [{"field": "body", "reason": f"request body larger than {self.limit} bytes", "type": "too_large"}],
+            request_id), [(b"connection", b"close")])

@@ -1,0 +1,57 @@
+"""POST /plan: validate, pick the model, run the planner on the bounded pool, map the result.
+Every failure is a typed exception that the app's handlers turn into its 4xx/503 answer."""
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+import torch
+from fastapi import APIRouter, Response
+
+from models.planner import PlanInputError, model_info
+from models.registry import NoModelError, UnknownModelError
+from models.robots import UnknownRobotError, get_robot
+from models.scenes import SceneFormatError, UnknownSceneError, load_scene
+
+from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, check_against_robot, plan_response,
+                       timed_out_result, to_plan_request)
+from .deps import PlanFailed, RequestId, State
+
+log = logging.getLogger("flowmp.service")
+router = APIRouter(tags=["plan"])
+
+_ERRORS = {
+    404: {"model": ErrorResponse, "description": "unknown robot, scene or model"},
+    413: {"model": ErrorResponse, "description": "request body too large"},
+    422: {"model": ErrorResponse, "description": "malformed input: the field and the reason"},
+    503: {"model": ErrorResponse, "description": "the service is not ready"},
+}
+
+
+@router.post("/plan", response_model=PlanResponse, responses=_ERRORS, summary="Plan trajectories")
+async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId) -> Response:
+    registry = state.require_registry()
+    request = to_plan_request(body)
+    model = registry.select(request.robot, request.scene, request.model)  # 404s
+    if model.robot != request.robot:
+        raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {request.robot!r}")
+    check_against_robot(request, get_robot(request.robot), load_scene(request.scene) if request.scene else None)
+    started = time.perf_counter()
+    try:
+        result = await state.run_plan(model, request, body.timeout_s)
+    except asyncio.TimeoutError:
+        result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
+    except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError):
+        raise  # typed: the app's handlers answer 422 / 404
+    except (MemoryError, torch.cuda.OutOfMemoryError) as exc:
+        log.exception("request %s: out of memory", request_id)
+        raise PlanFailed(f"out of memory while planning ({type(exc).__name__}); retry with fewer or shorter "
+                         "trajectories", 503) from exc
+    except Exception as exc:
+        log.exception("request %s: the planner failed", request_id)
+        raise PlanFailed(f"the planner could not handle this request ({type(exc).__name__}: {exc})", 422) from exc
+    state.metrics.observe_plan(result.status.value, result.timing_ms)
+    response = plan_response(result, request_id)
+    return Response(response.model_dump_json(), media_type="application/json")
+

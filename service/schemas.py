@@ -1,0 +1,359 @@
+"""Wire schemas of the HTTP contract (DESIGN 3) and the one place where they are mapped onto
+the core records of `models.requests` and back.
+
+Validation here is complete for everything that does not need a robot: types (strict: no
+"1.0" strings for numbers, no booleans for integers), finite numbers, ranges, list lengths,
+unknown fields (rejected). What needs the robot or the scene (dimensions) is checked by
+`check_against_robot` before the request is queued, and again by the planner.
+"""
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from models.planner import PlanInputError
+from models.requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+                             TrajectoryResult)
+from models.robots import Robot
+from models.scenes import Box, Obstacle, Scene, Sphere
+
+MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
+MAX_OBSTACLES = 512
+MAX_COORDINATE = 1e6      # |obstacle coordinates| and sizes (m); beyond this float32 guidance overflows
+MAX_DURATION_S = 1e5
+MAX_TIMEOUT_S = 3600.0
+MAX_SEED = 2**64 - 1      # torch.Generator.manual_seed takes unsigned 64-bit seeds
+MAX_GUIDANCE = 100.0      # lambda is a speed per unit flow time: 1 is good, 5 already harmful (DESIGN 2.4); from
+                          # ~1e3 on, samples leave the workspace by orders of magnitude and verification breaks down
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(allow_inf_nan=False, ge=0)]
+Weight = Annotated[float, Field(allow_inf_nan=False, ge=0, le=MAX_GUIDANCE)]
+Positive = Annotated[float, Field(allow_inf_nan=False, gt=0)]
+Scale = Annotated[float, Field(allow_inf_nan=False, gt=0, le=1)]
+Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Extent = Annotated[float, Field(allow_inf_nan=False, gt=0, le=MAX_COORDINATE)]
+Configuration = Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)]
+PerAxis = Annotated[list[Positive], Field(min_length=1, max_length=MAX_DOF)]
+
+
+class _Wire(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid", frozen=True)
+
+
+# --- request -----------------------------------------------------------------------------
+
+class SphereIn(_Wire):
+    type: Literal["sphere"]
+    center: Annotated[list[Coordinate], Field(min_length=1, max_length=MAX_DOF)]
+    radius: Extent
+
+
+class BoxIn(_Wire):
+    """Axis-aligned box; `size` holds the full edge lengths."""
+
+    type: Literal["box"]
+    center: Annotated[list[Coordinate], Field(min_length=1, max_length=MAX_DOF)]
+    size: Annotated[list[Extent], Field(min_length=1, max_length=MAX_DOF)]
+
+    @model_validator(mode="after")
+    def _same_dimension(self) -> "BoxIn":
+        if len(self.size) != len(self.center):
+            raise ValueError(f"size needs one edge length per center coordinate ({len(self.center)}), "
+                             f"got {len(self.size)}")
+        return self
+
+
+ObstacleIn = Annotated[Union[SphereIn, BoxIn], Field(discriminator="type")]
+
+
+class GuidanceIn(_Wire):
+    """Guidance weights; omitted ones take the model card's defaults."""
+
+    collision: Weight | None = None
+    smoothness: Weight | None = None
+    prior: Weight | None = None
+    start_fraction: NonNegative | None = Field(None, description="guidance acts for flow time t >= this")
+
+
+class LimitsIn(_Wire):
+    """Scaling factors in (0, 1] on the robot's limits, or explicit per-axis limits (which win)."""
+
+    velocity_scale: Scale = 1.0
+    acceleration_scale: Scale = 1.0
+    jerk_scale: Scale = 1.0
+    max_velocity: PerAxis | None = None
+    max_acceleration: PerAxis | None = None
+    max_jerk: PerAxis | None = None
+
+
+class PlanRequestIn(_Wire):
+    """Body of POST /plan (DESIGN 3)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "robot": "point_mass_2d", "scene": "simple2d", "start": [-0.9, -0.9], "goal": [0.9, 0.9],
+        "obstacles": [{"type": "sphere", "center": [0.0, 0.0], "radius": 0.1}],
+        "num_trajectories": 8, "seed": 0}]})
+
+    robot: Annotated[str, Field(min_length=1, max_length=64, description="point_mass_2d | point_mass_3d | panda")]
+    start: Configuration
+    goal: Configuration
+    scene: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(
+        None, description="a named scene: selects that scene's model and adds its obstacles")
+    model: Annotated[str, Field(min_length=1, max_length=128)] | None = Field(
+        None, description="a checkpoint id from GET /models (overrides the choice from robot and scene)")
+    obstacles: Annotated[list[ObstacleIn], Field(max_length=MAX_OBSTACLES)] = []
+    num_trajectories: Annotated[int, Field(ge=1, le=256)] = 25
+    length: Annotated[int, Field(ge=8, le=1024, description="waypoints returned")] = 64
+    steps: Annotated[int, Field(ge=1, le=200)] | None = Field(None, description="default: the model card's")
+    solver: Literal["rk4", "midpoint", "euler"] | None = Field(None, description="default: the model card's")
+    guidance: GuidanceIn = GuidanceIn()
+    limits: LimitsIn = LimitsIn()
+    polish_iterations: Annotated[int, Field(ge=0, le=500)] | None = Field(
+        None, description="default: the model card's; 0 turns polish off")
+    duration: Annotated[float, Field(allow_inf_nan=False, gt=0, le=MAX_DURATION_S)] | None = Field(
+        None, description="seconds; null: the shortest duration within the limits")
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED)] | None = Field(
+        None, description="same request + seed = same answer on the same device")
+    return_mode: Literal["valid", "all", "best"] = Field("valid", alias="return")
+    timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0, le=MAX_TIMEOUT_S)] | None = None
+
+
+# --- response ----------------------------------------------------------------------------
+
+class _Out(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+
+class TrajectoryOut(_Out):
+    duration: float
+    t: list[float] = Field(description="[L] seconds, 0 .. duration")
+    q: list[list[float]] = Field(description="[L][d] positions")
+    qd: list[list[float]] = Field(description="[L][d] velocities")
+    qdd: list[list[float]] = Field(description="[L][d] accelerations")
+    collision_free: bool
+    min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
+    within_limits: bool
+    limit_ratio: float | None = Field(description="worst used fraction of a limit; null where Ruckig failed (+inf)")
+    cost: float | None
+    valid: bool
+
+
+class ModelInfoOut(_Out):
+    id: str
+    robot: str
+    scene: str | None
+    sha256: str
+
+
+class TimingOut(_Out):
+    sampling: float
+    verification: float
+    total: float
+
+
+PlanStatusOut = Literal["SUCCESS", "NO_VALID_TRAJECTORY", "START_IN_COLLISION", "GOAL_IN_COLLISION",
+                        "START_OUT_OF_LIMITS", "GOAL_OUT_OF_LIMITS", "TIMED_OUT"]
+
+
+class PlanResponse(_Out):
+    status: PlanStatusOut
+    best: int | None = Field(description="index into trajectories of the best valid one")
+    trajectories: list[TrajectoryOut]
+    num_sampled: int
+    num_valid: int
+    model: ModelInfoOut
+    timing_ms: TimingOut
+    request_id: str
+
+
+class HealthResponse(_Out):
+    status: Literal["ok", "degraded"]
+    device: str
+    models: list[str]
+    version: str
+    ready: bool = Field(description="false while the models load (POST /plan answers 503)")
+    errors: list[str] = Field(description="why the service is degraded")
+
+
+class ModelCardOut(BaseModel):
+    """A checkpoint's card without its training history (extra card keys pass through)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    id: str
+    robot: str
+    scene: str | None = None
+    sha256: str
+
+
+class ModelsResponse(_Out):
+    models: list[ModelCardOut]
+
+
+class ErrorItem(_Out):
+    field: str | None = Field(description="the offending request field, e.g. 'start' or 'obstacles[0].radius'")
+    reason: str
+    type: str | None = None
+    loc: list[str | int] | None = None
+
+
+class ErrorResponse(_Out):
+    detail: list[ErrorItem]
+    request_id: str | None = None
+
+
+# --- mapping: wire <-> core (the only place) ---------------------------------------------
+
+def _obstacle(o: SphereIn | BoxIn) -> Obstacle:
+    if isinstance(o, SphereIn):
+        return Sphere(tuple(o.center), o.radius)
+    return Box(tuple(o.center), tuple(o.size))
+
+
+def _tuple_or_none(values: list[float] | None) -> tuple[float, ...] | None:
+    return None if values is None else tuple(values)
+
+
+def to_plan_request(body: PlanRequestIn) -> PlanRequest:
+    g, lim = body.guidance, body.limits
+    return PlanRequest(
+        robot=body.robot,
+        start=tuple(body.start),
+        goal=tuple(body.goal),
+        scene=body.scene,
+        model=body.model,
+        obstacles=tuple(_obstacle(o) for o in body.obstacles),
+        num_trajectories=body.num_trajectories,
+        length=body.length,
+        steps=body.steps,
+        solver=Solver(body.solver) if body.solver is not None else None,
+        guidance=Guidance(g.collision, g.smoothness, g.prior, g.start_fraction),
+        limits=Limits(lim.velocity_scale, lim.acceleration_scale, lim.jerk_scale,
+                      _tuple_or_none(lim.max_velocity), _tuple_or_none(lim.max_acceleration),
+                      _tuple_or_none(lim.max_jerk)),
+        polish_iterations=body.polish_iterations,
+        duration=body.duration,
+        seed=body.seed,
+        return_mode=ReturnMode(body.return_mode),
+        timeout_s=body.timeout_s,
+    )
+
+
+def workspace_dim(robot: Robot) -> int:
+    """Dimension of obstacle coordinates: configuration space for point robots, 3-D otherwise."""
+    return robot.dof if robot.is_point else 3
+
+
+def check_against_robot(request: PlanRequest, robot: Robot, scene: Scene | None) -> None:
+    """Dimension checks that need the robot, answered before the request is queued."""
+    for name in ("start", "goal"):
+        n = len(getattr(request, name))
+        if n != robot.dof:
+            raise PlanInputError(name, f"needs {robot.dof} values for robot {robot.name}, got {n}")
+    dim = workspace_dim(robot)
+    if scene is not None and scene.dim != dim:
+        raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {robot.name} needs a {dim}-D scene")
+    for i, o in enumerate(request.obstacles):
+        if len(o.center) != dim:
+            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {robot.name}, "
+                                                            f"got {len(o.center)}")
+    for name in ("max_velocity", "max_acceleration", "max_jerk"):
+        values = getattr(request.limits, name)
+        if values is not None and len(values) != robot.dof:
+            raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values for robot {robot.name}, got {len(values)}")
+
+
+def _finite_or_none(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _rows(a: np.ndarray) -> list:
+    return np.asarray(a, dtype=float).tolist()
+
+
+def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
+    # Built unvalidated: the core already guarantees the types, and a 256 x 1024 batch would
+    # spend most of its serialisation time re-validating floats. Non-finite array entries
+    # (only in invalid trajectories) are written as null by pydantic's serialiser.
+    return TrajectoryOut.model_construct(
+        duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
+        collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
+        within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
+        cost=_finite_or_none(t.cost), valid=bool(t.valid))
+
+
+def model_info_out(info: ModelInfo) -> ModelInfoOut:
+    return ModelInfoOut(id=info.id, robot=info.robot, scene=info.scene, sha256=info.sha256)
+
+
+def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
+    timing = result.timing_ms
+    return PlanResponse(
+        status=result.status.value,
+        best=result.best,
+        trajectories=[_trajectory(t) for t in result.trajectories],
+        num_sampled=result.num_sampled,
+        num_valid=result.num_valid,
+        model=model_info_out(result.model),
+        timing_ms=TimingOut(sampling=float(timing.get("sampling", 0.0)),
+                            verification=float(timing.get("verification", 0.0)),
+                            total=float(timing.get("total", 0.0))),
+        request_id=request_id,
+    )
+
+
+def timed_out_result(info: ModelInfo, elapsed_ms: float) -> PlanResult:
+    """The answer when the service's own deadline (timeout_s) passes before the planner returns."""
+    return PlanResult(PlanStatus.TIMED_OUT, None, (), 0, 0, info,
+                      {"sampling": 0.0, "verification": 0.0, "total": elapsed_ms})
+
+
+def error_body(items: list[dict[str, Any]], request_id: str | None) -> dict:
+    """The JSON of every non-200 answer: {"detail": [{"field", "reason", ...}], "request_id"}."""
+    body = ErrorResponse(detail=[ErrorItem(**i) for i in items], request_id=request_id).model_dump()
+    for item in body["detail"]:  # field is always present (null when no field is to blame)
+        for key in ("type", "loc"):
+            if item[key] is None:
+                del item[key]
+    return body
+
+
+_UNION_TAGS = {"sphere", "box"}
+
+
+def readable_field(loc: tuple | list) -> str:
+    """('body', 'obstacles', 0, 'sphere', 'radius') -> 'obstacles[0].radius'; ('body',) -> 'body'."""
+    parts = list(loc)
+    if parts and parts[0] == "body":
+        parts = parts[1:]
+    out = ""
+    previous_index = False
+    for p in parts:
+        if isinstance(p, int):
+            out += f"[{p}]"
+            previous_index = True
+            continue
+        if previous_index and p in _UNION_TAGS:  # pydantic names the union member it tried
+            previous_index = False
+            continue
+        out += f".{p}" if out else str(p)
+        previous_index = False
+    return out or "body"
+
+
+def validation_items(errors: list[dict]) -> list[dict]:
+    items = []
+    for e in errors:
+        loc = [p if isinstance(p, (str, int)) else str(p) for p in e.get("loc", ())]
+        reason = str(e.get("msg", "invalid value"))
+        ctx = e.get("ctx") or {}
+        if e.get("type") == "json_invalid" and "error" in ctx:
+            reason = f"invalid JSON: {ctx['error']} (at character {loc[-1] if loc else '?'})"
+            loc = ["body"]
+        items.append({"field": readable_field(loc), "reason": reason, "type": e.get("type"), "loc": loc})
+    return items

@@ -1,0 +1,208 @@
+"""The flowmp-client distribution against a real server: typed results, the exception tree,
+the async twin, its public names, and that it stays light (no torch, nothing of the service)."""
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import subprocess
+import sys
+
+import httpx
+import numpy as np
+import pytest
+
+import flowmp_client
+from flowmp_client import (APIError, AsyncFlowMPClient, Box, FlowMPClient, FlowMPError, FlowMPTimeout,
+                           NotFoundError, PayloadTooLargeError, PlanResult, PlanStatus, ProtocolError, RejectedError,
+                           ServerError, ServiceUnavailableError, Sphere, TransportError, build_plan_body)
+from service.app import create_app
+
+from .conftest import ROOT, TINY_MODEL_ID, tiny_settings
+
+START, GOAL = [-0.9, -0.9], [0.9, 0.9]
+PLAN = {"robot": "point_mass_2d", "scene": "simple2d", "start": START, "goal": GOAL, "num_trajectories": 8, "seed": 1}
+
+
+@pytest.fixture(scope="module")
+def client(base_url):
+    with FlowMPClient(base_url) as c:
+        yield c
+
+
+def test_public_names():
+    assert set(flowmp_client.__all__) == {
+        "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
+        "Sphere", "Box", "PlanResult", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+        "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
+        "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
+    for name in flowmp_client.__all__:
+        assert hasattr(flowmp_client, name), name
+
+
+def test_exception_tree():
+    for cls in (TransportError, ProtocolError, APIError):
+        assert issubclass(cls, FlowMPError)
+    assert issubclass(FlowMPTimeout, TransportError) and issubclass(FlowMPTimeout, TimeoutError)
+    for cls in (RejectedError, NotFoundError, PayloadTooLargeError, ServerError):
+        assert issubclass(cls, APIError)
+    assert issubclass(ServiceUnavailableError, ServerError)
+
+
+def test_import_does_not_pull_torch_or_the_service():
+    code = ("import json, sys, flowmp_client; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'models', 'service'))))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT / "clients", capture_output=True, text=True,
+                         check=True, env={"PYTHONPATH": str(ROOT / "clients"), "PATH": ""})
+    assert json.loads(out.stdout) == []
+
+
+def test_plan_returns_typed_result(client):
+    result = client.plan(**PLAN)
+    assert isinstance(result, PlanResult) and result.status is PlanStatus.SUCCESS and result.succeeded
+    assert result.best_index == 0 and result.best is result.trajectories[0]
+    best = result.best
+    assert isinstance(best.q, np.ndarray) and best.q.shape == (64, 2) and best.q.dtype == np.float64
+    assert best.qd.shape == best.qdd.shape == (64, 2) and best.t.shape == (64,) and best.dof == 2
+    assert best.t[-1] == pytest.approx(best.duration)
+    assert result.num_valid == len(result.valid_trajectories) == len(result.trajectories)
+    assert result.model.id == TINY_MODEL_ID and result.timing_ms.total > 0 and result.request_id
+
+
+def test_obstacle_helpers_and_return_modes(client):
+    obstacles = [Sphere((0.0, 0.0), 0.1), Box(np.array([0.5, -0.2]), (0.1, 0.1)),
+                 {"type": "sphere", "center": [-0.2, 0.6], "radius": 0.05}]
+    everything = client.plan(**PLAN, obstacles=obstacles, return_="all", length=16)
+    assert len(everything.trajectories) == everything.num_sampled == 8
+    best = client.plan(**PLAN, obstacles=obstacles, return_mode="best", length=16)
+    assert len(best.trajectories) == min(1, best.num_valid)
+    if best.best is not None:
+        assert best.best == everything.trajectories[0]
+
+
+def test_unbounded_scalars_come_back_as_inf(client):
+    result = client.plan(robot="point_mass_2d", start=START, goal=GOAL, num_trajectories=2, seed=0)
+    assert result.trajectories and all(t.min_clearance == float("inf") for t in result.trajectories)
+
+
+def test_health_and_models(client):
+    health = client.health()
+    assert health.ok and health.ready and health.models == [TINY_MODEL_ID] and health.device == "cpu"
+    cards = client.models()
+    assert [c.id for c in cards] == [TINY_MODEL_ID] and cards[0].recommended["steps"] == 4
+
+
+def test_422_is_rejected_error_with_field_and_reason(client):
+    with pytest.raises(RejectedError) as info:
+        client.plan(**{**PLAN, "start": [0.0, 0.0, 0.0]})
+    err = info.value
+    assert err.status_code == 422 and err.field == "start" and "2 values" in err.reason
+    assert err.details[0]["field"] == "start" and err.request_id
+    with pytest.raises(RejectedError) as info:
+        client.plan(**{**PLAN, "num_trajectories": 0})
+    assert info.value.field == "num_trajectories"
+    with pytest.raises(RejectedError) as info:
+        client.plan(**PLAN, obstacles=[Sphere((0.0, 0.0), -1.0)])
+    assert info.value.field == "obstacles[0].radius"
+
+
+@pytest.mark.parametrize("change, field", [({"robot": "unicycle"}, "robot"), ({"scene": "atlantis"}, "scene"),
+                                           ({"model": "nope"}, "model")])
+def test_404_is_not_found_error(client, change, field):
+    with pytest.raises(NotFoundError) as info:
+        client.plan(**{**PLAN, **change})
+    assert info.value.status_code == 404 and info.value.field == field
+
+
+def test_413_is_payload_too_large(client):
+    with pytest.raises(PayloadTooLargeError) as info:
+        client.plan(**PLAN, obstacles=[Sphere((5.0, 5.0), 0.1)] * 30_000)
+    assert info.value.status_code == 413 and info.value.field == "body"
+
+
+def test_connection_refused_is_transport_error():
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again when the block ends: nobody listens there
+    with FlowMPClient(f"http://127.0.0.1:{port}", timeout=5) as c:
+        with pytest.raises(TransportError) as info:
+            c.health()
+    assert not isinstance(info.value, FlowMPTimeout)
+
+
+def test_client_timeout_is_flowmp_timeout(base_url):
+    with FlowMPClient(base_url, timeout=1e-4) as c:
+        with pytest.raises(FlowMPTimeout):
+            c.plan(**PLAN)
+        with pytest.raises(TimeoutError):  # the builtin catches it too
+            c.plan(**PLAN)
+
+
+def test_server_timeout_is_a_status_not_an_exception(client):
+    result = client.plan(**PLAN, timeout_s=1e-4)
+    assert result.status is PlanStatus.TIMED_OUT and not result.succeeded and result.best is None
+
+
+def test_bad_arguments_fail_before_sending():
+    body = build_plan_body(robot="point_mass_2d", start=np.array([0.1, 0.2]), goal=(np.float32(0.5), 0.5),
+                           seed=np.int64(3), return_="all", limits={"velocity_scale": np.float64(0.5)})
+    assert body == {"robot": "point_mass_2d", "start": [0.1, 0.2], "goal": [0.5, 0.5], "seed": 3, "return": "all",
+                    "limits": {"velocity_scale": 0.5}}
+    json.dumps(body)
+    with pytest.raises(ValueError, match="start"):
+        build_plan_body(robot="point_mass_2d", start=[float("nan"), 0.0], goal=[0.0, 0.0])
+    with pytest.raises(ValueError):
+        build_plan_body(robot="point_mass_2d", start=[0.0, 0.0], goal=[0.0, 0.0], return_="all", return_mode="best")
+    with pytest.raises(TypeError):
+        FlowMPClient().plan(robot="point_mass_2d", start=[0, 0], goal=[0, 0], gravity=1.0)
+
+
+def test_async_client_against_real_server(base_url):
+    async def scenario():
+        async with AsyncFlowMPClient(base_url) as c:
+            health = await c.health()
+            cards = await c.models()
+            results = await asyncio.gather(c.plan(**PLAN), c.plan(**PLAN))
+            with pytest.raises(NotFoundError):
+                await c.plan(**{**PLAN, "robot": "unicycle"})
+            return health, cards, results
+
+    health, cards, (first, second) = asyncio.run(scenario())
+    assert health.ok and [c.id for c in cards] == [TINY_MODEL_ID]
+    assert first.succeeded and first.trajectories == second.trajectories  # same seed, same answer
+
+
+def test_async_client_503_while_not_ready(tiny_checkpoints):
+    """The app without its lifespan never loads, like a server still loading its models."""
+    async def scenario():
+        transport = httpx.ASGITransport(app=create_app(tiny_settings(tiny_checkpoints)))
+        async with AsyncFlowMPClient("http://flowmp", transport=transport) as c:
+            health = await c.health()
+            with pytest.raises(ServiceUnavailableError) as info:
+                await c.plan(**PLAN)
+            return health, info.value
+
+    health, err = asyncio.run(scenario())
+    assert not health.ready and health.status == "degraded"
+    assert err.status_code == 503 and err.reason
+
+
+def test_answers_the_service_never_gives():
+    """5xx other than 503 and non-JSON answers (e.g. from a proxy): httpx's transport seam
+    stands in for the service, which by contract never answers them."""
+    def proxy(request: httpx.Request) -> httpx.Response:
+        if request.url.path == "/plan":
+            return httpx.Response(502, text="<html>Bad Gateway</html>")
+        if request.url.path == "/models":
+            return httpx.Response(200, text="not json")
+        return httpx.Response(500, json={"detail": "boom"})
+
+    with FlowMPClient("http://proxy", transport=httpx.MockTransport(proxy)) as c:
+        with pytest.raises(ServerError) as info:
+            c.plan(**PLAN)
+        assert info.value.status_code == 502 and "Bad Gateway" in info.value.reason
+        with pytest.raises(ProtocolError):
+            c.models()
+        with pytest.raises(ServerError) as info:
+            c.health()
+        assert info.value.reason == "boom" and not isinstance(info.value, ServiceUnavailableError)

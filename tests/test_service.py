@@ -1,0 +1,440 @@
+"""The HTTP service against a real uvicorn server (conftest): the contract of DESIGN 3, every
+returned trajectory re-checked here, errors with field and reason, no 5xx for any input."""
+from __future__ import annotations
+
+import asyncio
+import json
+import random
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from flowmp_client import FlowMPClient, PlanStatus
+from models.robots import get_robot
+from models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
+from service.app import create_app
+
+from .conftest import TINY_MODEL_ID, run_server, shipped_cards, tiny_settings, write_tiny_checkpoint
+
+ROBOT = get_robot("point_mass_2d")
+SCENE = load_scene("simple2d")
+START, GOAL = [-0.9, -0.9], [0.9, 0.9]
+BODY = {"robot": "point_mass_2d", "scene": "simple2d", "start": START, "goal": GOAL, "num_trajectories": 8, "seed": 1}
+LIMIT_TOLERANCE = 1e-6  # relative
+
+
+@pytest.fixture(scope="module")
+def http(base_url):
+    with httpx.Client(base_url=base_url, timeout=30.0) as client:
+        yield client
+
+
+def assert_sound(traj, start, goal, obstacles: ObstacleTensors, robot=ROBOT) -> None:
+    """Re-check one valid trajectory independently of the service's own verdict."""
+    t, q, qd, qdd = (np.asarray(a, dtype=float) for a in (traj.t, traj.q, traj.qd, traj.qdd))
+    assert traj.valid and traj.collision_free and traj.within_limits
+    assert q.ndim == 2 and q.shape[1] == robot.dof and t.shape == (q.shape[0],) == (qd.shape[0],) == (qdd.shape[0],)
+    np.testing.assert_allclose(q[0], start, atol=1e-6)
+    np.testing.assert_allclose(q[-1], goal, atol=1e-6)
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0) and t[-1] == pytest.approx(traj.duration, rel=1e-9)
+    assert np.all(q >= robot.lower - 1e-9) and np.all(q <= robot.upper + 1e-9)
+    if obstacles.count:
+        clearance = signed_distance(torch.as_tensor(q, dtype=torch.float64), obstacles)
+        assert float(clearance.min()) > robot.collision_radius
+        assert traj.min_clearance <= float(clearance.min()) - robot.collision_radius + 1e-9
+    assert np.all(np.abs(qd) <= robot.max_velocity * (1 + LIMIT_TOLERANCE))
+    assert np.all(np.abs(qdd) <= robot.max_acceleration * (1 + LIMIT_TOLERANCE))
+
+
+def scene_tensors(scene=SCENE, extra=()) -> ObstacleTensors:
+    return ObstacleTensors.from_obstacles(tuple(scene.obstacles) + tuple(extra), scene.dim, dtype=torch.float64)
+
+
+def post(http, body) -> httpx.Response:
+    return http.post("/plan", json=body)
+
+
+# --- service endpoints -------------------------------------------------------------------
+
+def test_health(http):
+    health = http.get("/health").json()
+    assert health == {"status": "ok", "device": "cpu", "models": [TINY_MODEL_ID], "version": health["version"],
+                      "ready": True, "errors": []}
+    assert health["version"]
+
+
+def test_models_lists_cards_without_training_history(http):
+    models = http.get("/models").json()["models"]
+    assert [m["id"] for m in models] == [TINY_MODEL_ID]
+    card = models[0]
+    assert card["robot"] == "point_mass_2d" and card["scene"] == "simple2d" and len(card["sha256"]) == 64
+    assert card["recommended"]["solver"] == "euler"
+    assert "history" not in card["training"]
+
+
+def test_docs_and_openapi(http):
+    assert http.get("/docs").status_code == 200
+    spec = http.get("/openapi.json").json()
+    assert {"/plan", "/health", "/models", "/metrics"} <= set(spec["paths"])
+    props = spec["components"]["schemas"]["PlanRequestIn"]["properties"]
+    assert {"robot", "start", "goal", "scene", "model", "obstacles", "num_trajectories", "length", "steps", "solver",
+            "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s"} == set(props)
+
+
+def test_metrics(http):
+    http.get("/health")
+    post(http, {**BODY, "robot": "nope"})
+    text = http.get("/metrics").text
+    assert 'flowmp_http_requests_total{path="/health",method="GET",status="200"}' in text
+    assert 'flowmp_http_requests_total{path="/plan",method="POST",status="404"}' in text
+    assert 'flowmp_http_request_duration_seconds_bucket{path="/health",le="+Inf"}' in text
+    assert "# TYPE flowmp_http_request_duration_seconds histogram" in text
+    assert "flowmp_models_loaded 1" in text and "flowmp_ready 1" in text
+
+
+# --- planning ----------------------------------------------------------------------------
+
+def test_plan_through_client_every_trajectory_rechecked(base_url):
+    with FlowMPClient(base_url) as client:
+        result = client.plan(robot="point_mass_2d", scene="simple2d", start=START, goal=GOAL,
+                             num_trajectories=8, seed=1)
+    assert result.status is PlanStatus.SUCCESS and result.succeeded
+    assert result.num_sampled == 8 and 1 <= result.num_valid == len(result.trajectories) <= 8
+    assert result.best_index == 0 and result.best is result.trajectories[0]
+    costs = [t.cost for t in result.trajectories]
+    assert costs == sorted(costs)
+    for traj in result.trajectories:
+        assert traj.q.shape == (64, 2)
+        assert_sound(traj, START, GOAL, scene_tensors())
+    assert result.model.id == TINY_MODEL_ID and result.model.scene == "simple2d"
+    assert result.timing_ms.total >= result.timing_ms.sampling > 0
+    assert result.request_id
+
+
+def test_request_obstacles_are_avoided_too(base_url):
+    extra = Sphere((0.0, 0.0), 0.15)
+    with FlowMPClient(base_url) as client:
+        result = client.plan(robot="point_mass_2d", scene="simple2d", start=START, goal=GOAL, num_trajectories=8,
+                             seed=2, obstacles=[{"type": "sphere", "center": [0.0, 0.0], "radius": 0.15}], length=32)
+    for traj in result.trajectories:
+        assert traj.q.shape == (32, 2)
+        assert_sound(traj, START, GOAL, scene_tensors(extra=[extra]))
+
+
+def test_same_request_and_seed_same_answer(http):
+    first, second = post(http, BODY).json(), post(http, BODY).json()
+    for answer in (first, second):
+        answer.pop("request_id"), answer.pop("timing_ms")
+    assert first == second
+
+
+def test_return_all_and_best(http):
+    everything = post(http, {**BODY, "return": "all"}).json()
+    assert len(everything["trajectories"]) == everything["num_sampled"] == 8
+    assert [t["valid"] for t in everything["trajectories"]] == sorted((t["valid"] for t in everything["trajectories"]),
+                                                                       reverse=True)
+    best = post(http, {**BODY, "return": "best"}).json()
+    assert len(best["trajectories"]) == 1 and best["best"] == 0
+    assert best["trajectories"][0] == everything["trajectories"][0]
+
+
+@pytest.mark.parametrize("change, status", [
+    ({"start": [-0.4338, 0.3335]}, "START_IN_COLLISION"),
+    ({"goal": [1.5, 0.0]}, "GOAL_OUT_OF_LIMITS"),
+    ({"start": [0.0, -1.2]}, "START_OUT_OF_LIMITS"),
+    ({"goal": [0.0, 0.0], "obstacles": [{"type": "box", "center": [0.0, 0.0], "size": [0.2, 0.2]}]},
+     "GOAL_IN_COLLISION"),
+])
+def test_endpoint_problems_answered_before_sampling(http, change, status):
+    response = post(http, {**BODY, **change})
+    assert response.status_code == 200
+    answer = response.json()
+    assert answer["status"] == status and answer["trajectories"] == [] and answer["best"] is None
+    assert answer["num_sampled"] == 0
+
+
+def test_timeout_answers_timed_out(http):
+    answer = post(http, {**BODY, "timeout_s": 1e-4}).json()
+    assert answer["status"] == "TIMED_OUT" and answer["trajectories"] == [] and answer["best"] is None
+
+
+def test_health_stays_responsive_while_planning(http, base_url):
+    heavy = {**BODY, "num_trajectories": 64, "length": 128, "steps": 20, "polish_iterations": 60}
+    done = threading.Event()
+
+    def plan() -> None:
+        with httpx.Client(base_url=base_url, timeout=60) as client:
+            client.post("/plan", json=heavy)
+        done.set()
+
+    worker = threading.Thread(target=plan)
+    worker.start()
+    time.sleep(0.05)
+    latencies = []
+    while not done.is_set() and len(latencies) < 20:
+        t0 = time.perf_counter()
+        assert http.get("/health").status_code == 200
+        latencies.append(time.perf_counter() - t0)
+        time.sleep(0.02)
+    worker.join()
+    assert latencies and max(latencies) < 0.5
+
+
+# --- bad input -------------------------------------------------------------------------
+
+BAD_INPUTS = [  # (body change, status, field the answer must name)
+    ({"start": [0.0, 0.0, 0.0]}, 422, "start"),
+    ({"goal": [0.5]}, 422, "goal"),
+    ({"start": ["a", 0.0]}, 422, "start[0]"),
+    ({"start": [True, 0.0]}, 422, "start[0]"),
+    ({"start": "0,0"}, 422, "start"),
+    ({"robot": "unicycle"}, 404, "robot"),
+    ({"scene": "atlantis"}, 404, "scene"),
+    ({"model": "no_such_model"}, 404, "model"),
+    ({"robot": "point_mass_3d", "scene": None, "start": [0, 0, 0], "goal": [0.5, 0.5, 0.5]}, 404, "robot"),
+    ({"scene": "spheres3d"}, 422, "scene"),
+    ({"num_trajectories": 0}, 422, "num_trajectories"),
+    ({"num_trajectories": 300}, 422, "num_trajectories"),
+    ({"num_trajectories": 8.0}, 422, "num_trajectories"),
+    ({"length": 5}, 422, "length"),
+    ({"length": 2000}, 422, "length"),
+    ({"steps": 0}, 422, "steps"),
+    ({"steps": 201}, 422, "steps"),
+    ({"polish_iterations": 501}, 422, "polish_iterations"),
+    ({"polish_iterations": -1}, 422, "polish_iterations"),
+    ({"solver": "leapfrog"}, 422, "solver"),
+    ({"return": "some"}, 422, "return"),
+    ({"guidance": {"collision": -1.0}}, 422, "guidance.collision"),
+    ({"guidance": {"smoothness": 1e6}}, 422, "guidance.smoothness"),
+    ({"guidance": {"gravity": 1.0}}, 422, "guidance.gravity"),
+    ({"limits": {"velocity_scale": 0.0}}, 422, "limits.velocity_scale"),
+    ({"limits": {"jerk_scale": 1.5}}, 422, "limits.jerk_scale"),
+    ({"limits": {"max_velocity": [1.0, 1.0, 1.0]}}, 422, "limits.max_velocity"),
+    ({"limits": {"max_velocity": [1.0, -1.0]}}, 422, "limits.max_velocity[1]"),
+    ({"duration": 0.0}, 422, "duration"),
+    ({"timeout_s": -1.0}, 422, "timeout_s"),
+    ({"seed": -1}, 422, "seed"),
+    ({"seed": 2**70}, 422, "seed"),
+    ({"bogus": 1}, 422, "bogus"),
+    ({"return_mode": "all"}, 422, "return_mode"),
+    ({"obstacles": [{"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 0.1}]}, 422, "obstacles[0].center"),
+    ({"obstacles": [{"type": "sphere", "center": [0.0, 0.0], "radius": -0.1}]}, 422, "obstacles[0].radius"),
+    ({"obstacles": [{"type": "box", "center": [0.0, 0.0], "size": [0.1]}]}, 422, "obstacles[0]"),
+    ({"obstacles": [{"type": "cube", "center": [0.0, 0.0], "size": [0.1, 0.1]}]}, 422, "obstacles[0]"),
+    ({"obstacles": [{"type": "sphere", "center": [0.0, 0.0]}]}, 422, "obstacles[0].radius"),
+]
+
+
+@pytest.mark.parametrize("change, status, field", BAD_INPUTS, ids=[f"{s}-{f}" for _, s, f in BAD_INPUTS])
+def test_bad_input_names_field_and_reason(http, change, status, field):
+    body = {k: v for k, v in {**BODY, **change}.items() if v is not None}
+    response = post(http, body)
+    assert response.status_code == status, response.text
+    detail = response.json()["detail"]
+    assert detail[0]["field"] == field and detail[0]["reason"]
+    assert response.json()["request_id"] == response.headers["x-request-id"]
+
+
+@pytest.mark.parametrize("change", [
+    {"limits": {"velocity_scale": 1e-6, "acceleration_scale": 1e-6, "jerk_scale": 1e-6}},
+    {"duration": 1e5},
+    {"duration": 1e-6},
+    {"guidance": {"collision": 100.0, "smoothness": 100.0, "prior": 100.0, "start_fraction": 1e300}},
+    {"guidance": {"collision": 0.0, "smoothness": 0.0, "prior": 0.0, "start_fraction": 0.0}},
+    {"obstacles": [{"type": "sphere", "center": [1e6, -1e6], "radius": 1e6}]},
+    {"limits": {"max_velocity": [1e-300, 1e300], "max_acceleration": [1e300, 1e300], "max_jerk": [1e-300, 1.0]}},
+    {"start": [0.5, 0.5], "goal": [0.5, 0.5], "scene": None},
+    {"seed": 2**64 - 1, "num_trajectories": 1, "length": 8, "steps": 1, "polish_iterations": 0},
+])
+def test_legal_extremes_never_5xx(http, change):
+    response = post(http, {k: v for k, v in {**BODY, **change}.items() if v is not None})
+    assert response.status_code < 500, response.text
+    if response.status_code == 200:
+        assert response.json()["status"] in {s.value for s in PlanStatus}
+
+
+def test_missing_required_fields(http):
+    response = post(http, {"robot": "point_mass_2d"})
+    assert response.status_code == 422
+    assert {d["field"] for d in response.json()["detail"]} == {"start", "goal"}
+
+
+@pytest.mark.parametrize("text, field", [
+    (json.dumps(BODY).replace("-0.9", "NaN", 1), "start[0]"),
+    (json.dumps(BODY).replace("-0.9", "Infinity", 1), "start[0]"),
+    (json.dumps(BODY).replace("-0.9", "1e999", 1), "start[0]"),
+    ('{"robot": "point_mass_2d", "start": [0, 0', "body"),
+    ("[1, 2, 3]", "body"),
+    ("", "body"),
+])
+def test_raw_json_text(http, text, field):
+    response = http.post("/plan", content=text, headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"][0]["field"] == field
+
+
+def test_huge_body_413(http):
+    huge = {**BODY, "obstacles": [{"type": "sphere", "center": [5.0, 5.0], "radius": 0.1}] * 30_000}
+    response = post(http, huge)
+    assert response.status_code == 413
+    assert response.json()["detail"][0]["field"] == "body"
+
+
+def test_huge_streamed_body_without_content_length_413(http):
+    chunks = (b" " * 100_000 for _ in range(20))  # chunked transfer: no Content-Length
+    response = http.post("/plan", content=chunks, headers={"content-type": "application/json"})
+    assert response.status_code == 413
+
+
+def test_unknown_route_and_method_keep_the_error_shape(http):
+    missing = http.get("/nowhere")
+    assert missing.status_code == 404 and missing.json()["detail"][0]["reason"]
+    assert http.get("/plan").status_code == 405
+
+
+def test_still_healthy_after_bad_inputs(http):
+    assert http.get("/health").json()["status"] == "ok"
+    text = http.get("/metrics").text
+    assert 'status="5' not in text  # no 5xx counted so far
+
+
+# --- fuzz ------------------------------------------------------------------------------
+
+_WEIRD = [None, True, False, 0, 1, -1, 2, 7, 8, 255, 256, 257, 1024, 2**31, 2**64, 10**30, 0.0, -0.0, 1e-300,
+          1e300, -1e300, 0.5, 1.0, "", "x", "rk4", "all", "sphere", [], [0.0], [0.0, 0.0], [0.0, 0.0, 0.0], [[0.0]],
+          {}, {"type": "sphere"}, {"collision": 1.0}, {"velocity_scale": 0.5}, ["a", "b"], [None, None]]
+_FUZZ_BASE = {**BODY, "num_trajectories": 2, "steps": 2, "polish_iterations": 0, "length": 16, "timeout_s": 2.0}
+_FIELDS = list(_FUZZ_BASE) + ["obstacles", "model", "solver", "guidance", "limits", "duration", "return", "extra"]
+
+
+def _random_json(rng: random.Random, depth: int = 0):
+    kind = rng.randrange(7 if depth < 3 else 4)
+    if kind == 0:
+        return rng.choice(_WEIRD[:25])
+    if kind == 1:
+        return rng.uniform(-2, 2)
+    if kind == 2:
+        return rng.randint(-300, 300)
+    if kind == 3:
+        return rng.choice(["point_mass_2d", "simple2d", "sphere", "box", "NaN", "\u00e9\u4e2d", "valid"])
+    if kind in (4, 5):
+        return [_random_json(rng, depth + 1) for _ in range(rng.randrange(4))]
+    return {rng.choice(_FIELDS): _random_json(rng, depth + 1) for _ in range(rng.randrange(5))}
+
+
+def _fuzz_bodies(n: int, seed: int = 1234):
+    rng = random.Random(seed)
+    for i in range(n):
+        if i % 4 == 0:
+            yield json.dumps(_random_json(rng))
+        elif i % 4 == 3:  # raw text damage
+            text = json.dumps(_FUZZ_BASE)
+            cut = rng.randrange(len(text))
+            yield text[:cut] + rng.choice(["NaN", "}", "\x00", "-Infinity", ",,", "\"", ""]) + text[cut + 1:]
+        else:
+            body = dict(_FUZZ_BASE)
+            for _ in range(rng.randint(1, 3)):
+                key = rng.choice(_FIELDS)
+                if rng.random() < 0.15:
+                    body.pop(key, None)
+                else:
+                    body[key] = rng.choice(_WEIRD) if rng.random() < 0.7 else _random_json(rng, 1)
+            yield json.dumps(body)
+
+
+def test_fuzz_never_5xx(http):
+    statuses = {}
+    for text in _fuzz_bodies(200):
+        response = http.post("/plan", content=text, headers={"content-type": "application/json"})
+        assert response.status_code < 500, (text, response.text)
+        assert response.headers["content-type"].startswith("application/json")
+        statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
+    assert statuses.get(422, 0) > 50 and http.get("/health").json()["status"] == "ok"
+
+
+# --- start-up states -------------------------------------------------------------------
+
+def test_not_ready_answers_503_and_degraded(tiny_checkpoints):
+    """Without its lifespan (httpx.ASGITransport does not run it) the app never loads: the
+    state a real server is in while it loads."""
+    async def scenario():
+        transport = httpx.ASGITransport(app=create_app(tiny_settings(tiny_checkpoints)))
+        async with httpx.AsyncClient(transport=transport, base_url="http://flowmp") as client:
+            plan = await client.post("/plan", json=BODY)
+            health = await client.get("/health")
+            models = await client.get("/models")
+        return plan, health, models
+
+    plan, health, models = asyncio.run(scenario())
+    assert plan.status_code == 503 and plan.headers["retry-after"] == "1"
+    assert plan.json()["detail"][0]["field"] is None and plan.json()["detail"][0]["reason"]
+    assert health.status_code == 200
+    assert health.json()["status"] == "degraded" and health.json()["ready"] is False
+    assert models.status_code == 503
+
+
+def test_broken_checkpoint_makes_health_degraded(tmp_path):
+    write_tiny_checkpoint(tmp_path)
+    broken = write_tiny_checkpoint(tmp_path, "broken_model", seed=1)
+    (tmp_path / "broken_model.safetensors").write_bytes(b"not the weights the card describes")
+    assert broken.exists()
+    with run_server(tiny_settings(tmp_path, warmup=False)) as running:
+        with httpx.Client(base_url=running.base_url) as client:
+            health = client.get("/health").json()
+            assert health["status"] == "degraded" and health["models"] == [TINY_MODEL_ID]
+            assert any("broken_model" in e for e in health["errors"])
+            assert client.post("/plan", json=BODY).status_code == 200  # the good model still serves
+
+
+def test_empty_checkpoint_dir_is_degraded_and_plan_404(tmp_path):
+    with run_server(tiny_settings(tmp_path)) as running:
+        with httpx.Client(base_url=running.base_url) as client:
+            health = client.get("/health").json()
+            assert health["status"] == "degraded" and health["models"] == []
+            response = client.post("/plan", json=BODY)
+            assert response.status_code == 404 and response.json()["detail"][0]["field"] == "robot"
+
+
+# --- shipped checkpoints ---------------------------------------------------------------
+
+def _free_pair(scene_obstacles: ObstacleTensors, dim: int, rng: np.random.Generator):
+    for _ in range(10_000):
+        pts = rng.uniform(-0.9, 0.9, size=(2, dim))
+        if np.linalg.norm(pts[0] - pts[1]) < 1.0:
+            continue
+        if scene_obstacles.count == 0 or float(signed_distance(torch.as_tensor(pts), scene_obstacles).min()) > 0.05:
+            return pts[0].tolist(), pts[1].tolist()
+    raise AssertionError("no free start/goal pair found")
+
+
+@pytest.mark.skipif(not shipped_cards(), reason="no checkpoint card in models/checkpoints yet")
+def test_shipped_checkpoint_plan_through_client(shipped_server):
+    rng = np.random.default_rng(0)
+    with FlowMPClient(shipped_server.base_url, timeout=120) as client:
+        assert client.health().ok
+        cards = client.models()
+        assert cards
+        for card in cards:
+            try:
+                robot = get_robot(card.robot)
+            except KeyError:
+                continue  # a robot this test does not re-check (e.g. panda)
+            if not robot.is_point:
+                continue
+            scene = None
+            obstacles = ObstacleTensors.from_obstacles((), robot.dof, dtype=torch.float64)
+            if card.scene and card.scene != "random":
+                scene = load_scene(card.scene)
+                obstacles = scene_tensors(scene)
+            start, goal = _free_pair(obstacles, robot.dof, rng)
+            result = client.plan(robot=robot.name, scene=scene.name if scene else None, model=card.id,
+                                 start=start, goal=goal, seed=0)
+            assert result.succeeded, (card.id, start, goal, result.status, result.num_valid)
+            assert result.model.id == card.id
+            for traj in result.trajectories:
+                assert_sound(traj, start, goal, obstacles, robot)
+
