@@ -78,7 +78,10 @@ def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
 
 
 def request_obstacles(request: PlanRequest, dim: int) -> tuple[Obstacle, ...]:
-    obstacles = tuple(load_scene(request.scene).obstacles) if request.scene else ()
+    scene = load_scene(request.scene) if request.scene else None
+    if scene is not None and scene.dim != dim:
+        raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {request.robot} needs {dim}-D")
+    obstacles = tuple(scene.obstacles) if scene else ()
     for i, o in enumerate(request.obstacles):
         if len(o.center) != dim:
             raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {request.robot}")
@@ -198,11 +201,33 @@ def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: Qui
     upper = torch.as_tensor(robot.upper, dtype=torch.float32)
     control = polish(control.float(), fit, obstacles_t, robot.collision_radius, lower, upper, polish_config).double()
     control[:, :3], control[:, -3:] = head, tail  # polish never moves these; keep their float64 values
+    # A sample that left the workspace far behind (extreme guidance weights) or went non-finite
+    # is pulled back to the straight line here: it is reported invalid-or-valid honestly by the
+    # checks below instead of costing unbounded sub-steps or durations.
+    control = sanitise(control, robot, start, goal)
     t1 = time.perf_counter()
     timed = time_trajectories(fit, control, length, limits, duration)
     verified = verify_and_rank(robot, checker, timed, limits, start, goal)
     t2 = time.perf_counter()
     return verified, {"polish": (t1 - t0) * 1e3, "verification": (t2 - t1) * 1e3}
+
+
+def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.ndarray, slack: float = 1.0) -> torch.Tensor:
+    """Replace control polygons that are non-finite or reach further than `slack` x the
+    workspace extent outside the limits by the straight start-goal line (same endpoints)."""
+    lower = torch.as_tensor(robot.lower, dtype=control.dtype)
+    upper = torch.as_tensor(robot.upper, dtype=control.dtype)
+    extent = upper - lower
+    bad = ~torch.isfinite(control).all(dim=(1, 2)) | ((control < lower - slack * extent) |
+                                                       (control > upper + slack * extent)).any(dim=(1, 2))
+    if not bool(bad.any()):
+        return control
+    n = control.shape[1]
+    s = torch.linspace(0.0, 1.0, n, dtype=control.dtype)[:, None]
+    line = torch.as_tensor(start, dtype=control.dtype) + s * torch.as_tensor(goal - start, dtype=control.dtype)
+    control = control.clone()
+    control[bad] = line
+    return control
 
 
 def _empty_result(status: PlanStatus, model: LoadedModel, started: float) -> PlanResult:
@@ -228,7 +253,9 @@ def validate_request(model: LoadedModel, request: PlanRequest) -> Robot:
 
 
 def _fit_for(model: LoadedModel) -> QuinticFit:
-    return _FITS.setdefault(model.horizon, QuinticFit.build(model.horizon))
+    if model.horizon not in _FITS:
+        _FITS[model.horizon] = QuinticFit.build(model.horizon)
+    return _FITS[model.horizon]
 
 
 _FITS: dict[int, QuinticFit] = {}

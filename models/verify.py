@@ -360,7 +360,7 @@ def _ruckig_duration(otg, inp, traj) -> float | None:
     result other than Working)."""
     try:
         result = otg.calculate(inp, traj)
-    except _RuckigError:
+    except (_RuckigError, ValueError):  # ValueError: result codes this binding cannot map (e.g. -101)
         return None
     if result != _WORKING:
         return None

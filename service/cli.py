@@ -92,14 +92,14 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_plan(args: argparse.Namespace) -> int:
     from models.planner import plan
     from models.registry import ModelRegistry
-    from service.schemas import PlanRequestBody, to_plan_request, to_response_body
+    from service.schemas import PlanRequestIn, plan_response, to_plan_request
 
-    body = PlanRequestBody.model_validate_json(Path(args.request).read_text())
+    body = PlanRequestIn.model_validate_json(Path(args.request).read_text())
     registry = ModelRegistry.from_directory(args.checkpoints, device=args.device)
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)
     result = plan(model, request)
-    response = to_response_body(result, request_id="local")
+    response = plan_response(result, request_id="local")
     text = response.model_dump_json(indent=1) if args.full else json.dumps(
         {"status": response.status, "num_valid": response.num_valid, "num_sampled": response.num_sampled,
          "best": response.best, "timing_ms": response.timing_ms.model_dump(), "model": response.model.model_dump(),
