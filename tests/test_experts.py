@@ -1,0 +1,166 @@
+"""Expert data (DESIGN 2.2) and the OMPL RRT-Connect baseline: real CMA-ES, OMPL and Coal at
+tiny sizes."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt_connect, resample_path
+from models.experts import ExpertSet, _Field, generate_dataset, summary
+from models.robots import get_robot
+from models.scenes import load_scene, random_scene, signed_distance
+from models.verify import CollisionChecker, positions_within_limits
+
+ROBOT_2D = get_robot("point_mass_2d")
+
+
+@pytest.fixture(scope="module")
+def simple_set() -> ExpertSet:
+    return generate_dataset(ROBOT_2D, "simple2d", contexts=3, per_context=4, seed=7, workers=1, progress=False)
+
+
+def test_generate_shapes_endpoints_and_rest(simple_set):
+    es = simple_set
+    n = len(es)
+    assert n > 0
+    assert es.q.shape == es.qd.shape == es.qdd.shape == (n, 64, 2)
+    assert es.q.dtype == np.float32 and es.start.shape == es.goal.shape == (n, 2) and es.context.shape == (n,)
+    np.testing.assert_array_equal(es.q[:, 0], es.start)
+    np.testing.assert_array_equal(es.q[:, -1], es.goal)
+    assert np.all(es.qd[:, [0, -1]] == 0) and np.all(es.qdd[:, [0, -1]] == 0)
+    # the rest-to-rest spline is at rest near the ends as well (not just the forced samples)
+    assert np.abs(es.qd[:, 1]).max() < 0.2 * np.abs(es.qd).max()
+    assert np.all(np.linalg.norm(es.goal - es.start, axis=1) >= 1.0)
+    m = es.metadata
+    assert m["robot"] == "point_mass_2d" and m["scene"] == "simple2d" and m["horizon"] == 64
+    assert m["contexts"] == 3 and m["per_context"] == 4 and m["seed"] == 7 and m["n_via"] == 8
+    assert m["counts"]["trajectories"] == n and 0 < m["kept_fraction"] <= 1
+    assert set(es.context.tolist()) <= {0, 1, 2} and m["contexts_solved"] >= 2
+    assert "code_version" in m and "created" in m
+    text = summary(es)
+    assert "trajectories" in text and "solved" in text and "kept" in text
+
+
+def test_generated_trajectories_are_collision_free_by_coal(simple_set):
+    es = simple_set
+    checker = CollisionChecker(ROBOT_2D, load_scene("simple2d").obstacles)
+    report = checker.check(es.q.astype(np.float64))
+    assert report.collision_free.all()
+    assert (report.min_clearance > 0).all()
+    assert positions_within_limits(ROBOT_2D, es.q).all()
+
+
+def test_same_seed_same_arrays(simple_set):
+    again = generate_dataset(ROBOT_2D, "simple2d", contexts=3, per_context=4, seed=7, workers=1, progress=False)
+    for name in ("q", "qd", "qdd", "start", "goal", "context"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(simple_set, name))
+
+
+def test_result_does_not_depend_on_workers(simple_set):
+    """Per-context seeds: a 2-process pool (spawned workers) reproduces the in-process run."""
+    pooled = generate_dataset(ROBOT_2D, "simple2d", contexts=3, per_context=4, seed=7, workers=2, progress=False)
+    for name in ("q", "qd", "qdd", "context"):
+        np.testing.assert_array_equal(getattr(pooled, name), getattr(simple_set, name))
+
+
+def _fd_mismatch(q: np.ndarray, qd: np.ndarray) -> float:
+    """Largest |dQ/ds (central differences) - Q'| relative to the largest |Q'|."""
+    fd = np.gradient(q.astype(np.float64), 1.0 / (q.shape[1] - 1), axis=1)
+    return float(np.abs(fd[:, 1:-1] - qd[:, 1:-1]).max() / np.abs(qd).max())
+
+
+def test_reversed_swaps_and_negates(simple_set):
+    es = simple_set
+    rev = es.reversed()
+    np.testing.assert_array_equal(rev.q, es.q[:, ::-1])
+    np.testing.assert_array_equal(rev.qd, -es.qd[:, ::-1])
+    np.testing.assert_array_equal(rev.qdd, es.qdd[:, ::-1])
+    np.testing.assert_array_equal(rev.start, es.goal)
+    np.testing.assert_array_equal(rev.goal, es.start)
+    np.testing.assert_array_equal(rev.q[:, 0], rev.start)
+    # Q' is the phase derivative of Q in both directions, Q'' that of Q'
+    assert _fd_mismatch(es.q, es.qd) < 0.02
+    assert _fd_mismatch(rev.q, rev.qd) < 0.02
+    assert _fd_mismatch(es.qd, es.qdd) < 0.1 and _fd_mismatch(rev.qd, rev.qdd) < 0.1
+    back = rev.reversed()
+    np.testing.assert_array_equal(back.q, es.q)
+    np.testing.assert_array_equal(back.qd, es.qd)
+    both = es.with_reversed()
+    assert len(both) == 2 * len(es)
+
+
+def test_save_load_roundtrip(simple_set, tmp_path):
+    path = tmp_path / "experts.npz"
+    simple_set.save(path)
+    with np.load(path, allow_pickle=False) as z:  # plain arrays only
+        assert {"q", "qd", "qdd", "start", "goal", "context", "metadata"} <= set(z.files)
+    loaded = ExpertSet.load(path)
+    for name in ("q", "qd", "qdd", "start", "goal", "context"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(simple_set, name))
+    assert loaded.metadata == simple_set.metadata
+
+
+def test_random_scene_contexts_keep_their_obstacles():
+    es = generate_dataset(ROBOT_2D, "random", contexts=2, per_context=2, seed=3, workers=1, progress=False)
+    fields = es.metadata["context_obstacles"]
+    assert set(fields) == {"0", "1"} and all(len(f) >= 4 for f in fields.values())
+    # each context's field is reproducible from (seed, index) and its trajectories avoid it
+    for c in np.unique(es.context):
+        from models.scenes import obstacle_from_dict
+
+        obstacles = [obstacle_from_dict(o, 2) for o in fields[str(c)]]
+        report = CollisionChecker(ROBOT_2D, obstacles).check(es.q[es.context == c].astype(np.float64))
+        assert report.collision_free.all()
+
+
+def test_capped_field_is_the_analytic_distance():
+    rng = np.random.default_rng(0)
+    for scene in (load_scene("maze2d"), load_scene("dense2d"), load_scene("spheres3d"), random_scene(3, rng)):
+        robot = get_robot(f"point_mass_{scene.dim}d")
+        field = _Field(scene.obstacles, scene.dim, cap=0.06, lower=robot.lower, upper=robot.upper)
+        p = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(4000, scene.dim)), dtype=torch.float32)
+        ref = signed_distance(p, scene.tensors()).clamp(max=0.06)
+        assert torch.allclose(field(p), ref, atol=1e-6)
+
+
+def test_state_checker_matches_torch_signed_distance():
+    scene = load_scene("narrow_passage2d")
+    checker = StateChecker(ROBOT_2D, scene.obstacles, margin=0.0)
+    p = np.random.default_rng(1).uniform(-1, 1, size=(2000, 2))
+    ref = signed_distance(torch.as_tensor(p), scene.tensors(dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(checker.signed_distance(p), ref, atol=1e-12)
+    valid = np.array([checker.valid_point(x) for x in p])
+    np.testing.assert_array_equal(valid, ref > ROBOT_2D.collision_radius)
+    assert isinstance(checker([0.0, 0.0]), bool)
+
+
+def test_rrt_connect_solves_maze_between_far_cells():
+    scene = load_scene("maze2d")
+    start, goal = np.array([-0.875, -0.875]), np.array([0.875, 0.875])
+    t0 = time.perf_counter()
+    path = plan_rrt_connect(ROBOT_2D, scene, start, goal, time_limit=5.0, seed=1)
+    assert time.perf_counter() - t0 < 8.0
+    assert path is not None and path.shape[1] == 2
+    np.testing.assert_array_equal(path[0], start)
+    np.testing.assert_array_equal(path[-1], goal)
+    assert path_length(path) > np.linalg.norm(goal - start)  # the maze forces a detour
+    report = CollisionChecker(ROBOT_2D, scene.obstacles).check(path[None])
+    assert report.collision_free[0]
+
+
+def test_rrt_rejects_invalid_start():
+    scene = load_scene("maze2d")
+    inside_wall = np.array([-0.75, -0.875])
+    assert plan_rrt_connect(ROBOT_2D, scene, inside_wall, np.array([0.875, 0.875]), time_limit=0.2) is None
+
+
+def test_resample_path_by_arc_length():
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
+    out = resample_path(path, 4)
+    np.testing.assert_allclose(out, [[0, 0], [1, 0], [1, 1], [1, 2]], atol=1e-12)
+    assert resample_path(path, 7).shape == (7, 2)
+    np.testing.assert_allclose(resample_path(path, 3, fractions=np.array([0.5, 1.0, 0.0])),
+                               [[1, 0.5], [1, 2], [0, 0]], atol=1e-12)
