@@ -231,7 +231,27 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
     return 0
 
 
+def _merge_previous(out_dir: Path, rows: list[Row]) -> list[Row]:
+    """Rows of earlier runs (e.g. `--scenes maze2d`) for variants this run did not measure."""
+    path = out_dir / "results.csv"
+    if not path.exists():
+        return rows
+    measured = {(r.scene, r.extra) for r in rows}
+    previous = []
+    with open(path) as f:
+        for d in csv.DictReader(f):
+            row = Row(d["robot"], d["scene"], d["extra"] == "True", d["method"], int(d["queries"]), float(d["success"]),
+                      float(d["fraction_valid"]), float(d["p50_ms"]), float(d["p95_ms"]), float(d["mean_jerk"]), d["note"])
+            if (row.scene, row.extra) not in measured:
+                previous.append(row)
+    order = {v: i for i, v in enumerate(dict.fromkeys((r, s, e) for r, s, e in VARIANTS))}
+    merged = previous + rows
+    merged.sort(key=lambda r: order.get((r.robot, r.scene, r.extra), 99))
+    return merged
+
+
 def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float):
+    rows = _merge_previous(out_dir, rows)
     fields = list(Row.__dataclass_fields__)
     with open(out_dir / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
