@@ -198,10 +198,14 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, scenes: list[str] | None) -> int:
+def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, scenes: list[str] | None,
+                  paper_queries: int | None = None) -> int:
     from flowmp_client import FlowMPClient
 
     n = queries or (10 if quick else 100)
+    # 30 RK4 steps cost 120 network evaluations per request (~1-2 s on this CPU): the paper's
+    # setting is measured on the first `paper_queries` of the same queries.
+    paper_queries = min(n, paper_queries or n)
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
     variants = [v for v in VARIANTS if not scenes or v[1] in scenes]
@@ -218,8 +222,8 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             rec = model.recommended
             label_rec = f"FlowMP {rec.get('solver')}-{rec.get('steps')} (recommended)"
             new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, {}, label_rec),
-                   run_flowmp(client, robot, scene_name, extra_obstacles, qs, {"solver": "rk4", "steps": 30},
-                              "FlowMP rk4-30 (paper)"),
+                   run_flowmp(client, robot, scene_name, extra_obstacles, qs[:paper_queries],
+                              {"solver": "rk4", "steps": 30}, "FlowMP rk4-30 (paper)"),
                    run_control(robot, obstacles, qs, int(rec.get("polish_iterations", 30))),
                    *run_ompl(robot, obstacles, qs)]
             for r in new:

@@ -23,7 +23,18 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _single_threaded_math() -> None:
+    """Expert generation runs one process per core: BLAS/OpenMP thread pools inside each
+    worker only oversubscribe the cores (measured here: a 28 x 28 eigh inside CMA-ES took
+    64 ms instead of 0.4 ms). Must run before numpy is imported."""
+    import os
+
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
 def _cmd_generate(args: argparse.Namespace) -> int:
+    _single_threaded_math()
     from models.experts import generate_dataset, summary
     from models.robots import get_robot
 
@@ -114,7 +125,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from .benchmark import run_benchmark
 
     return run_benchmark(quick=args.quick, out_dir=Path(args.out), queries=args.queries, seed=args.seed,
-                         scenes=args.scenes)
+                         scenes=args.scenes, paper_queries=args.paper_queries)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -177,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queries", type=int, default=None)
     p.add_argument("--seed", type=int, default=2026)
     p.add_argument("--scenes", nargs="*", default=None)
+    p.add_argument("--paper-queries", type=int, default=None,
+                   help="queries for the 30-step RK4 rows (default: all)")
     p.set_defaults(func=_cmd_bench)
     return parser
 
