@@ -17,8 +17,9 @@ For each context (start, goal):
 
 Each context draws from its own seed, derived from (seed, context index), so a dataset does
 not depend on the number of workers. OMPL's global RNG can only be seeded once per process,
-so each seeded RRT call runs in a freshly forked process (`_rrt_isolated`) and the worker
-pool uses the spawn start method (workers that never touched OMPL's RNG themselves).
+so each seeded RRT call runs in a freshly forked process (`_rrt_isolated`) from a process
+that never draws OMPL random numbers itself; generate_dataset warns when the calling process
+already has (then RRT-seeded contexts are not reproducible).
 """
 from __future__ import annotations
 
@@ -159,6 +160,8 @@ class ExpertConfig:
     tol: float = 1e-3
     rrt_seeds: int = 2             # RRT-Connect seeds for contexts no restart solves
     rrt_time: float = 1.0          # RRT-Connect time limit (s)
+    rrt_resolution: float = 0.005  # its motion-check step / space extent (14 mm in 2-D: walls are 80 mm
+                                   # thick with radius and margin; the final verdict is Coal's anyway)
     rrt_sigma0: float = 0.03       # CMA-ES step size around an RRT seed
     seed_profile: float = 0.0      # RRT seed via-points at arc-length fraction (1 - a) s + a mj(s)
     distinct: float = 0.08         # optima closer than this everywhere (max pointwise) are one
@@ -173,7 +176,7 @@ class ExpertConfig:
 SCENE_DEFAULTS: dict[str, dict] = {
     # long winding paths: more via-points; a straight line (the only restart) solves
     # neighbouring cells, RRT-Connect seeds the rest
-    "maze2d": dict(n_via=14, restarts=1, max_generations=200, rrt_seeds=3),
+    "maze2d": dict(n_via=14, restarts=1, max_generations=150, patience=15, rrt_seeds=3),
 }
 
 
@@ -440,23 +443,23 @@ def _exact_ok(checker, robot: Robot, start, goal, via: np.ndarray, horizon: int,
 # RRT seeds in a fresh process
 # ---------------------------------------------------------------------------------------
 
-def _rrt_isolated(robot: Robot, obstacles, start, goal, time_limit: float, seed: int) -> np.ndarray | None:
+def _rrt_isolated(robot: Robot, obstacles, start, goal, time_limit: float, seed: int,
+                  resolution: float = 0.002) -> np.ndarray | None:
     """plan_rrt_connect in a forked child, so that OMPL's global RNG is seeded for this
     call alone (it ignores a seed once the process has drawn random numbers)."""
     from .baselines import ompl_rrt
 
-    if not hasattr(os, "fork") or ompl_rrt.rng_started():
-        if ompl_rrt.rng_started():
-            warnings.warn("OMPL's RNG was already used in this process: RRT seeds are not reproducible",
-                          RuntimeWarning, stacklevel=2)
-        return ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed)
+    if not hasattr(os, "fork"):
+        return ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
+                                         resolution=resolution)
     read_fd, write_fd = os.pipe()
     pid = os.fork()
     if pid == 0:  # child: plan, send the path, leave without running any exit handlers
         code = 0
         try:
             os.close(read_fd)
-            path = ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed)
+            path = ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
+                                             resolution=resolution)
             data = pickle.dumps(None if path is None else np.asarray(path, dtype=np.float64))
             with os.fdopen(write_fd, "wb") as fh:
                 fh.write(data)
@@ -494,8 +497,14 @@ class ContextResult:
     copies_kept: int
     min_clearance: float        # smallest clearance over the kept copies (inf if none)
     optimum_clearance: tuple[float, ...]
-    seconds: float
+    seconds: float              # wall-clock
+    cpu_seconds: float          # CPU time of this process and its RRT children
     obstacles: tuple[dict, ...] = ()   # the context's own field (scene "random")
+
+
+def _cpu_time() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def _sample_free(rng, robot: Robot, field: _Field, cfg: ExpertConfig, count: int = 256) -> np.ndarray:
@@ -523,7 +532,7 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
     a fresh `random_scene` for this context."""
     from .verify import CollisionChecker
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_time()
     ss = np.random.SeedSequence([int(seed), int(index)])
     scene_ss, ctx_ss, cma_ss, noise_ss, rrt_ss = ss.spawn(5)
     own = ()
@@ -539,7 +548,7 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
                min_clear=math.inf, opt_clear=()):
         return ContextResult(index, np.asarray(start, dtype=np.float32), np.asarray(goal, dtype=np.float32),
                              q, qd, qdd, optima, solved_by, tried, kept, float(min_clear), tuple(opt_clear),
-                             time.perf_counter() - t0, own)
+                             time.perf_counter() - t0, _cpu_time() - c0, own)
 
     ctx = _draw_context(np.random.default_rng(ctx_ss), robot, field, cfg)
     if ctx is None:
@@ -566,7 +575,7 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
         phases = (1.0 - cfg.seed_profile) * s_via + cfg.seed_profile * _phase_profile(s_via)
         means = []
         for k, rrt_seed in enumerate(rrt_ss.generate_state(cfg.rrt_seeds)):
-            path = _rrt_isolated(robot, obstacles, start, goal, cfg.rrt_time, int(rrt_seed))
+            path = _rrt_isolated(robot, obstacles, start, goal, cfg.rrt_time, int(rrt_seed), cfg.rrt_resolution)
             if path is not None:
                 means.append(resample_path(path, cfg.n_via, fractions=phases))
         candidates = _cmaes(problem, means, cfg.rrt_sigma0, cma_seeds[cfg.restarts:], cfg) if means else []
@@ -619,8 +628,41 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
 # The dataset
 # ---------------------------------------------------------------------------------------
 
+def _openblas_threads(count: int | None) -> int | None:
+    """Set the thread count of every OpenBLAS loaded in this process (numpy's, scipy's);
+    returns the previous count of the first one, None if none was found. One process per
+    core must not also run BLAS thread pools: oversubscribed, the 28 x 28 eigh of each
+    CMA-ES generation took 64 ms instead of 0.4 ms on this machine."""
+    import ctypes
+    import re
+
+    try:
+        with open("/proc/self/maps") as fh:
+            libs = sorted(set(re.findall(r"(/\S+openblas\S*\.so[.\d]*)", fh.read())))
+    except OSError:
+        return None
+    previous = None
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads", "openblas_set_num_threads64_",
+                     "openblas_set_num_threads"):
+            setter, getter = getattr(lib, name, None), getattr(lib, name.replace("_set_", "_get_"), None)
+            if setter is None:
+                continue
+            if getter is not None and previous is None:
+                previous = int(getter())
+            if count is not None:
+                setter(ctypes.c_int(int(count)))
+            break
+    return previous
+
+
 def _worker_init() -> None:
     torch.set_num_threads(1)
+    _openblas_threads(1)
 
 
 def _solve_task(task) -> ContextResult:
@@ -687,18 +729,25 @@ def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_con
         bar.update(1)
         bar.set_postfix(solved=f"{solved}/{len(results)}", traj=sum(r.copies_kept for r in results), refresh=False)
 
-    if workers == 1 and not ompl_rrt.rng_started():
+    if ompl_rrt.rng_started():
+        warnings.warn("this process has already drawn OMPL random numbers, so OMPL cannot be seeded: RRT-seeded "
+                      "contexts depend on that history (generate in a process that has not run OMPL)",
+                      RuntimeWarning, stacklevel=2)
+    if workers == 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
+        blas = _openblas_threads(1)
         try:
             for task in tasks:
                 collect(_solve_task(task))
         finally:
             torch.set_num_threads(threads)
+            if blas is not None:
+                _openblas_threads(blas)
     else:
-        # spawn: workers start with an untouched OMPL RNG (see _rrt_isolated) and no
-        # inherited torch thread pools
-        with mp.get_context("spawn").Pool(min(workers, max(contexts, 1)), initializer=_worker_init) as pool:
+        # forked workers inherit this process's OMPL RNG state: untouched, see _rrt_isolated
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        with mp.get_context(method).Pool(min(workers, max(contexts, 1)), initializer=_worker_init) as pool:
             for res in pool.imap(_solve_task, tasks, chunksize=1):
                 collect(res)
     bar.close()
@@ -725,6 +774,7 @@ def _assemble(robot: Robot, scene_name: str, results: list[ContextResult], per_c
     solved = sum(r.optima > 0 for r in results)
     by_rrt = sum(r.solved_by == "rrt" and r.optima > 0 for r in results)
     seconds = [r.seconds for r in results]
+    cpu = [r.cpu_seconds for r in results]
     clear = [r.min_clearance for r in kept]
     opt_clear = [c for r in results for c in r.optimum_clearance]
     metadata = {
@@ -753,7 +803,8 @@ def _assemble(robot: Robot, scene_name: str, results: list[ContextResult], per_c
                       "optimum_mean": float(np.mean(opt_clear)) if opt_clear else None,
                       "optimum_min": float(np.min(opt_clear)) if opt_clear else None},
         "timing": {"seconds": round(elapsed, 3), "workers": int(workers),
-                   "seconds_per_context_cpu": float(np.mean(seconds)) if seconds else None},
+                   "seconds_per_context": float(np.mean(seconds)) if seconds else None,
+                   "cpu_seconds_per_context": float(np.mean(cpu)) if cpu else None},
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "code_version": code_version(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -787,8 +838,9 @@ def summary(expert_set: ExpertSet) -> str:
         f"min {_fmt(clear.get('optimum_min'))}",
     ]
     if timing:
-        lines.append(f"  time: {timing.get('seconds')} s on {timing.get('workers')} workers, "
-                     f"{_fmt(timing.get('seconds_per_context_cpu'))} s per context per worker")
+        lines.append(f"  time: {timing.get('seconds')} s on {timing.get('workers')} workers; per context "
+                     f"{_fmt(timing.get('seconds_per_context'))} s wall in a worker, "
+                     f"{_fmt(timing.get('cpu_seconds_per_context'))} s CPU")
     if m.get("code_version"):
         lines.append(f"  code {m['code_version']}, created {m.get('created')}")
     return "\n".join(lines)
