@@ -149,7 +149,7 @@ class ExpertConfig:
     w_worst: float = 300.0         # deepest collision hinge value along the curve
     w_clearance: float = 30.0      # clearance hinge line integral (prefers clearance, never dominates)
     w_length: float = 1.0
-    w_smooth: float = 4e-3         # weight of the integral of |Q''|^2
+    w_smooth: float = 1e-2         # weight of the integral of |Q''|^2
     restarts: int = 4              # CMA-ES restarts from a straight line and random bends
     candidates: int = 64           # initial curves scored to pick the restarts' means
     bend: tuple[float, float] = (0.05, 0.7)  # lateral bend amplitude range (x |goal - start|)
