@@ -196,6 +196,7 @@ def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: Qui
     q = channels.q.double().clone()
     q[:, 0], q[:, -1] = torch.as_tensor(start), torch.as_tensor(goal)  # exact, not float32-rounded
     control = fit.fit(q, channels.qd.double(), channels.qdd.double())
+    control[:, 0], control[:, -1] = q[:, 0], q[:, -1]  # S(0), S(1) are these control points exactly
     head, tail = control[:, :3], control[:, -3:]
     lower = torch.as_tensor(robot.lower, dtype=torch.float32)
     upper = torch.as_tensor(robot.upper, dtype=torch.float32)

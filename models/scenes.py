@@ -171,16 +171,23 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
     """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).
 
     Negative inside an obstacle. +inf when there are no obstacles. Exact for spheres and
-    axis-aligned boxes (a test holds it to Coal).
+    axis-aligned boxes (a test holds it to Coal). Computed one axis at a time on contiguous
+    coordinates: broadcasting over a trailing axis of size d, or reading a transposed view,
+    made this 3-5x slower, and it sits in every guidance and polish step.
     """
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
+    axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
     if obstacles.sphere_radii.numel():
-        diff = points.unsqueeze(-2) - obstacles.sphere_centers  # (..., S, d)
-        d_sph = diff.norm(dim=-1) - obstacles.sphere_radii
+        centers = obstacles.sphere_centers
+        sq = sum((a - centers[:, i]).square() for i, a in enumerate(axes))  # (..., S)
+        d_sph = sq.clamp(min=1e-24).sqrt() - obstacles.sphere_radii
         best = torch.minimum(best, d_sph.min(dim=-1).values)
     if obstacles.box_centers.numel():
-        q = (points.unsqueeze(-2) - obstacles.box_centers).abs() - obstacles.box_half_sizes  # (..., B, d)
-        outside = q.clamp(min=0.0).norm(dim=-1)
-        inside = q.max(dim=-1).values.clamp(max=0.0)
+        centers, half = obstacles.box_centers, obstacles.box_half_sizes
+        q = [(a - centers[:, i]).abs() - half[:, i] for i, a in enumerate(axes)]  # (..., B) each
+        outside_sq = sum(qi.clamp(min=0.0).square() for qi in q)
+        inside = torch.stack(q).amax(dim=0).clamp(max=0.0)
+        # sqrt of a clamped square keeps the gradient finite at the surface and inside
+        outside = torch.where(outside_sq > 0, outside_sq.clamp(min=1e-24).sqrt(), torch.zeros_like(outside_sq))
         best = torch.minimum(best, (outside + inside).min(dim=-1).values)
     return best

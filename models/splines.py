@@ -34,6 +34,9 @@ def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
     values = spline(s)
     # extrapolate=False gives nan exactly at s=1 for some scipy versions: evaluate just inside
     values[-1] = spline(np.nextafter(1.0, 0.0))
+    if order == 0:
+        # clamped knots: S(0) and S(1) are exactly the first and last control points
+        values[0], values[-1] = np.eye(n_ctrl)[0], np.eye(n_ctrl)[-1]
     return values
 
 

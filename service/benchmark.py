@@ -121,7 +121,7 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
                     note="through HTTP, client wall time")
 
 
-def run_control(robot, obstacles, queries, polish_iterations: int) -> Row:
+def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) -> Row:
     """25 bent straight lines + the same polish, in-process (no network at all)."""
     fit = QuinticFit.build(64)
     checker = CollisionChecker(robot, obstacles)
@@ -130,7 +130,7 @@ def run_control(robot, obstacles, queries, polish_iterations: int) -> Row:
     successes, fractions, latencies, jerks = [], [], [], []
     for i, q in enumerate(queries):
         t = time.perf_counter()
-        channels = bent_lines(q.start, q.goal, BATCH, generator=np.random.default_rng(i))
+        channels = bent_lines(q.start, q.goal, BATCH, bend=bend, generator=np.random.default_rng(i))
         verified, _ = finish(robot, checker, channels, fit, obstacles_t, limits, q.start, q.goal, LENGTH,
                              PolishConfig(iterations=polish_iterations), None)
         latencies.append((time.perf_counter() - t) * 1e3)
@@ -139,7 +139,7 @@ def run_control(robot, obstacles, queries, polish_iterations: int) -> Row:
         fractions.append(len(valid) / BATCH)
         best = verified.trajectories[verified.order[0]]
         jerks.append(rms_jerk(best.t, best.qdd) if best.valid else np.nan)
-    return Row(robot.name, "", False, f"bent lines + polish {polish_iterations}", len(queries),
+    return Row(robot.name, "", False, f"bent lines (bend {bend}) + polish {polish_iterations}", len(queries),
                float(np.mean(successes)), float(np.mean(fractions)), float(np.percentile(latencies, 50)),
                float(np.percentile(latencies, 95)), float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
                "in-process, no network")
@@ -224,7 +224,8 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, {}, label_rec),
                    run_flowmp(client, robot, scene_name, extra_obstacles, qs[:paper_queries],
                               {"solver": "rk4", "steps": 30}, "FlowMP rk4-30 (paper)"),
-                   run_control(robot, obstacles, qs, int(rec.get("polish_iterations", 30))),
+                   *(run_control(robot, obstacles, qs, max(30, int(rec.get("polish_iterations", 30))), bend)
+                     for bend in (0.1, 0.3)),
                    *run_ompl(robot, obstacles, qs)]
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)

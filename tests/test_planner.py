@@ -1,0 +1,107 @@
+"""The planner pipeline without HTTP: statuses before sampling, return modes, exact
+endpoints, the no-network control through the same stages, runaway samples."""
+import numpy as np
+import pytest
+import torch
+
+from models.baselines.straight_lines import bent_lines
+from models.field.checkpoint import load_checkpoint
+from models.planner import PlanInputError, finish, plan, resolve_limits, sanitise
+from models.polish import PolishConfig
+from models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
+from models.robots import get_robot
+from models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
+from models.splines import QuinticFit
+from models.verify import CollisionChecker
+
+from .conftest import write_tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    return load_checkpoint(write_tiny_checkpoint(tmp_path_factory.mktemp("planner")))
+
+
+def request(**kw):
+    base = dict(robot="point_mass_2d", start=(-0.8, -0.8), goal=(0.8, 0.75), scene="simple2d", num_trajectories=6,
+                seed=3, steps=3)
+    return PlanRequest(**{**base, **kw})
+
+
+def test_statuses_are_answered_before_sampling(tiny_model):
+    scene = load_scene("simple2d")
+    inside = scene.obstacles[0].center
+    assert plan(tiny_model, request(start=tuple(inside))).status is PlanStatus.START_IN_COLLISION
+    assert plan(tiny_model, request(goal=tuple(inside))).status is PlanStatus.GOAL_IN_COLLISION
+    assert plan(tiny_model, request(start=(1.2, 0.0))).status is PlanStatus.START_OUT_OF_LIMITS
+    assert plan(tiny_model, request(goal=(0.0, -1.01))).status is PlanStatus.GOAL_OUT_OF_LIMITS
+    # a request obstacle counts like a scene obstacle
+    blocked = request(obstacles=(Sphere((-0.8, -0.8), 0.05),))
+    assert plan(tiny_model, blocked).status is PlanStatus.START_IN_COLLISION
+
+
+def test_return_modes_and_exact_endpoints(tiny_model):
+    everything = plan(tiny_model, request(return_mode=ReturnMode.ALL, polish_iterations=40))
+    assert everything.num_sampled == 6 and len(everything.trajectories) == 6
+    valid_flags = [t.valid for t in everything.trajectories]
+    assert valid_flags == sorted(valid_flags, reverse=True)  # valid ones ranked first
+    for t in everything.trajectories:
+        assert np.array_equal(t.q[0], [-0.8, -0.8]) and np.array_equal(t.q[-1], [0.8, 0.75])
+        assert np.allclose(t.qd[[0, -1]], 0, atol=1e-9) and np.allclose(t.qdd[[0, -1]], 0, atol=1e-6)
+        assert t.t[0] == 0 and np.isclose(t.t[-1], t.duration)
+    valid = plan(tiny_model, request(polish_iterations=40))
+    assert all(t.valid for t in valid.trajectories) and len(valid.trajectories) == valid.num_valid
+    best = plan(tiny_model, request(return_mode=ReturnMode.BEST, polish_iterations=40))
+    assert len(best.trajectories) == min(1, best.num_valid)
+    # same request + seed = same answer
+    again = plan(tiny_model, request(return_mode=ReturnMode.ALL, polish_iterations=40))
+    assert all(np.array_equal(a.q, b.q) for a, b in zip(everything.trajectories, again.trajectories))
+
+
+def test_requested_length_and_duration(tiny_model):
+    result = plan(tiny_model, request(length=200, duration=12.0, return_mode=ReturnMode.ALL))
+    assert all(t.q.shape == (200, 2) and t.duration == 12.0 for t in result.trajectories)
+
+
+def test_wrong_dimensions_are_input_errors(tiny_model):
+    with pytest.raises(PlanInputError) as err:
+        plan(tiny_model, request(start=(0.0, 0.0, 0.0)))
+    assert err.value.field == "start"
+    with pytest.raises(PlanInputError):
+        plan(tiny_model, request(scene="spheres3d"))
+    with pytest.raises(PlanInputError):
+        resolve_limits(get_robot("point_mass_2d"), Limits(max_velocity=(1.0,)))
+
+
+def test_control_lines_go_through_the_same_stages_and_polish_helps():
+    from models.queries import sample_queries
+
+    robot = get_robot("point_mass_2d")
+    scene = load_scene("dense2d")
+    query = sample_queries(robot, scene.obstacles, 1, seed=7)[0]
+    start, goal = query.start, query.goal
+    fit = QuinticFit.build(64)
+    checker = CollisionChecker(robot, scene.obstacles)
+    obstacles = ObstacleTensors.from_obstacles(scene.obstacles, 2)
+    limits = resolve_limits(robot, Limits())
+    counts = []
+    for iterations in (0, 60):
+        lines = bent_lines(start, goal, 16, generator=np.random.default_rng(0))
+        verified, _ = finish(robot, checker, lines, fit, obstacles, limits, start, goal, 64,
+                             PolishConfig(iterations=iterations), None)
+        counts.append(sum(t.valid for t in verified.trajectories))
+        for t in verified.trajectories:
+            if t.valid:  # the verdict agrees with the analytic distance on the returned waypoints
+                sdf = signed_distance(torch.as_tensor(t.q), obstacles.__class__.from_obstacles(scene.obstacles, 2, dtype=torch.float64))
+                assert float(sdf.min()) > robot.collision_radius
+    assert counts[1] > counts[0]
+
+
+def test_runaway_samples_are_replaced_by_the_straight_line():
+    robot = get_robot("point_mass_2d")
+    control = torch.zeros(3, 32, 2, dtype=torch.float64)
+    control[1, 10] = 1e9
+    control[2, 5] = float("nan")
+    out = sanitise(control, robot, np.array([-0.5, 0.0]), np.array([0.5, 0.0]))
+    assert torch.equal(out[0], control[0])
+    assert torch.isfinite(out).all() and out[1:, :, 0].abs().max() <= 0.5
