@@ -7,16 +7,14 @@ posterior field. t = 0 is noise, t = 1 a trajectory. The whole batch is one tens
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Callable
 
-import numpy as np
 import torch
 
 from .field.checkpoint import LoadedModel
 from .requests import Solver
 from .scenes import ObstacleTensors, signed_distance
-from .splines import QuinticFit, _basis, clamped_knots
+from .splines import smoothing_operators
 
 Field = Callable[[torch.Tensor, float], torch.Tensor]
 Projection = Callable[[torch.Tensor, float], torch.Tensor]
@@ -77,17 +75,6 @@ class GuidanceWeights:
     margin: float = 0.03
 
 
-@lru_cache(maxsize=8)
-def _smoothing_operators(horizon: int, n_ctrl: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares projection of a per-waypoint signal onto a coarse quintic spline, and
-    that spline's first and second phase derivatives, each (H, H). Guidance uses them so the
-    position gradient and the gradients applied to Q' and Q'' are one smooth, consistent field."""
-    knots = tuple(clamped_knots(n_ctrl))
-    b0, b1, b2 = (_basis(knots, horizon, k) for k in range(3))
-    pinv = np.linalg.pinv(b0)
-    return b0 @ pinv, b1 @ pinv, b2 @ pinv
-
-
 def inpaint_endpoints(x0: torch.Tensor, condition: Condition) -> Projection:
     """Projection setting waypoint 0 and H-1 to their values on the path at time t:
     positions (1 - t) e + t (start | goal), velocity and acceleration channels (1 - t) e."""
@@ -118,7 +105,7 @@ class PosteriorField:
         self.evaluations = 0
         horizon = model.horizon
         dtype = torch.float32
-        ops = _smoothing_operators(horizon)
+        ops = smoothing_operators(horizon, 16)
         self._smooth = [torch.as_tensor(o, dtype=dtype, device=model.device) for o in ops]
         self._guided = obstacles.count > 0 and weights.collision > 0 or weights.smoothness > 0 or weights.consistency > 0
 

@@ -91,6 +91,17 @@ class QuinticFit:
         return [torch.einsum("lc,ncd->nld", self.basis(length, k, control), control) for k in orders]
 
 
+@lru_cache(maxsize=16)
+def smoothing_operators(horizon: int, n_ctrl: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares projection (H, H) of a per-waypoint signal on a quintic spline with
+    `n_ctrl` clamped uniform control points, and that spline's first and second phase
+    derivatives: S0 @ y, S1 @ y, S2 @ y are one smooth curve and its derivatives."""
+    knots = tuple(clamped_knots(n_ctrl))
+    b0, b1, b2 = (_basis(knots, horizon, k) for k in range(3))
+    pinv = np.linalg.pinv(b0)
+    return b0 @ pinv, b1 @ pinv, b2 @ pinv
+
+
 # ---------------------------------------------------------------------------------------
 # Expert via-point splines
 # ---------------------------------------------------------------------------------------

@@ -66,7 +66,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     meta = data.metadata
     robot = get_robot(meta["robot"])
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
-                         base_channels=args.base_channels, validate_every=args.validate_every)
+                         base_channels=args.base_channels, validate_every=args.validate_every, output=args.output)
     prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, config)
     outcome = train_field(robot, prepared, get_path(args.path), config, horizon=data.q.shape[1],
                           progress=not args.quiet)
@@ -162,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--base-channels", type=int, default=24)
+    p.add_argument("--output", default="endpoint_spline", choices=("endpoint_spline", "velocity"),
+                   help="network parameterisation of the field (see models/field/network.py)")
     p.add_argument("--validate-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None)

@@ -37,7 +37,8 @@ def test_short_training_run_lowers_the_loss(tmp_path):
     path = get_path("linear")
     torch.manual_seed(0)
     from models.field.network import NetworkConfig, TemporalUNet
-    untrained = TemporalUNet(NetworkConfig(dof=2, horizon=32, base_channels=8))
+    untrained = TemporalUNet(NetworkConfig(dof=2, horizon=32, base_channels=8, output=config.output, spline_ctrl=16))
+    untrained.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
     g = torch.Generator().manual_seed(3)
     noise, t = torch.randn(data.val_x.shape, generator=g), torch.rand(len(data.val_x), generator=g)
     with torch.no_grad():
@@ -47,6 +48,13 @@ def test_short_training_run_lowers_the_loss(tmp_path):
         after = flow_matching_loss(outcome.network, path, data.val_x, data.val_c, noise=noise, t=t).sum().item()
     assert after < 0.7 * before
     assert set(outcome.metrics["val_loss"]) == {"position", "velocity", "acceleration"}
+    # the endpoint head makes every sample's Q' the phase derivative of its Q (normalised units)
+    with torch.no_grad():
+        x1 = outcome.network.predict_endpoint(data.val_x[:4], torch.full((4,), 0.3), data.val_c[:4])
+    h = x1.shape[-1]
+    fd = torch.gradient(x1[:, :2], spacing=1.0 / (h - 1), dim=-1)[0][..., 2:-2]
+    vs = torch.as_tensor(data.normalisation.velocity_scale, dtype=torch.float32)[None, :, None]
+    assert torch.allclose(fd / vs, x1[:, 2:4, 2:-2], atol=0.05 * float(x1[:, 2:4].abs().max()))
 
     card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
                                 {"robot": robot.name, "scene": None, "path": "linear",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -18,6 +19,12 @@ class NetworkConfig:
     embed_dim: int = 64
     kernel_size: int = 5
     groups: int = 8
+    # "velocity": the U-Net output is the field [u, v, w] itself. "endpoint_spline": the U-Net
+    # predicts the end point X1 as a quintic spline (positions through `spline_ctrl` control
+    # points, Q' and Q'' its phase derivatives) and the field is (X1_hat - X_t) / (1 - t),
+    # the paper's conditional fields; samples are smooth and consistent by construction.
+    output: str = "velocity"
+    spline_ctrl: int = 32
 
     @property
     def state_channels(self) -> int:
@@ -95,8 +102,38 @@ class TemporalUNet(nn.Module):
             ]))
             c = w
         self.out = nn.Sequential(ConvBlock(c, c, k, g), nn.Conv1d(c, config.state_channels, 1))
+        if config.output not in ("velocity", "endpoint_spline"):
+            raise ValueError(f"unknown network output {config.output!r}")
+        if config.output == "endpoint_spline":
+            from ..splines import smoothing_operators
+
+            ops = smoothing_operators(config.horizon, config.spline_ctrl)
+            self.register_buffer("spline_ops", torch.as_tensor(np.stack(ops), dtype=torch.float32))  # (3, H, H)
+            # channel scales of the normalisation (set by training, saved with the weights)
+            self.register_buffer("channel_scales", torch.ones(2, config.dof))
+
+    def set_channel_scales(self, velocity_scale, acceleration_scale) -> None:
+        if self.config.output == "endpoint_spline":
+            self.channel_scales.copy_(torch.as_tensor(np.stack([velocity_scale, acceleration_scale]),
+                                                      dtype=self.channel_scales.dtype))
+
+    #: the field is (X1_hat - X_t) / max(1 - t, this): exact up to t = 0.98, finite at t = 1
+    FLOW_TIME_FLOOR = 0.02
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if self.config.output == "velocity":
+            return self._unet(x, t, cond)
+        x1 = self.predict_endpoint(x, t, cond)
+        return (x1 - x) / (1.0 - t).clamp(min=self.FLOW_TIME_FLOOR)[:, None, None]
+
+    def predict_endpoint(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """X1_hat (B, 3d, H): positions projected on the spline basis, Q' and Q'' its derivatives."""
+        raw = self._unet(x, t, cond)[:, : self.config.dof]  # positions (B, d, H)
+        s0, s1, s2 = self.spline_ops
+        vs, acs = self.channel_scales[0][None, :, None], self.channel_scales[1][None, :, None]
+        return torch.cat([raw @ s0.T, raw @ s1.T / vs, raw @ s2.T / acs], dim=1)
+
+    def _unet(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         emb = self.time_embed(t) + self.cond_embed(cond)
         h = self.inp(x)
         skips = []

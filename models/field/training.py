@@ -17,6 +17,7 @@ from .network import NetworkConfig, TemporalUNet, parameter_count
 from .path import ProbabilityPath
 
 CHANNELS = ("position", "velocity", "acceleration")
+ENDPOINT_WEIGHT_FLOOR = 0.1
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,8 @@ class TrainConfig:
     seed: int = 0
     reverse_augment: bool = True
     base_channels: int = 24
+    channel_mults: tuple[int, ...] = (1, 2, 4)
+    output: str = "endpoint_spline"
 
 
 @dataclass(frozen=True)
@@ -94,7 +97,13 @@ def flow_matching_loss(network: TemporalUNet, path: ProbabilityPath, x1: torch.T
     if t is None:
         t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype)
     sample = path.sample(noise, x1, t)
-    err = (network(sample.x_t, sample.t, cond) - sample.target).pow(2)
+    if network.config.output == "endpoint_spline":
+        # ||f - (X1 - E)||^2 = ||X1_hat - X1||^2 / (1 - t)^2: the same loss, its weight capped
+        # near t = 1 where it would otherwise grow without bound
+        weight = (1.0 - sample.t).clamp(min=ENDPOINT_WEIGHT_FLOOR).pow(-2)[:, None, None]
+        err = (network.predict_endpoint(sample.x_t, sample.t, cond) - x1).pow(2) * weight
+    else:
+        err = (network(sample.x_t, sample.t, cond) - sample.target).pow(2)
     d = x1.shape[1] // 3
     return torch.stack([err[:, i * d:(i + 1) * d].mean() for i in range(3)])
 
@@ -110,8 +119,11 @@ def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config:
                 horizon: int, progress: bool = True) -> TrainingOutcome:
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
-    net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels)
+    net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels,
+                               channel_mults=tuple(config.channel_mults), output=config.output,
+                               spline_ctrl=min(32, horizon // 2))
     network = TemporalUNet(net_config)
+    network.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
     ema = copy.deepcopy(network).requires_grad_(False)
     optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate,
