@@ -20,8 +20,9 @@ from .robots import get_robot
 from .sampler import EVALUATIONS_PER_STEP
 from .scenes import load_scene, random_scene
 
-SOLVER_GRID = {Solver.EULER: (2, 4, 6, 8, 12, 16), Solver.MIDPOINT: (2, 3, 4, 6, 8), Solver.RK4: (1, 2, 3, 4)}
-POLISH_GRID = (0, 10, 20, 30, 60)
+# equal numbers of network evaluations across solvers: 4, 8, 16
+SOLVER_GRID = {Solver.EULER: (4, 8, 16), Solver.MIDPOINT: (2, 4, 8), Solver.RK4: (1, 2, 4)}
+POLISH_GRID = (0, 15, 30, 60)
 REFERENCE = (Solver.RK4, 30)
 
 

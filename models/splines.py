@@ -102,6 +102,20 @@ def smoothing_operators(horizon: int, n_ctrl: int) -> tuple[np.ndarray, np.ndarr
     return b0 @ pinv, b1 @ pinv, b2 @ pinv
 
 
+@lru_cache(maxsize=16)
+def rest_to_rest_projection(horizon: int, n_ctrl: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pieces of a least-squares fit of a rest-to-rest quintic to H samples.
+
+    With the first three control points at the start and the last three at the goal, a
+    clamped quintic starts and ends there at rest. Returns the basis (3, H, n) of S, S', S'';
+    the pseudo-inverse (n - 6, H) of the free columns; and the pinned columns' sums (H,)
+    for the start and for the goal."""
+    knots = tuple(clamped_knots(n_ctrl))
+    basis = np.stack([_basis(knots, horizon, k) for k in range(3)])
+    b0 = basis[0]
+    return basis, np.linalg.pinv(b0[:, 3:-3]), b0[:, :3].sum(axis=1), b0[:, -3:].sum(axis=1)
+
+
 # ---------------------------------------------------------------------------------------
 # Expert via-point splines
 # ---------------------------------------------------------------------------------------

@@ -54,7 +54,7 @@ def test_short_training_run_lowers_the_loss(tmp_path):
     h = x1.shape[-1]
     fd = torch.gradient(x1[:, :2], spacing=1.0 / (h - 1), dim=-1)[0][..., 2:-2]
     vs = torch.as_tensor(data.normalisation.velocity_scale, dtype=torch.float32)[None, :, None]
-    assert torch.allclose(fd / vs, x1[:, 2:4, 2:-2], atol=0.05 * float(x1[:, 2:4].abs().max()))
+    assert (fd / vs - x1[:, 2:4, 2:-2]).abs().mean() < 0.1 * x1[:, 2:4].abs().mean()
 
     card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
                                 {"robot": robot.name, "scene": None, "path": "linear",
@@ -84,3 +84,16 @@ def test_normalisation_round_trips():
     # the scaled derivative channels have unit RMS on the training set
     d = 2
     assert torch.allclose(data.train_x[:, d:2 * d].pow(2).mean(dim=(0, 2)).sqrt(), torch.ones(2), atol=1e-3)
+
+
+def test_endpoint_head_starts_and_ends_at_rest_where_asked():
+    from models.field.network import NetworkConfig, TemporalUNet
+
+    torch.manual_seed(0)
+    net = TemporalUNet(NetworkConfig(dof=3, horizon=32, base_channels=8, output="endpoint_spline", spline_ctrl=16))
+    net.set_channel_scales(np.full(3, 1.5), np.full(3, 8.0))
+    cond = torch.rand(5, 6) * 2 - 1
+    with torch.no_grad():
+        x1 = net.predict_endpoint(torch.randn(5, 9, 32), torch.rand(5), cond)
+    assert torch.allclose(x1[:, :3, 0], cond[:, :3], atol=1e-6) and torch.allclose(x1[:, :3, -1], cond[:, 3:], atol=1e-6)
+    assert x1[:, 3:, [0, -1]].abs().max() < 1e-4

@@ -105,10 +105,13 @@ class TemporalUNet(nn.Module):
         if config.output not in ("velocity", "endpoint_spline"):
             raise ValueError(f"unknown network output {config.output!r}")
         if config.output == "endpoint_spline":
-            from ..splines import smoothing_operators
+            from ..splines import rest_to_rest_projection
 
-            ops = smoothing_operators(config.horizon, config.spline_ctrl)
-            self.register_buffer("spline_ops", torch.as_tensor(np.stack(ops), dtype=torch.float32))  # (3, H, H)
+            basis, pinv_free, head, tail = rest_to_rest_projection(config.horizon, config.spline_ctrl)
+            as_f = lambda a: torch.as_tensor(a, dtype=torch.float32)
+            self.register_buffer("spline_basis", as_f(basis))  # (3, H, n): S, S', S'' per control point
+            self.register_buffer("spline_pinv_free", as_f(pinv_free))  # (n - 6, H)
+            self.register_buffer("spline_ends", as_f(np.stack([head, tail])))  # (2, H)
             # channel scales of the normalisation (set by training, saved with the weights)
             self.register_buffer("channel_scales", torch.ones(2, config.dof))
 
@@ -127,11 +130,18 @@ class TemporalUNet(nn.Module):
         return (x1 - x) / (1.0 - t).clamp(min=self.FLOW_TIME_FLOOR)[:, None, None]
 
     def predict_endpoint(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """X1_hat (B, 3d, H): positions projected on the spline basis, Q' and Q'' its derivatives."""
-        raw = self._unet(x, t, cond)[:, : self.config.dof]  # positions (B, d, H)
-        s0, s1, s2 = self.spline_ops
+        """X1_hat (B, 3d, H): a rest-to-rest quintic from the condition's start to its goal
+        (first and last three control points pinned there), its interior control points the
+        least-squares fit of the U-Net's position output; Q' and Q'' are its derivatives."""
+        d = self.config.dof
+        raw = self._unet(x, t, cond)[:, :d]  # positions (B, d, H)
+        start, goal = cond[:, :d, None], cond[:, d:, None]
+        fixed = start * self.spline_ends[0] + goal * self.spline_ends[1]  # pinned control points' part
+        free = (raw - fixed) @ self.spline_pinv_free.T  # (B, d, n - 6)
+        control = torch.cat([start.expand(-1, -1, 3), free, goal.expand(-1, -1, 3)], dim=-1)  # (B, d, n)
+        b0, b1, b2 = self.spline_basis
         vs, acs = self.channel_scales[0][None, :, None], self.channel_scales[1][None, :, None]
-        return torch.cat([raw @ s0.T, raw @ s1.T / vs, raw @ s2.T / acs], dim=1)
+        return torch.cat([control @ b0.T, control @ b1.T / vs, control @ b2.T / acs], dim=1)
 
     def _unet(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         emb = self.time_embed(t) + self.cond_embed(cond)
