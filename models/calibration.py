@@ -15,7 +15,7 @@ from tqdm import tqdm
 from .field.checkpoint import load_checkpoint
 from .planner import plan
 from .queries import sample_queries
-from .requests import PlanRequest, Solver
+from .requests import Guidance, PlanRequest, Solver
 from .robots import get_robot
 from .sampler import EVALUATIONS_PER_STEP
 from .scenes import load_scene, random_scene
@@ -23,6 +23,7 @@ from .scenes import load_scene, random_scene
 # equal numbers of network evaluations across solvers: 4, 8, 16
 SOLVER_GRID = {Solver.EULER: (4, 8, 16), Solver.MIDPOINT: (2, 4, 8), Solver.RK4: (1, 2, 4)}
 POLISH_GRID = (0, 15, 30, 60)
+GUIDANCE_GRID = (0.0, 0.5, 1.0, 2.0)
 REFERENCE = (Solver.RK4, 30)
 
 
@@ -74,22 +75,31 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     eligible = [r for r in rows[1:] if r["success"] >= reference["success"] - 0.01] or rows[:1]
     chosen = min(eligible, key=lambda r: (r["evaluations"], -r["success"], -r["fraction_valid"]))
     solver, steps = Solver(chosen["solver"]), chosen["steps"]
+    guidance_rows = []
+    for weight in tqdm(GUIDANCE_GRID, desc="guidance", disable=not progress):
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30,
+                    guidance=Guidance(collision=weight))
+        guidance_rows.append({"collision": weight, **r})
+    best_guidance = max(guidance_rows, key=lambda r: (r["success"], r["fraction_valid"]))
+    guidance = Guidance(collision=best_guidance["collision"])
     polish_rows = []
     for iterations in tqdm(POLISH_GRID, desc="polish", disable=not progress):
-        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations)
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations, guidance=guidance)
         polish_rows.append({"polish_iterations": iterations, **r})
     best_polish = max(r["success"] for r in polish_rows)
     polish_choice = min((r for r in polish_rows if r["success"] >= best_polish - 0.01),
                         key=lambda r: r["polish_iterations"])
     card["recommended"] = {
         "solver": solver.value, "steps": steps, "polish_iterations": polish_choice["polish_iterations"],
-        "guidance": card.get("recommended", {}).get("guidance", {"collision": 1.0, "start_fraction": 0.25}),
+        "guidance": {"collision": best_guidance["collision"], "start_fraction": 0.25},
         "chosen_by": (f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
-                      f"evaluations within 1 point of the success of 30 RK4 steps, then fewest polish iterations "
-                      f"within 1 point of the best"),
+                      f"evaluations within 1 point of the success of 30 RK4 steps, then the collision guidance "
+                      f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
+                      f"point of the best"),
         "solver_table": rows,
+        "guidance_table": guidance_rows,
         "polish_table": polish_rows,
     }
     Path(card_path).write_text(json.dumps(card, indent=1))
-    return {k: v for k, v in card["recommended"].items() if k not in ("solver_table", "polish_table")} | {
+    return {k: v for k, v in card["recommended"].items() if k not in ("solver_table", "polish_table", "guidance_table")} | {
         "reference_rk4_30": reference, "chosen_row": chosen, "polish_row": polish_choice}
