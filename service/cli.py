@@ -162,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--base-channels", type=int, default=24)
-    p.add_argument("--output", default="endpoint_spline", choices=("endpoint_spline", "velocity"),
+    p.add_argument("--output", default="velocity", choices=("endpoint_spline", "velocity"),
                    help="network parameterisation of the field (see models/field/network.py)")
     p.add_argument("--validate-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)

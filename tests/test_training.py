@@ -48,13 +48,6 @@ def test_short_training_run_lowers_the_loss(tmp_path):
         after = flow_matching_loss(outcome.network, path, data.val_x, data.val_c, noise=noise, t=t).sum().item()
     assert after < 0.7 * before
     assert set(outcome.metrics["val_loss"]) == {"position", "velocity", "acceleration"}
-    # the endpoint head makes every sample's Q' the phase derivative of its Q (normalised units)
-    with torch.no_grad():
-        x1 = outcome.network.predict_endpoint(data.val_x[:4], torch.full((4,), 0.3), data.val_c[:4])
-    h = x1.shape[-1]
-    fd = torch.gradient(x1[:, :2], spacing=1.0 / (h - 1), dim=-1)[0][..., 2:-2]
-    vs = torch.as_tensor(data.normalisation.velocity_scale, dtype=torch.float32)[None, :, None]
-    assert (fd / vs - x1[:, 2:4, 2:-2]).abs().mean() < 0.1 * x1[:, 2:4].abs().mean()
 
     card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
                                 {"robot": robot.name, "scene": None, "path": "linear",

@@ -34,7 +34,7 @@ class TrainConfig:
     reverse_augment: bool = True
     base_channels: int = 24
     channel_mults: tuple[int, ...] = (1, 2, 4)
-    output: str = "endpoint_spline"
+    output: str = "velocity"
 
 
 @dataclass(frozen=True)
@@ -99,9 +99,14 @@ def flow_matching_loss(network: TemporalUNet, path: ProbabilityPath, x1: torch.T
     sample = path.sample(noise, x1, t)
     if network.config.output == "endpoint_spline":
         # ||f - (X1 - E)||^2 = ||X1_hat - X1||^2 / (1 - t)^2: the same loss, its weight capped
-        # near t = 1 where it would otherwise grow without bound
+        # near t = 1 where it would otherwise grow without bound. Only the position channel is
+        # trained: X1_hat's Q' and Q'' are its phase derivatives, and their (much larger) errors
+        # otherwise drown the position error and train the head to draw flat curves.
         weight = (1.0 - sample.t).clamp(min=ENDPOINT_WEIGHT_FLOOR).pow(-2)[:, None, None]
         err = (network.predict_endpoint(sample.x_t, sample.t, cond) - x1).pow(2) * weight
+        d = x1.shape[1] // 3
+        per_channel = torch.stack([err[:, i * d:(i + 1) * d].mean() for i in range(3)])
+        return per_channel * torch.tensor([1.0, 0.0, 0.0]) + per_channel.detach() * torch.tensor([0.0, 1.0, 1.0])
     else:
         err = (network(sample.x_t, sample.t, cond) - sample.target).pow(2)
     d = x1.shape[1] // 3
