@@ -78,7 +78,8 @@ class Server:
         deadline = time.time() + 120
         while time.time() < deadline:
             try:
-                if httpx.get(self.url + "/health", timeout=2).status_code == 200:
+                health = httpx.get(self.url + "/health", timeout=2)
+                if health.status_code == 200 and health.json().get("ready", True):
                     return self
             except httpx.HTTPError:
                 pass
@@ -232,6 +233,7 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             rows.extend(new)
             _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
     _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
+    _flow_figures(out_dir, registry, [v[1] for v in variants if v[0] == "point_mass_2d"], seed)
     print((out_dir / "RESULTS.md").read_text())
     return 0
 
@@ -288,6 +290,12 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
             for t in sorted(table, key=lambda t: (t["evaluations"], t["solver"])):
                 lines.append(f"| {t['solver']} | {t['steps']} | {t['evaluations']} | {100 * t['success']:.0f}% | "
                              f"{t['fraction_valid']:.2f} | {t['latency_ms_p50']:.0f} |")
+        for key, label in (("guidance_table", "collision"), ("polish_table", "polish_iterations")):
+            extra = rec.get(key)
+            if extra:
+                lines += ["", f"| {label} | success | fraction valid | p50 ms |", "|---|---|---|---|"]
+                lines += [f"| {t[label]} | {100 * t['success']:.0f}% | {t['fraction_valid']:.2f} | "
+                          f"{t['latency_ms_p50']:.0f} |" for t in extra]
         lines.append("")
     (out_dir / "RESULTS.md").write_text("\n".join(lines) + "\n")
     _plot(out_dir, rows)
@@ -317,3 +325,14 @@ def _plot(out_dir: Path, rows: list[Row]):
     fig.tight_layout()
     fig.savefig(out_dir / "success_latency.png", dpi=110)
     plt.close(fig)
+
+
+def _flow_figures(out_dir: Path, registry: ModelRegistry, scenes: list[str], seed: int) -> None:
+    """The paper's Fig. 2/3 for our model: samples over flow time and the final profiles."""
+    from .figures import plot_flow
+
+    for scene_name in dict.fromkeys(scenes):
+        model = registry.select("point_mass_2d", scene_name)
+        scene = load_scene(scene_name)
+        (query,) = sample_queries(get_robot("point_mass_2d"), scene.obstacles, 1, seed=seed + 7)
+        plot_flow(model, scene, query.start.tolist(), query.goal.tolist(), out_dir / f"flow_{scene_name}.png", seed=seed)
