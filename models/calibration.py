@@ -60,6 +60,26 @@ def measure(model, requests: list[PlanRequest], **options) -> dict:
             "latency_ms_p50": float(np.median(latencies)), "latency_ms_mean": float(np.mean(latencies))}
 
 
+def choose_polish(polish_rows: list[dict]) -> dict:
+    """Fewest polish iterations within 1 point of the best success and 0.05 of the best
+    fraction valid (a request wants several valid trajectories, not just one)."""
+    best_success = max(r["success"] for r in polish_rows)
+    best_fraction = max(r["fraction_valid"] for r in polish_rows)
+    return min((r for r in polish_rows if r["success"] >= best_success - 0.01
+                and r["fraction_valid"] >= best_fraction - 0.05), key=lambda r: r["polish_iterations"])
+
+
+def rechoose_polish(card_path: Path) -> dict:
+    """Apply `choose_polish` to the polish table a card already holds (no new measurement)."""
+    card = json.loads(Path(card_path).read_text())
+    choice = choose_polish(card["recommended"]["polish_table"])
+    card["recommended"]["polish_iterations"] = choice["polish_iterations"]
+    if "0.05 of the best fraction valid" not in card["recommended"]["chosen_by"]:
+        card["recommended"]["chosen_by"] += " (polish re-chosen from the same table: also within 0.05 of the best fraction valid)"
+    Path(card_path).write_text(json.dumps(card, indent=1))
+    return choice
+
+
 def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progress: bool = True) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     model = load_checkpoint(card_path)
@@ -86,16 +106,14 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     for iterations in tqdm(POLISH_GRID, desc="polish", disable=not progress):
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations, guidance=guidance)
         polish_rows.append({"polish_iterations": iterations, **r})
-    best_polish = max(r["success"] for r in polish_rows)
-    polish_choice = min((r for r in polish_rows if r["success"] >= best_polish - 0.01),
-                        key=lambda r: r["polish_iterations"])
+    polish_choice = choose_polish(polish_rows)
     card["recommended"] = {
         "solver": solver.value, "steps": steps, "polish_iterations": polish_choice["polish_iterations"],
         "guidance": {"collision": best_guidance["collision"], "start_fraction": 0.25},
         "chosen_by": (f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
                       f"evaluations within 1 point of the success of 30 RK4 steps, then the collision guidance "
                       f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
-                      f"point of the best"),
+                      f"point of the best success and 0.05 of the best fraction valid"),
         "solver_table": rows,
         "guidance_table": guidance_rows,
         "polish_table": polish_rows,
