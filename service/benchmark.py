@@ -231,8 +231,8 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)
             rows.extend(new)
-            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
-    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started)
+            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries)
+    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries)
     _flow_figures(out_dir, registry, [v[1] for v in variants if v[0] == "point_mass_2d"], seed)
     print((out_dir / "RESULTS.md").read_text())
     return 0
@@ -257,7 +257,8 @@ def _merge_previous(out_dir: Path, rows: list[Row]) -> list[Row]:
     return merged
 
 
-def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float):
+def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float,
+           paper_queries: int | None = None):
     rows = _merge_previous(out_dir, rows)
     fields = list(Row.__dataclass_fields__)
     with open(out_dir / "results.csv", "w", newline="") as f:
@@ -265,7 +266,8 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
         w.writeheader()
         for r in rows:
             w.writerow({k: getattr(r, k) for k in fields})
-    command = "flowmp bench" + (" --quick" if quick else "") + (f" --queries {n}" if n not in (10, 100) else "")
+    command = ("flowmp bench" + (" --quick" if quick else "") + (f" --queries {n}" if n not in (10, 100) else "")
+               + (f" --paper-queries {paper_queries}" if paper_queries and paper_queries < n else ""))
     lines = ["# Benchmark results", "",
              f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
              f"Wall time of the run: {elapsed / 60:.1f} min.", "",
