@@ -31,11 +31,13 @@ class Settings(BaseSettings):
                                description="torch device; None: cuda if available, else cpu")
     max_body_bytes: int = Field(1_000_000, ge=1, description="larger request bodies get 413")
     max_concurrency: int = Field(2, ge=1, le=64, description="planner worker threads")
-    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: all cores")
+    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: cores / max_concurrency")
     warmup: bool = Field(True, description="run one tiny plan per model at start-up, before /plan opens")
 
     def resolved_torch_threads(self) -> int:
-        return self.torch_threads or available_cores()
+        # One intra-op thread per planner worker: on this 2-core CPU a plan took 123 ms (p50,
+        # simple2d, euler-4, in-process) with 1 torch thread and 160 ms with 2.
+        return self.torch_threads or max(1, available_cores() // self.max_concurrency)
 
 
 @lru_cache(maxsize=1)
