@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -253,13 +254,10 @@ def validate_request(model: LoadedModel, request: PlanRequest) -> Robot:
     return robot
 
 
-def _fit_for(model: LoadedModel) -> QuinticFit:
-    if model.horizon not in _FITS:
-        _FITS[model.horizon] = QuinticFit.build(model.horizon)
-    return _FITS[model.horizon]
-
-
-_FITS: dict[int, QuinticFit] = {}
+@lru_cache(maxsize=8)
+def fit_for_horizon(horizon: int) -> QuinticFit:
+    """One fit operator per horizon, built once (QuinticFit is immutable)."""
+    return QuinticFit.build(horizon)
 
 
 def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
@@ -290,7 +288,7 @@ def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
     t_sampled = time.perf_counter()
     if deadline is not None and t_sampled > deadline:
         return _empty_result(PlanStatus.TIMED_OUT, model, started)
-    verified, stage_ms = finish(robot, checker, channels, _fit_for(model), obstacles_t, limits, start, goal,
+    verified, stage_ms = finish(robot, checker, channels, fit_for_horizon(model.horizon), obstacles_t, limits, start, goal,
                                 request.length, PolishConfig(iterations=polish_iterations), request.duration)
     if deadline is not None and time.perf_counter() > deadline:
         return _empty_result(PlanStatus.TIMED_OUT, model, started)

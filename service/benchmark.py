@@ -23,15 +23,14 @@ import torch
 from tqdm import tqdm
 
 from models.baselines.ompl_rrt import plan_rrt_connect, resample_path
-from models.baselines.straight_lines import bent_lines
-from models.planner import DynamicLimits, finish, resolve_limits
-from models.polish import PolishConfig
+from models.baselines.interface import BaselineQuery, BentLines, run_sampler
+from models.planner import DynamicLimits, resolve_limits
 from models.queries import sample_queries
 from models.registry import ModelRegistry
 from models.requests import Limits
 from models.robots import get_robot
-from models.scenes import ObstacleTensors, load_scene
-from models.splines import QuinticFit, minimum_duration, via_point_operators
+from models.scenes import load_scene
+from models.splines import minimum_duration, via_point_operators
 from models.verify import CollisionChecker
 
 VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
@@ -124,26 +123,19 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
 
 def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) -> Row:
     """25 bent straight lines + the same polish, in-process (no network at all)."""
-    fit = QuinticFit.build(64)
-    checker = CollisionChecker(robot, obstacles)
-    obstacles_t = ObstacleTensors.from_obstacles(obstacles, robot.dof)
-    limits = resolve_limits(robot, Limits())
+    sampler = BentLines(bend=bend)
     successes, fractions, latencies, jerks = [], [], [], []
     for i, q in enumerate(queries):
-        t = time.perf_counter()
-        channels = bent_lines(q.start, q.goal, BATCH, bend=bend, generator=np.random.default_rng(i))
-        verified, _ = finish(robot, checker, channels, fit, obstacles_t, limits, q.start, q.goal, LENGTH,
-                             PolishConfig(iterations=polish_iterations), None)
-        latencies.append((time.perf_counter() - t) * 1e3)
+        query = BaselineQuery(robot, q.start, q.goal, tuple(obstacles), batch=BATCH, horizon=64, seed=i)
+        verified, timing = run_sampler(sampler, query, polish_iterations, LENGTH)
+        latencies.append(timing["total"])
         valid = [tr for tr in verified.trajectories if tr.valid]
         successes.append(bool(valid))
         fractions.append(len(valid) / BATCH)
         best = verified.trajectories[verified.order[0]]
         jerks.append(rms_jerk(best.t, best.qdd) if best.valid else np.nan)
-    return Row(robot.name, "", False, f"bent lines (bend {bend}) + polish {polish_iterations}", len(queries),
-               float(np.mean(successes)), float(np.mean(fractions)), float(np.percentile(latencies, 50)),
-               float(np.percentile(latencies, 95)), float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
-               "in-process, no network")
+    return _summary(robot.name, "", False, f"bent lines (bend {bend}) + polish {polish_iterations}", successes,
+                    fractions, latencies, jerks, note="in-process, no network")
 
 
 def smooth_path(robot, path: np.ndarray, limits: DynamicLimits, n_via: int = 12):

@@ -12,6 +12,7 @@ from models.field.checkpoint import LoadedModel
 from models.planner import plan
 from models.requests import PlanRequest, ReturnMode, Solver
 from models.sampler import Condition, GuidanceWeights, PosteriorField, inpaint_endpoints, integrate
+from models.robots import get_robot
 from models.scenes import Box, Scene, Sphere
 
 
@@ -50,7 +51,7 @@ def flow_snapshots(model: LoadedModel, scene: Scene, start, goal, batch: int = 2
                 snapshots[w] = norm.decode(x)[0].numpy()
         return x
 
-    field = PosteriorField(model, cond, scene.tensors(), 0.01, weights)
+    field = PosteriorField(model, cond, scene.tensors(), get_robot(model.robot).collision_radius, weights)
     integrate(field, project(x0, 0.0), steps, solver, record)
     return snapshots
 

@@ -9,17 +9,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..planner import Channels, Verified, finish, resolve_limits
+from ..planner import Channels, Verified, finish, fit_for_horizon, resolve_limits
 from ..polish import PolishConfig
 from ..requests import Limits
 from ..robots import Robot
 from ..scenes import Obstacle, ObstacleTensors
-from ..splines import QuinticFit
 from ..verify import CollisionChecker
 from .straight_lines import bent_lines
 
@@ -75,12 +73,6 @@ class BentLines(TrajectorySampler):
         channels = bent_lines(query.start, query.goal, query.batch, query.horizon, self.n_via, self.bend,
                               np.random.default_rng(query.seed))
         return rest_to_rest(channels, query.start, query.goal)  # the spline's ends are exact only to ~1e-14
-
-
-@lru_cache(maxsize=8)
-def fit_for_horizon(horizon: int) -> QuinticFit:
-    """One fit operator per horizon, built once (QuinticFit is immutable)."""
-    return QuinticFit.build(horizon)
 
 
 def run_sampler(sampler: TrajectorySampler, query: BaselineQuery, polish_iterations: int, length: int,
