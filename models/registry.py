@@ -42,11 +42,18 @@ class ModelRegistry:
     @staticmethod
     def from_directory(directory: Path | None = None, device: str | torch.device | None = None) -> "ModelRegistry":
         """Load every `<id>.json` card (with its weights) in `directory`. Broken checkpoints are
-        collected in `errors` so the service can report itself degraded instead of hiding them."""
+        collected in `errors` so the service can report itself degraded instead of hiding them.
+        Cards of other objectives (the diffusion baseline's "ddpm") are not planners: skipped."""
         directory = Path(directory) if directory is not None else shipped_checkpoint_dir()
         device = torch.device(device) if device is not None else default_device()
         models, errors = {}, []
         for card in sorted(directory.glob("*.json")):
+            try:
+                objective = json.loads(card.read_text()).get("objective", "flow_matching")
+            except (OSError, ValueError):
+                objective = "flow_matching"  # unreadable: load_checkpoint reports it
+            if objective != "flow_matching":
+                continue
             try:
                 model = load_checkpoint(card, device)
                 models[model.id] = model

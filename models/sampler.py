@@ -12,6 +12,7 @@ from typing import Callable
 import torch
 
 from .field.checkpoint import LoadedModel
+from .field.path import LinearPath, ProbabilityPath, get_path
 from .requests import Solver
 from .scenes import ObstacleTensors, signed_distance
 from .splines import smoothing_operators
@@ -75,16 +76,21 @@ class GuidanceWeights:
     margin: float = 0.03
 
 
-def inpaint_endpoints(x0: torch.Tensor, condition: Condition) -> Projection:
-    """Projection setting waypoint 0 and H-1 to their values on the path at time t:
-    positions (1 - t) e + t (start | goal), velocity and acceleration channels (1 - t) e."""
+def inpaint_endpoints(x0: torch.Tensor, condition: Condition, path: ProbabilityPath | None = None) -> Projection:
+    """Projection setting waypoint 0 and H-1 of every state channel to their values on the
+    path at time t for the endpoint data (start | goal, Q' = Q'' = 0); `x0` is the noise
+    (B, 3d, H). Linear path: positions (1 - t) e + t (start | goal), Q' and Q'' (1 - t) e."""
+    path = path or LinearPath()
     d = condition.start.shape[0]
+    noise_ends = x0[:, :3 * d][:, :, [0, -1]]
+    data_ends = torch.zeros_like(noise_ends)
+    data_ends[:, :d, 0] = condition.start
+    data_ends[:, :d, 1] = condition.goal
 
     def project(x: torch.Tensor, t: float) -> torch.Tensor:
         x = x.clone()
-        x[:, :, [0, -1]] = (1.0 - t) * x0[:, :, [0, -1]]
-        x[:, :d, 0] += t * condition.start
-        x[:, :d, -1] += t * condition.goal
+        tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
+        x[:, :, [0, -1]] = path.interpolant(noise_ends, data_ends, tt)
         return x
 
     return project
@@ -93,11 +99,16 @@ def inpaint_endpoints(x0: torch.Tensor, condition: Condition) -> Projection:
 class PosteriorField:
     """F(X, t) = prior * f_theta(X, t, c) - sum_j lambda_j grad C_j(X1_hat),
     X1_hat = X + (1 - t) f_theta: costs are evaluated on the one-step estimate of the end
-    point and the gradient is applied to X (no back-propagation through the network)."""
+    point and the gradient is applied to X (no back-propagation through the network).
+
+    For a higher-order path F is the derivative of the whole state (the path's flow-time ODE)
+    and the gradient is applied to the derivative of [Q, Q', Q''], so lambda keeps its meaning
+    (a speed in normalised units per unit of flow time)."""
 
     def __init__(self, model: LoadedModel, condition: Condition, obstacles: ObstacleTensors,
                  collision_radius: float, weights: GuidanceWeights):
         self.model = model
+        self.path = get_path(model.path)
         self.cond = condition.tensor
         self.obstacles = obstacles
         self.radius = collision_radius
@@ -118,9 +129,13 @@ class PosteriorField:
     def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
         f = self.prior(x, t)
         w = self.weights
-        out = w.prior * f
+        out = w.prior * self.path.state_derivative(x, f)
         if self._guided and t >= w.start_fraction - 1e-9:
-            out = out - self.cost_gradient(x + (1.0 - t) * f)
+            grad = self.cost_gradient(self.path.endpoint_estimate(x, f, t))
+            if self.path.order == 1:
+                out = out - grad
+            else:
+                out = torch.cat([out[:, :grad.shape[1]] - grad, out[:, grad.shape[1]:]], dim=1)
         return out
 
     def cost_gradient(self, x1: torch.Tensor) -> torch.Tensor:
@@ -164,8 +179,8 @@ def sample_trajectories(model: LoadedModel, start_n: torch.Tensor, goal_n: torch
     number of network evaluations."""
     d = start_n.shape[0]
     condition = Condition(start_n, goal_n, batch)
-    x0 = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
-    project = inpaint_endpoints(x0, condition)
+    noise = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
     field = PosteriorField(model, condition, obstacles, collision_radius, weights)
-    x1 = integrate(field, project(x0, 0.0), steps, solver, project)
-    return x1, field.evaluations
+    project = inpaint_endpoints(noise, condition, field.path)
+    x1 = integrate(field, project(field.path.initial_state(noise), 0.0), steps, solver, project)
+    return x1[:, :3 * d], field.evaluations

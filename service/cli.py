@@ -68,15 +68,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                          base_channels=args.base_channels, validate_every=args.validate_every, output=args.output)
     prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, config)
-    outcome = train_field(robot, prepared, get_path(args.path), config, horizon=data.q.shape[1],
-                          progress=not args.quiet)
+    objective_fields = {"path": args.path, "objective": "flow_matching"}
+    if args.objective == "ddpm":
+        from models.baselines.diffusion import DDPMSchedule, ddpm_card_fields, train_ddpm
+
+        schedule = DDPMSchedule()
+        outcome = train_ddpm(robot, prepared, config, horizon=data.q.shape[1], progress=not args.quiet,
+                             schedule=schedule)
+        objective_fields = ddpm_card_fields(schedule)
+    else:
+        outcome = train_field(robot, prepared, get_path(args.path), config, horizon=data.q.shape[1],
+                              progress=not args.quiet)
     scene = meta.get("scene")
     model_id = args.id or f"{robot.name}-{scene}"
     card = {
         "robot": robot.name,
         "scene": scene,
-        "path": args.path,
-        "objective": "flow_matching",
+        **objective_fields,
         "normalisation": outcome.normalisation.to_dict(),
         "dataset": {"file": Path(args.dataset).name, "sha256": file_sha256(Path(args.dataset)),
                     **{k: meta.get(k) for k in ("trajectories", "contexts", "contexts_solved", "per_context", "seed",
@@ -157,7 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True)
     p.add_argument("--out", default="models/checkpoints")
     p.add_argument("--id", default=None)
-    p.add_argument("--path", default="linear")
+    p.add_argument("--path", default="linear", choices=("linear", "quadratic", "cubic"),
+                   help="probability path of the position channel (DESIGN 2.3)")
+    p.add_argument("--objective", default="flow_matching", choices=("flow_matching", "ddpm"),
+                   help="flow_matching: the motion field; ddpm: the MPD-style diffusion baseline (epsilon "
+                        "prediction, 25 steps, exponential betas); its card is skipped by the service")
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--lr", type=float, default=3e-4)

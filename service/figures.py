@@ -39,20 +39,22 @@ def flow_snapshots(model: LoadedModel, scene: Scene, start, goal, batch: int = 2
     as_t = lambda v: torch.as_tensor(v, dtype=torch.float32)
     cond = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
     g = torch.Generator().manual_seed(seed)
-    x0 = torch.randn((batch, 3 * len(start), model.horizon), generator=g)
-    project = inpaint_endpoints(x0, cond)
-    snapshots = {0.0: norm.decode(project(x0, 0.0))[0].numpy()}
+    noise = torch.randn((batch, 3 * len(start), model.horizon), generator=g)
+    field = PosteriorField(model, cond, scene.tensors(), get_robot(model.robot).collision_radius, weights)
+    project = inpaint_endpoints(noise, cond, field.path)
+    x0 = project(field.path.initial_state(noise), 0.0)
+    d3 = 3 * len(start)
+    snapshots = {0.0: norm.decode(x0[:, :d3])[0].numpy()}
     wanted = sorted(t for t in times if t > 0)
 
     def record(x, t):
         x = project(x, t)
         for w in wanted:
             if abs(t - w) < 0.5 / steps and w not in snapshots:
-                snapshots[w] = norm.decode(x)[0].numpy()
+                snapshots[w] = norm.decode(x[:, :d3])[0].numpy()
         return x
 
-    field = PosteriorField(model, cond, scene.tensors(), get_robot(model.robot).collision_radius, weights)
-    integrate(field, project(x0, 0.0), steps, solver, record)
+    integrate(field, x0, steps, solver, record)
     return snapshots
 
 

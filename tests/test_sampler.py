@@ -45,3 +45,57 @@ def test_projection_runs_after_every_step_and_counts():
     integrate(lambda x, t: x, torch.zeros(1), 5, Solver.MIDPOINT, project=lambda x, t: calls.append(t) or x)
     assert calls == pytest.approx([0.2, 0.4, 0.6, 0.8, 1.0])
     assert EVALUATIONS_PER_STEP[Solver.RK4] == 4
+
+
+@pytest.mark.parametrize("name", ["linear", "quadratic", "cubic"])
+def test_every_path_state_derivative_is_the_time_derivative_of_its_interpolant(name):
+    # The flow-time ODE the sampler integrates (state derivative built from the target field)
+    # reproduces the path: d/dt interpolant == state_derivative(interpolant, target).
+    path = get_path(name)
+    g = torch.Generator().manual_seed(1)
+    noise, data = torch.randn(4, 6, 32, generator=g, dtype=torch.float64), torch.randn(4, 6, 32, generator=g, dtype=torch.float64)
+    t = torch.rand(4, generator=g, dtype=torch.float64) * 0.98 + 0.01
+    h = 1e-6
+    fd = (path.interpolant(noise, data, t + h) - path.interpolant(noise, data, t - h)) / (2 * h)
+    sample = path.sample(noise, data, t)
+    assert sample.x_t.shape == (4, 6 + path.extra_channels(2), 32)
+    derivative = torch.stack([path.state_derivative(sample.x_t[i:i + 1], sample.target[i:i + 1])[0] for i in range(4)])
+    assert torch.allclose(fd, derivative, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["quadratic", "cubic"])
+def test_higher_order_paths_start_at_the_noise_and_end_at_the_data(name):
+    path = get_path(name)
+    noise, data = torch.randn(2, 6, 16, dtype=torch.float64), torch.randn(2, 6, 16, dtype=torch.float64)
+    zero, one = torch.zeros(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64)
+    assert torch.allclose(path.interpolant(noise, data, zero), path.initial_state(noise))
+    assert torch.allclose(path.interpolant(noise, data, one)[:, :6], data)
+    # the paper's closed forms for the position channel
+    t = torch.full((2,), 0.3, dtype=torch.float64)
+    e, e1, e2, q1 = noise[:, :2], noise[:, 2:4], noise[:, 4:], data[:, :2]
+    tt = 0.3
+    expected = {"quadratic": (1 - tt**2) * e + (tt - tt**2) * e1 + tt**2 * q1,
+                "cubic": (1 - tt**3) * e + (tt - tt**3) * e1 + (tt**2 - tt**3) / 2 * e2 + tt**3 * q1}[name]
+    assert torch.allclose(path.interpolant(noise, data, t)[:, :2], expected)
+
+
+@pytest.mark.parametrize("name,solver", [("linear", Solver.EULER), ("linear", Solver.MIDPOINT), ("linear", Solver.RK4),
+                                         ("quadratic", Solver.MIDPOINT), ("quadratic", Solver.RK4), ("cubic", Solver.RK4)])
+def test_integrating_the_conditional_field_of_each_path_reaches_the_data(name, solver):
+    # The exact conditional field (the target for fixed noise and data) is constant in t, so
+    # the state is a polynomial of degree `order` in t: a solver of at least that order
+    # lands exactly on the data.
+    path = get_path(name)
+    noise, data = torch.randn(3, 6, 16, dtype=torch.float64), torch.randn(3, 6, 16, dtype=torch.float64)
+    target = path.target(noise, data, torch.zeros(3, dtype=torch.float64))
+    x1 = integrate(lambda x, t: path.state_derivative(x, target), path.initial_state(noise), 6, solver)
+    assert torch.allclose(x1[:, :6], data, atol=1e-10)
+
+
+@pytest.mark.parametrize("name", ["linear", "quadratic", "cubic"])
+def test_endpoint_estimate_is_exact_along_the_path(name):
+    path = get_path(name)
+    noise, data = torch.randn(2, 6, 16, dtype=torch.float64), torch.randn(2, 6, 16, dtype=torch.float64)
+    t = 0.4
+    x_t = path.interpolant(noise, data, torch.full((2,), t, dtype=torch.float64))
+    assert torch.allclose(path.endpoint_estimate(x_t, path.target(noise, data, None), t), data, atol=1e-12)

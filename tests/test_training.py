@@ -90,3 +90,69 @@ def test_endpoint_head_starts_and_ends_at_rest_where_asked():
         x1 = net.predict_endpoint(torch.randn(5, 9, 32), torch.rand(5), cond)
     assert torch.allclose(x1[:, :3, 0], cond[:, :3], atol=1e-6) and torch.allclose(x1[:, :3, -1], cond[:, 3:], atol=1e-6)
     assert x1[:, 3:, [0, -1]].abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("path_name", ["quadratic", "cubic"])
+def test_higher_order_path_trains_saves_and_plans(tmp_path, path_name):
+    """A tiny model on a higher-order path: its loss falls, its checkpoint round-trips, and
+    the planner samples it through the path's flow-time ODE to trajectories that start and
+    end where asked."""
+    from models.planner import plan
+    from models.requests import PlanRequest, ReturnMode, Solver
+
+    robot = get_robot("point_mass_2d")
+    q, qd, qdd, ctx = tiny_expert_arrays()
+    config = TrainConfig(steps=80, batch_size=32, learning_rate=2e-3, validate_every=40, base_channels=8,
+                         validation_fraction=0.2)
+    data = prepare_data(robot, q, qd, qdd, ctx, config)
+    path = get_path(path_name)
+    outcome = train_field(robot, data, path, config, horizon=32, progress=False)
+    history = outcome.metrics["history"]
+    assert sum(history[-1]["val"].values()) < sum(history[0]["val"].values())
+    assert outcome.network.config.extra_input_channels == path.extra_channels(2) > 0
+    card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
+                                {"robot": robot.name, "scene": None, "path": path_name,
+                                 "normalisation": outcome.normalisation.to_dict(), "training": outcome.metrics})
+    model = load_checkpoint(card_path)
+    assert model.path == path_name
+    result = plan(model, PlanRequest(robot=robot.name, start=(-0.5, -0.5), goal=(0.5, 0.4), num_trajectories=4,
+                                     length=40, steps=4, solver=Solver.RK4, polish_iterations=0, seed=0,
+                                     return_mode=ReturnMode.ALL))
+    assert len(result.trajectories) == 4
+    for traj in result.trajectories:
+        assert traj.q.shape == (40, 2)
+        assert np.allclose(traj.q[0], (-0.5, -0.5)) and np.allclose(traj.q[-1], (0.5, 0.4))
+
+
+def test_registry_skips_cards_of_other_objectives(tmp_path):
+    from models.registry import ModelRegistry
+
+    robot = get_robot("point_mass_2d")
+    q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
+    config = TrainConfig(steps=2, batch_size=8, validate_every=1, base_channels=8, validation_fraction=0.0)
+    data = prepare_data(robot, q, qd, qdd, ctx, config)
+    outcome = train_field(robot, data, get_path("linear"), config, horizon=32, progress=False)
+    card = {"robot": robot.name, "scene": None, "normalisation": outcome.normalisation.to_dict()}
+    save_checkpoint(tmp_path, "flow", outcome.network, card | {"objective": "flow_matching", "path": "linear"})
+    save_checkpoint(tmp_path, "diffusion", outcome.network, card | {"objective": "ddpm", "path": "ddpm"})
+    registry = ModelRegistry.from_directory(tmp_path, "cpu")
+    assert set(registry.models) == {"flow"} and not registry.errors
+
+
+@pytest.mark.parametrize("extra,objective,path_name", [([], "ddpm", "ddpm"), (["--path", "cubic"], "flow_matching", "cubic")])
+def test_cli_train_writes_a_card_for_each_objective_and_path(tmp_path, extra, objective, path_name):
+    from models.experts import ExpertSet
+    from service.cli import main
+
+    q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=8, per_context=2)
+    dataset = tmp_path / "tiny.npz"
+    ExpertSet(q, qd, qdd, q[:, 0].copy(), q[:, -1].copy(), ctx,
+              {"robot": "point_mass_2d", "scene": "simple2d", "horizon": 32}).save(dataset)
+    objective_args = ["--objective", "ddpm"] if objective == "ddpm" else []
+    assert main(["train", "--dataset", str(dataset), "--out", str(tmp_path), "--id", "m", "--steps", "3",
+                 "--batch-size", "8", "--base-channels", "8", "--validate-every", "3", "--quiet",
+                 *objective_args, *extra]) == 0
+    card = json.loads((tmp_path / "m.json").read_text())
+    assert card["objective"] == objective and card["path"] == path_name
+    model = load_checkpoint(tmp_path / "m.json")
+    assert model.network.config.extra_input_channels == (4 if path_name == "cubic" else 0)

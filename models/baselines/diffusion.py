@@ -122,6 +122,10 @@ class DDPMPath:
 
     schedule: DDPMSchedule = field(default_factory=DDPMSchedule)
     name: ClassVar[str] = OBJECTIVE
+    order: ClassVar[int] = 1
+
+    def extra_channels(self, dof: int) -> int:
+        return 0
 
     def level(self, t: torch.Tensor) -> torch.Tensor:
         return (t * self.schedule.steps).long().clamp(0, self.schedule.steps - 1)

@@ -86,6 +86,10 @@ class LoadedModel:
         return int(self.card["network"]["horizon"])
 
     @property
+    def path(self) -> str:
+        return self.card.get("path", "linear")
+
+    @property
     def recommended(self) -> dict:
         return self.card.get("recommended", {})
 

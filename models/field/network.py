@@ -25,6 +25,9 @@ class NetworkConfig:
     # the paper's conditional fields; samples are smooth and consistent by construction.
     output: str = "velocity"
     spline_ctrl: int = 32
+    # flow-time derivative channels of a higher-order path (models.field.path), fed to the
+    # network after [Q, Q', Q'']; the output stays the 3d field
+    extra_input_channels: int = 0
 
     @property
     def state_channels(self) -> int:
@@ -73,7 +76,7 @@ class ResidualBlock(nn.Module):
 
 
 class TemporalUNet(nn.Module):
-    """f_theta(X_t, t, c): X_t (B, 3d, H), t (B,), c = normalised [start, goal] (B, 2d) -> (B, 3d, H)."""
+    """f_theta(X_t, t, c): X_t (B, 3d + extra, H), t (B,), c = normalised [start, goal] (B, 2d) -> (B, 3d, H)."""
 
     def __init__(self, config: NetworkConfig):
         super().__init__()
@@ -83,7 +86,7 @@ class TemporalUNet(nn.Module):
         self.cond_embed = nn.Sequential(nn.Linear(2 * config.dof, 2 * e), nn.Mish(), nn.Linear(2 * e, e))
         widths = [config.base_channels * m for m in config.channel_mults]
         k, g = config.kernel_size, config.groups
-        self.inp = nn.Conv1d(config.state_channels, widths[0], k, padding=k // 2)
+        self.inp = nn.Conv1d(config.state_channels + config.extra_input_channels, widths[0], k, padding=k // 2)
         self.down = nn.ModuleList()
         c = widths[0]
         for i, w in enumerate(widths):
@@ -104,6 +107,8 @@ class TemporalUNet(nn.Module):
         self.out = nn.Sequential(ConvBlock(c, c, k, g), nn.Conv1d(c, config.state_channels, 1))
         if config.output not in ("velocity", "endpoint_spline"):
             raise ValueError(f"unknown network output {config.output!r}")
+        if config.output == "endpoint_spline" and config.extra_input_channels:
+            raise ValueError("the endpoint_spline output works with the linear path only")
         if config.output == "endpoint_spline":
             from ..splines import rest_to_rest_projection
 

@@ -126,7 +126,7 @@ def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config:
     generator = torch.Generator().manual_seed(config.seed)
     net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels,
                                channel_mults=tuple(config.channel_mults), output=config.output,
-                               spline_ctrl=min(32, horizon // 2))
+                               spline_ctrl=min(32, horizon // 2), extra_input_channels=path.extra_channels(robot.dof))
     network = TemporalUNet(net_config)
     network.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
     ema = copy.deepcopy(network).requires_grad_(False)
