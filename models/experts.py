@@ -116,6 +116,25 @@ class ExpertSet:
         return ExpertSet(q=self.q[:, ::-1].copy(), qd=-self.qd[:, ::-1].copy(), qdd=self.qdd[:, ::-1].copy(),
                          start=self.goal.copy(), goal=self.start.copy(), context=self.context.copy(), metadata=meta)
 
+    def at_horizon(self, horizon: int) -> "ExpertSet":
+        """The same splines sampled at `horizon` waypoints. Every expert is the interpolating
+        quintic through its (n_via + 2) via-points, so the via-points are recovered exactly by
+        least squares from the stored samples and re-evaluated (DESIGN 2.2)."""
+        if horizon == self.horizon:
+            return self
+        n_via = int(self.metadata.get("n_via", 0))
+        if n_via < 1 or n_via + 2 > self.horizon:
+            raise ValueError(f"cannot resample: the dataset's metadata has no usable n_via ({n_via})")
+        d0, _, _ = via_point_operators(n_via, self.horizon)
+        n, _, d = self.q.shape
+        flat = self.q.astype(np.float64).transpose(1, 0, 2).reshape(self.horizon, n * d)
+        pts = np.linalg.lstsq(d0, flat, rcond=None)[0]  # (n_via + 2, N * d)
+        ops = via_point_operators(n_via, horizon)
+        q, qd, qdd = ((op @ pts).reshape(horizon, n, d).transpose(1, 0, 2).astype(np.float32) for op in ops)
+        meta = dict(self.metadata, horizon=horizon, resampled_from=self.horizon)
+        return ExpertSet(q=q, qd=qd, qdd=qdd, start=self.start.copy(), goal=self.goal.copy(),
+                         context=self.context.copy(), metadata=meta)
+
     def with_reversed(self) -> "ExpertSet":
         """This set followed by its reversal (twice the trajectories, DESIGN 2.2)."""
         rev = self.reversed()

@@ -12,7 +12,7 @@ from typing import Callable
 import torch
 
 from .field.checkpoint import LoadedModel
-from .field.path import LinearPath, ProbabilityPath, get_path
+from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Solver
 from .scenes import ObstacleTensors, signed_distance
 from .splines import smoothing_operators
@@ -108,7 +108,8 @@ class PosteriorField:
     def __init__(self, model: LoadedModel, condition: Condition, obstacles: ObstacleTensors,
                  collision_radius: float, weights: GuidanceWeights):
         self.model = model
-        self.path = get_path(model.path)
+        # a diffusion checkpoint ("ddpm") only borrows the cost gradients: no flow path
+        self.path = get_path(model.path) if model.path in PATHS else LinearPath()
         self.cond = condition.tensor
         self.obstacles = obstacles
         self.radius = collision_radius

@@ -63,6 +63,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads) if args.threads else None
     data = ExpertSet.load(args.dataset)
+    if args.horizon:
+        data = data.at_horizon(args.horizon)  # the same expert splines at another horizon
     meta = data.metadata
     robot = get_robot(meta["robot"])
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
@@ -131,9 +133,17 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .benchmark import run_benchmark
+    from .paper_tables import run_tables
 
-    return run_benchmark(quick=args.quick, out_dir=Path(args.out), queries=args.queries, seed=args.seed,
-                         scenes=args.scenes, paper_queries=args.paper_queries)
+    started = time.perf_counter()
+    out = Path(args.out)
+    if not args.tables_only:
+        run_benchmark(quick=args.quick, out_dir=out, queries=args.queries, seed=args.seed,
+                      scenes=args.scenes, paper_queries=args.paper_queries)
+    if not args.no_tables:
+        print(run_tables(out, args.quick, args.table_queries, args.seed, args.scenes).read_text())
+    print(f"flowmp bench finished in {(time.perf_counter() - started) / 60:.1f} min")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--id", default=None)
     p.add_argument("--path", default="linear", choices=("linear", "quadratic", "cubic"),
                    help="probability path of the position channel (DESIGN 2.3)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="train at this many waypoints (the dataset's splines resampled exactly; default: as stored)")
     p.add_argument("--objective", default="flow_matching", choices=("flow_matching", "ddpm"),
                    help="flow_matching: the motion field; ddpm: the MPD-style diffusion baseline (epsilon "
                         "prediction, 25 steps, exponential betas); its card is skipped by the service")
@@ -204,6 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", nargs="*", default=None)
     p.add_argument("--paper-queries", type=int, default=None,
                    help="queries for the 30-step RK4 rows (default: all)")
+    p.add_argument("--table-queries", type=int, default=None,
+                   help="queries per scene for the paper tables (default 20, --quick 3)")
+    p.add_argument("--tables-only", action="store_true", help="only the paper tables (bench/tables.md)")
+    p.add_argument("--no-tables", action="store_true", help="only the service benchmark (bench/RESULTS.md)")
     p.set_defaults(func=_cmd_bench)
     return parser
 

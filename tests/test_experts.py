@@ -164,3 +164,23 @@ def test_resample_path_by_arc_length():
     assert resample_path(path, 7).shape == (7, 2)
     np.testing.assert_allclose(resample_path(path, 3, fractions=np.array([0.5, 1.0, 0.0])),
                                [[1, 0.5], [1, 2], [0, 0]], atol=1e-12)
+
+
+def test_resampling_a_dataset_to_another_horizon_is_exact():
+    """Experts are interpolating quintics through their via-points: at_horizon recovers
+    them and evaluates the same splines at the new length (checked against a direct build)."""
+    from models.experts import ExpertSet
+    from models.splines import via_point_operators
+
+    rng = np.random.default_rng(3)
+    n_via, n = 5, 6
+    pts = rng.normal(size=(n, n_via + 2, 2))
+    pts[:, 0], pts[:, -1] = pts[:, :1].mean(axis=1), pts[:, -1:].mean(axis=1)
+    build = lambda length: [np.einsum("lk,nkd->nld", op, pts).astype(np.float32) for op in via_point_operators(n_via, length)]
+    q, qd, qdd = build(64)
+    data = ExpertSet(q, qd, qdd, q[:, 0].copy(), q[:, -1].copy(), np.arange(n), {"n_via": n_via, "horizon": 64})
+    resampled = data.at_horizon(256)
+    expected = build(256)
+    assert resampled.horizon == 256 and resampled.metadata["resampled_from"] == 64
+    for got, want in zip((resampled.q, resampled.qd, resampled.qdd), expected):
+        assert np.allclose(got, want, atol=1e-4 * (1 + np.abs(want).max()))

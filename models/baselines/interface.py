@@ -22,7 +22,7 @@ from ..verify import CollisionChecker
 from .straight_lines import bent_lines
 
 __all__ = ["BaselineQuery", "TrajectorySampler", "UnsupportedQuery", "BentLines", "run_sampler", "fit_for_horizon",
-           "rest_to_rest"]
+           "rest_to_rest", "sample_checked", "finish_channels"]
 
 
 class UnsupportedQuery(ValueError):
@@ -75,24 +75,35 @@ class BentLines(TrajectorySampler):
         return rest_to_rest(channels, query.start, query.goal)  # the spline's ends are exact only to ~1e-14
 
 
-def run_sampler(sampler: TrajectorySampler, query: BaselineQuery, polish_iterations: int, length: int,
-                duration: float | None = None) -> tuple[Verified, dict[str, float]]:
-    """Time `sampler.sample(query)`, then fit -> polish -> time -> verify -> rank with the
-    robot's default limits. Timings in ms: sampling, polish, verification, total."""
-    robot = query.robot
-    start, goal = np.asarray(query.start, dtype=float), np.asarray(query.goal, dtype=float)
+def sample_checked(sampler: TrajectorySampler, query: BaselineQuery) -> tuple[Channels, float]:
+    """`sampler.sample(query)` with its shape checked, and its wall time in ms."""
     t0 = time.perf_counter()
     channels = sampler.sample(query)
-    t1 = time.perf_counter()
-    expected = (query.batch, query.horizon, robot.dof)
+    elapsed = (time.perf_counter() - t0) * 1e3
+    expected = (query.batch, query.horizon, query.robot.dof)
     for name in ("q", "qd", "qdd"):
         shape = tuple(getattr(channels, name).shape)
         if shape != expected:
             raise UnsupportedQuery(f"{sampler.name}: channel {name} has shape {shape}, expected {expected}")
+    return channels, elapsed
+
+
+def finish_channels(channels: Channels, query: BaselineQuery, polish_iterations: int, length: int,
+                    duration: float | None = None) -> tuple[Verified, dict[str, float]]:
+    """fit -> polish -> time -> verify -> rank with the robot's default limits (ms timings)."""
+    robot = query.robot
+    start, goal = np.asarray(query.start, dtype=float), np.asarray(query.goal, dtype=float)
     checker = CollisionChecker(robot, query.obstacles)
     obstacles_t = ObstacleTensors.from_obstacles(query.obstacles, robot.dof)
     limits = resolve_limits(robot, Limits())
-    verified, stage_ms = finish(robot, checker, channels, fit_for_horizon(query.horizon), obstacles_t, limits,
-                                start, goal, length, PolishConfig(iterations=polish_iterations), duration)
-    total = (time.perf_counter() - t0) * 1e3
-    return verified, {"sampling": (t1 - t0) * 1e3, **stage_ms, "total": total}
+    return finish(robot, checker, channels, fit_for_horizon(query.horizon), obstacles_t, limits,
+                  start, goal, length, PolishConfig(iterations=polish_iterations), duration)
+
+
+def run_sampler(sampler: TrajectorySampler, query: BaselineQuery, polish_iterations: int, length: int,
+                duration: float | None = None) -> tuple[Verified, dict[str, float]]:
+    """Time `sampler.sample(query)`, then fit -> polish -> time -> verify -> rank with the
+    robot's default limits. Timings in ms: sampling, polish, verification, total."""
+    channels, sampling_ms = sample_checked(sampler, query)
+    verified, stage_ms = finish_channels(channels, query, polish_iterations, length, duration)
+    return verified, {"sampling": sampling_ms, **stage_ms, "total": sampling_ms + sum(stage_ms.values())}

@@ -1,0 +1,62 @@
+"""FlowMP itself behind the benchmark's sampler interface: the guided (or, with collision
+weight 0, unguided) posterior field of a flow-matching checkpoint, any path and solver."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..field.checkpoint import LoadedModel
+from ..planner import Channels
+from ..requests import Solver
+from ..sampler import EVALUATIONS_PER_STEP, GuidanceWeights, sample_trajectories
+from ..scenes import ObstacleTensors
+from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
+
+
+def recommended_weights(model: LoadedModel, collision: float | None = None) -> GuidanceWeights:
+    """The card's calibrated guidance, optionally with another collision weight (0: prior only)."""
+    card = {k: v for k, v in model.recommended.get("guidance", {}).items() if k in GuidanceWeights.__dataclass_fields__}
+    if collision is not None:
+        card["collision"] = collision
+    return GuidanceWeights(**card)
+
+
+@dataclass(frozen=True)
+class FlowMPSampler(TrajectorySampler):
+    model: LoadedModel
+    solver: Solver = Solver.RK4
+    steps: int = 30
+    weights: GuidanceWeights = field(default_factory=GuidanceWeights)
+    label: str = ""
+
+    @staticmethod
+    def recommended(model: LoadedModel, guided: bool = True, label: str = "") -> "FlowMPSampler":
+        rec = model.recommended
+        return FlowMPSampler(model, Solver(rec.get("solver", "rk4")), int(rec.get("steps", 30)),
+                             recommended_weights(model, None if guided else 0.0), label)
+
+    @property
+    def name(self) -> str:
+        return self.label or f"flowmp_{self.model.path}_{self.solver.value}{self.steps}"
+
+    @property
+    def evaluations(self) -> int:
+        return EVALUATIONS_PER_STEP[self.solver] * self.steps
+
+    def sample(self, query: BaselineQuery) -> Channels:
+        model, robot = self.model, query.robot
+        if robot.name != model.robot:
+            raise UnsupportedQuery(f"model {model.id!r} is for {model.robot!r}, not {robot.name!r}")
+        if query.horizon != model.horizon:
+            raise UnsupportedQuery(f"model {model.id!r} has horizon {model.horizon}, query asks {query.horizon}")
+        norm = model.normalisation
+        as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
+        x1, _ = sample_trajectories(model, norm.normalise_positions(as_t(query.start)),
+                                    norm.normalise_positions(as_t(query.goal)), query.batch,
+                                    ObstacleTensors.from_obstacles(query.obstacles, robot.dof, model.device),
+                                    robot.collision_radius, self.weights, self.steps, self.solver,
+                                    torch.Generator().manual_seed(query.seed))
+        q, qd, qdd = norm.decode(x1)
+        return rest_to_rest(Channels(q.double().cpu(), qd.double().cpu(), qdd.double().cpu()), query.start, query.goal)

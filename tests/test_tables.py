@@ -1,0 +1,28 @@
+"""The paper-table runner end to end on one query of one scene (shipped checkpoint, no study
+checkpoints): every row measured, files written, quantities in their ranges."""
+import csv
+import json
+
+from service.paper_tables import run_tables
+
+
+def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
+    md = run_tables(tmp_path, quick=True, queries=1, seed=2026, scenes=["simple2d"], studies_dir=tmp_path / "none")
+    text = md.read_text()
+    assert "Speed ratios" in text and "against L" in text and "network evaluations" in text
+    with open(tmp_path / "tables.csv") as f:
+        rows = list(csv.DictReader(f))
+    methods = {r["method"] for r in rows}
+    assert any(m.startswith("FlowMP linear guided") and "+ polish" in m for m in methods)
+    assert any(m.startswith("FlowMP linear prior only") for m in methods)
+    assert {"Stoch-GPMP 100 it", "OMPL RRT-Connect + simplify + smoothing"} <= methods
+    for r in rows:
+        assert 0.0 <= float(r["success"]) <= 1.0 and float(r["time_mean_ms"]) > 0
+        assert len(json.loads(r["integration_error_final"])) == 2
+    # simple2d is open: the shipped model with its polish solves the query
+    ours = next(r for r in rows if r["method"].startswith("FlowMP linear guided") and "+ polish" in r["method"])
+    assert float(ours["success"]) == 1.0 and float(ours["homotopy_classes"]) >= 1
+    with open(tmp_path / "lengths.csv") as f:
+        assert {int(r["length"]) for r in csv.DictReader(f)} == {64, 256}
+    for png in ("tables_success_time.png", "latency_vs_length.png", "nfe.png"):
+        assert (tmp_path / png).stat().st_size > 1000
