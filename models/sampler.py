@@ -14,7 +14,7 @@ import torch
 from .field.checkpoint import LoadedModel
 from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Solver
-from .scenes import ObstacleTensors, signed_distance
+from .scenes import ObstacleTensors, signed_distance_with_gradient
 from .splines import smoothing_operators
 
 Field = Callable[[torch.Tensor, float], torch.Tensor]
@@ -146,12 +146,13 @@ class PosteriorField:
         d = x1.shape[1] // 3
         grad = torch.zeros_like(x1)
         if w.collision > 0 and self.obstacles.count:
-            qn = x1[:, :d].detach().transpose(1, 2).clone().requires_grad_(True)  # (B, H, d)
-            with torch.enable_grad():
-                q = norm.decode(torch.cat([qn.transpose(1, 2), x1[:, d:]], dim=1))[0]
-                clearance = signed_distance(q, self.obstacles) - self.radius
-                hinge = torch.relu(w.margin - clearance).sum()
-                (g,) = torch.autograd.grad(hinge, qn)
+            # d/dQn of sum relu(margin - clearance(Q)): minus the signed distance's direction
+            # where the hinge is active, times dQ/dQn (half the limits' span per axis)
+            q = norm.decode(x1)[0]  # (B, H, d)
+            sdf, direction = signed_distance_with_gradient(q, self.obstacles)
+            active = (w.margin - (sdf - self.radius)) > 0
+            half = 0.5 * torch.as_tensor(norm.upper - norm.lower, dtype=x1.dtype, device=x1.device)
+            g = -direction * active[..., None].to(x1.dtype) * half
             # Unit-length direction per waypoint (clipped), then one smooth field for Q, Q', Q''.
             g = g / g.norm(dim=-1, keepdim=True).clamp(min=1e-12) * g.norm(dim=-1, keepdim=True).clamp(max=w.clip)
             g = g.nan_to_num(0.0)

@@ -191,3 +191,41 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
         outside = torch.where(outside_sq > 0, outside_sq.clamp(min=1e-24).sqrt(), torch.zeros_like(outside_sq))
         best = torch.minimum(best, (outside + inside).min(dim=-1).values)
     return best
+
+
+def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTensors) -> tuple[torch.Tensor, torch.Tensor]:
+    """`signed_distance(points)` (...,) and its gradient w.r.t. the points (..., d), analytic:
+    the unit direction away from the nearest obstacle (for a box, from its nearest surface
+    point outside, along the axis of the nearest face inside). The polish and the guidance
+    call this in every step; autograd through `signed_distance` cost twice the forward.
+    Gradient 0 where there are no obstacles."""
+    shape, d = points.shape[:-1], points.shape[-1]
+    flat = points.reshape(-1, d)
+    n = flat.shape[0]
+    best = torch.full((n,), float("inf"), dtype=points.dtype, device=points.device)
+    grad = torch.zeros_like(flat)
+    axes = [flat[:, i].contiguous().unsqueeze(-1) for i in range(d)]
+    if obstacles.sphere_radii.numel():
+        centers = obstacles.sphere_centers
+        sq = sum((a - centers[:, i]).square() for i, a in enumerate(axes))  # (n, S)
+        d_sph, k = (sq.clamp(min=1e-24).sqrt() - obstacles.sphere_radii).min(dim=-1)
+        diff = flat - centers[k]
+        grad = diff / diff.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        best = d_sph
+    if obstacles.box_centers.numel():
+        centers, half = obstacles.box_centers, obstacles.box_half_sizes
+        q = [(a - centers[:, i]).abs() - half[:, i] for i, a in enumerate(axes)]  # (n, B) each
+        outside_sq = sum(qi.clamp(min=0.0).square() for qi in q)
+        inside = torch.stack(q).amax(dim=0).clamp(max=0.0)
+        outside = torch.where(outside_sq > 0, outside_sq.clamp(min=1e-24).sqrt(), torch.zeros_like(outside_sq))
+        d_box, k = (outside + inside).min(dim=-1)
+        rel = flat - centers[k]  # (n, d) relative to the nearest box
+        qk = rel.abs() - half[k]
+        out_part = qk.clamp(min=0.0)
+        out_norm = out_part.norm(dim=-1, keepdim=True)
+        face = torch.nn.functional.one_hot(qk.argmax(dim=-1), d).to(points.dtype)
+        g_box = torch.where(out_norm > 0, out_part / out_norm.clamp(min=1e-12), face) * torch.sign(rel)
+        closer = d_box < best
+        grad = torch.where(closer[:, None], g_box, grad)
+        best = torch.where(closer, d_box, best)
+    return best.reshape(shape), grad.reshape(*shape, d)

@@ -105,3 +105,74 @@ def test_runaway_samples_are_replaced_by_the_straight_line():
     out = sanitise(control, robot, np.array([-0.5, 0.0]), np.array([0.5, 0.0]))
     assert torch.equal(out[0], control[0])
     assert torch.isfinite(out).all() and out[1:, :, 0].abs().max() <= 0.5
+
+
+def _autograd_polish(control, fit, obstacles, radius, lower, upper, config):
+    """The polish loss differentiated by autograd: the reference for the analytic gradient."""
+    from models.polish import FIXED, collision_hinge
+
+    head, tail = control[:, :FIXED], control[:, -FIXED:]
+    free = control[:, FIXED:-FIXED].clone().requires_grad_(True)
+    optimiser = torch.optim.Adam([free], lr=config.learning_rate)
+    b0, b3 = fit.basis(config.dense, 0, control), fit.basis(config.dense, 3, control)
+    jerk_ref = torch.einsum("lc,ncd->nld", b3, control).pow(2).mean(dim=(1, 2)).clamp(min=1e-9)
+    for _ in range(config.iterations):
+        ctrl = torch.cat([head, free, tail], dim=1)
+        points = torch.einsum("lc,ncd->nld", b0, ctrl)
+        limits = (torch.relu(points - upper) + torch.relu(lower - points)).sum(dim=(1, 2))
+        jerk = torch.einsum("lc,ncd->nld", b3, ctrl).pow(2).mean(dim=(1, 2)) / jerk_ref
+        loss = (collision_hinge(points, obstacles, radius, config.margin) + 10.0 * limits
+                + config.jerk_weight * jerk).sum()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return torch.cat([head, free.detach(), tail], dim=1)
+
+
+@pytest.mark.parametrize("scene_name,robot_name", [("dense2d", "point_mass_2d"), ("maze2d", "point_mass_2d"),
+                                                   ("spheres3d", "point_mass_3d")])
+def test_polish_analytic_gradient_matches_autograd(scene_name, robot_name):
+    from models.polish import polish
+
+    robot, scene = get_robot(robot_name), load_scene(scene_name)
+    d = robot.dof
+    fit = QuinticFit.build(64)
+    start, goal = np.full(d, -0.8), np.full(d, 0.8)
+    ch = bent_lines(start, goal, 8, 64, 6, 0.4, np.random.default_rng(1))
+    # sample 0 is the straight diagonal: in the symmetric maze it meets exact distance ties,
+    # where autograd splits the gradient between the tied obstacles and we pick one
+    control = fit.fit(ch.q, ch.qd, ch.qdd)[1:]
+    obstacles = ObstacleTensors.from_obstacles(scene.obstacles, d, dtype=torch.float64)
+    lower = torch.as_tensor(robot.lower, dtype=torch.float64)
+    upper = torch.as_tensor(robot.upper, dtype=torch.float64)
+    config = PolishConfig(iterations=10, early_stop=False)
+    ours = polish(control, fit, obstacles, robot.collision_radius, lower, upper, config)
+    reference = _autograd_polish(control, fit, obstacles, robot.collision_radius, lower, upper, config)
+    assert not torch.allclose(ours, control)  # it moved
+    assert torch.allclose(ours, reference, atol=1e-9)
+
+
+def test_guidance_collision_gradient_matches_autograd(tiny_model):
+    """The posterior field's analytic hinge gradient (before clipping and smoothing) equals
+    autograd through decode and the signed distance."""
+    from models.sampler import Condition, GuidanceWeights, PosteriorField
+
+    scene = load_scene("dense2d")
+    obstacles = ObstacleTensors.from_obstacles(scene.obstacles, 2)
+    norm = tiny_model.normalisation
+    g = torch.Generator().manual_seed(0)
+    x1 = torch.randn(6, 6, tiny_model.horizon, generator=g) * 0.6
+    weights = GuidanceWeights(collision=1.0, clip=1e9, margin=0.05)
+    field = PosteriorField(tiny_model, Condition(torch.zeros(2), torch.zeros(2), 6), obstacles, 0.02, weights)
+    field._smooth = [torch.eye(tiny_model.horizon)] * 3  # isolate the raw gradient from its smoothing
+    ours = field.cost_gradient(x1)[:, :2].transpose(1, 2)  # (B, H, d), unit direction per waypoint
+
+    qn = x1[:, :2].transpose(1, 2).clone().requires_grad_(True)
+    q = norm.decode(torch.cat([qn.transpose(1, 2), x1[:, 2:]], dim=1))[0]
+    hinge = torch.relu(weights.margin - (signed_distance(q, obstacles) - 0.02)).sum()
+    (ref,) = torch.autograd.grad(hinge, qn)
+    ref = ref / ref.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+    active = ref.norm(dim=-1) > 0
+    assert active.any() and (~active).any()
+    assert torch.allclose(ours[active], ref[active], atol=1e-5)
+    assert torch.all(ours[~active] == 0)
