@@ -139,20 +139,28 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
     out: list[Method] = []
     flows = ([default] if default.horizon == horizon else []) + [m for m in mine if m.card.get("objective") == "flow_matching"]
     for model in flows:
-        tag = f"FlowMP {model.path}" + (f" (H={model.horizon})" if horizon != 64 else "")
+        tag = f"FlowMP {model.path}, {training_steps(model)} steps" + (f", H={model.horizon}" if horizon != 64 else "")
         guided = FlowMPSampler(model, solver, steps, recommended_weights(default, weight), f"{tag} guided")
         prior = FlowMPSampler(model, solver, steps, recommended_weights(default, 0.0), f"{tag} prior only")
-        out += [Method(f"{tag} guided (lambda {weight:g})", guided, (polish, 0)),
-                Method(f"{tag} prior only", prior, (polish, 0))]
+        card_guided = recommended_weights(default).collision > 0
+        rec_mark = " [recommended]" if model is default else ""
+        out += [Method(f"{tag} guided (lambda {weight:g})" + (rec_mark if card_guided else ""), guided, (polish, 0)),
+                Method(f"{tag} prior only" + ("" if card_guided else rec_mark), prior, (polish, 0))]
     for model in (m for m in mine if m.card.get("objective") == "ddpm"):
         for mode, short in ((DiffusionMode.PRIOR, "DP"), (DiffusionMode.PRIOR_THEN_GUIDE, "DG"), (DiffusionMode.FULL, "full")):
-            out.append(Method(f"MPD {short}", DiffusionSampler(model, mode), (polish, 0)))
+            out.append(Method(f"MPD {short}, {training_steps(model)} steps" + (f", H={model.horizon}" if horizon != 64 else ""),
+                              DiffusionSampler(model, mode), (polish, 0)))
     if horizon == 64:
         out.append(Method("Stoch-GPMP 100 it", StochGPMP(iterations=100), (0,)))
         if not quick:
             out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,), max_queries=10))
         out.append(Method("bent lines (control)", BentLines(bend=0.3), (max(30, polish),)))
     return out
+
+
+def training_steps(model: LoadedModel) -> int:
+    training = model.card.get("training", {})
+    return int(training.get("config", {}).get("steps") or training.get("best_step") or 0)
 
 
 def warm_up(sampler: TrajectorySampler, query: BaselineQuery, polish: int) -> None:
@@ -315,7 +323,7 @@ def speed_ratios(rows: list[TableRow]) -> list[str]:
     lines = []
     for scene in dict.fromkeys(r.scene for r in rows):
         mine = [r for r in rows if r.scene == scene]
-        ours = next((r for r in mine if r.method.startswith("FlowMP linear guided") and "+ polish" in r.method), None)
+        ours = next((r for r in mine if "[recommended] + polish" in r.method), None)  # shipped model, card settings
         if ours is None:
             continue
         for r in mine:
@@ -367,7 +375,7 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
                      f"{r.time_mean_ms:.0f} +- {r.time_std_ms:.0f} | {r.evaluations or '-'} | {r.path_length:.2f} | "
                      f"{r.smoothness:.2f} | {r.mean_squared_jerk:.3g} | {_fmt_err(r.integration_error_raw)} | "
                      f"{_fmt_err(r.integration_error_final)} | {r.waypoint_variance:.3f} | {r.homotopy_classes:.1f} |")
-    lines += ["", "## Speed ratios (baseline time / FlowMP linear guided + polish time, same queries, batch and L)", "",
+    lines += ["", "## Speed ratios (baseline time / time of FlowMP at its card's settings, same queries, batch and L)", "",
               "| scene | baseline | ratio | success FlowMP vs baseline |", "|---|---|---|---|", *speed_ratios(rows)]
     lines += ["", "## Feasibility and latency against L", "",
               "| scene | method | L | success | fraction valid | time ms (mean +- std) |", "|---|---|---|---|---|---|"]

@@ -13,14 +13,14 @@ def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
     with open(tmp_path / "tables.csv") as f:
         rows = list(csv.DictReader(f))
     methods = {r["method"] for r in rows}
-    assert any(m.startswith("FlowMP linear guided") and "+ polish" in m for m in methods)
-    assert any(m.startswith("FlowMP linear prior only") for m in methods)
+    assert any(m.startswith("FlowMP linear") and " guided" in m and "+ polish" in m for m in methods)
+    assert any(m.startswith("FlowMP linear") and "prior only" in m for m in methods)
     assert {"Stoch-GPMP 100 it", "OMPL RRT-Connect + simplify + smoothing"} <= methods
     for r in rows:
         assert 0.0 <= float(r["success"]) <= 1.0 and float(r["time_mean_ms"]) > 0
         assert len(json.loads(r["integration_error_final"])) == 2
     # simple2d is open: the shipped model with its polish solves the query
-    ours = next(r for r in rows if r["method"].startswith("FlowMP linear guided") and "+ polish" in r["method"])
+    ours = next(r for r in rows if " guided" in r["method"] and r["method"].startswith("FlowMP linear") and "+ polish" in r["method"])
     assert float(ours["success"]) == 1.0 and float(ours["homotopy_classes"]) >= 1
     with open(tmp_path / "lengths.csv") as f:
         assert {int(r["length"]) for r in csv.DictReader(f)} == {64, 256}
