@@ -161,9 +161,12 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     T = timed.duration.double().numpy()
     dt = T / (q.shape[1] - 1)
     collision = checker.check(q)
-    lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk)
     in_bounds = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)
+    # Ruckig's per-segment check certifies the candidates only: the others are invalid anyway
+    # and keep the waypoint-state verdict (verify.check_limits, segments_for)
+    lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
+                       segments_for=collision.collision_free & in_bounds & ends_ok)
     costs = trajectory_costs(timed)
     within = lim.within_limits & in_bounds
     valid = collision.collision_free & within & ends_ok

@@ -46,7 +46,11 @@ __all__ = [
 
 LIMIT_TOLERANCE = 1e-9      # relative, on waypoint velocity / acceleration
 DURATION_TOLERANCE = 1e-9   # absolute (s), on Ruckig's duration vs dt
-PREFILTER_MARGIN = 0.02     # analytic clearance above which a point is free without Coal
+# Analytic clearance above which a point is free without Coal. The float64 signed distance
+# agrees with coal.distance to ~1e-9 (tests/test_verify.py), so 1 mm leaves six orders of
+# headroom; at 2 cm every polished point (the polish keeps a 2 cm margin) went to Coal one by
+# one, which cost more than the whole rest of the verification at L = 256.
+PREFILTER_MARGIN = 1e-3
 _SDF_CHUNK = 1 << 16        # points per torch signed-distance call (bounds memory)
 _RuckigError = ruckig.RuckigError
 _WORKING = ruckig.Result.Working
@@ -375,7 +379,7 @@ def _per_axis(value, d: int) -> np.ndarray:
 
 
 def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
-                 lower=None, upper=None) -> LimitReport:
+                 lower=None, upper=None, segments_for=None) -> LimitReport:
     """Velocity / acceleration / jerk verification of (N, L, d) timed trajectories sampled
     at uniform time step dt (scalar or (N,)).
 
@@ -385,6 +389,10 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
        computes the time-optimal jerk-limited motion between the two waypoint states with
        `minimum_duration = dt`; the segment passes if its duration is <= dt + 1e-9.
     See LimitReport for what limit_ratio reports.
+
+    `segments_for` (N,) bool restricts step 2 to those trajectories (the planner passes the
+    collision-free ones: a trajectory already invalid is not worth 5 us per segment); the
+    others get the step-1 verdict and the vectorised ratio only.
 
     Cost (measured on the 2-core dev CPU, 2-D, 25 x 64 timed quintic splines): 7.5-8.5 ms
     when all 1575 segments pass through Ruckig (~5 us per segment: ~3.8 us Ruckig's
@@ -429,6 +437,8 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
     # Segments to run through Ruckig per trajectory: those before the first bad waypoint state.
     n_seg = length - 1
     ruckig_upto = np.where(any_wp_bad, np.maximum(first_wp - 1, 0), n_seg)
+    if segments_for is not None:
+        ruckig_upto = np.where(np.asarray(segments_for, dtype=bool).reshape(n), ruckig_upto, 0)
     for i in np.flatnonzero(any_wp_bad):
         w = first_wp[i]
         failing[i] = max(w - 1, 0)

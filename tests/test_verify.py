@@ -267,6 +267,17 @@ def test_ruckig_catches_jerk_between_waypoints():
     assert np.all(report.limit_ratio > 1.0) and np.all(np.isfinite(report.limit_ratio))
 
 
+def test_segments_for_limits_ruckig_to_the_candidates():
+    """Trajectories outside `segments_for` keep only the waypoint-state verdict: a jerk-only
+    violation passes there unseen and is caught where Ruckig runs."""
+    big = np.full(2, 100.0)
+    q, qd, qdd, dt, _, _ = _timed_splines(n=4, v=big, a=big, j=J, speedup=1.2)
+    mask = np.array([True, False, True, False])
+    report = check_limits(q, qd, qdd, dt, big, big, J, segments_for=mask)
+    np.testing.assert_array_equal(report.within_limits, ~mask)
+    assert np.all(report.limit_ratio > 1.0)  # the vectorised ratio still sees the mean jerk
+
+
 def test_waypoint_state_out_of_limits():
     q, qd, qdd, dt, _, _ = _timed_splines(n=3)
     qd = qd.copy(); qdd = qdd.copy()
