@@ -136,7 +136,9 @@ class TrajectoryOut(_Out):
     qdd: list[list[float]] = Field(description="[L][d] accelerations")
     collision_free: bool
     min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
-    within_limits: bool
+    within_limits: bool = Field(description="velocity / acceleration / jerk within limits: every segment certified "
+                                            "by Ruckig for collision-free trajectories; waypoint states only for "
+                                            "trajectories already in collision")
     limit_ratio: float | None = Field(description="worst used fraction of a limit; null where Ruckig failed (+inf)")
     cost: float | None
     valid: bool
