@@ -88,8 +88,10 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     plan(model, requests[0])  # warm-up
     configs = [REFERENCE] + [(s, n) for s, steps in SOLVER_GRID.items() for n in steps]
     rows = []
+    # Solvers are compared on the prior alone (collision guidance 0): guidance at an untuned
+    # weight masked them (a prior that needed 4 Euler steps unguided needed 16 at weight 1).
     for solver, steps in tqdm(configs, desc=f"calibrate {model.id}", disable=not progress):
-        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30)
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30, guidance=Guidance(collision=0.0))
         rows.append({"solver": solver.value, "steps": steps, "evaluations": steps * EVALUATIONS_PER_STEP[solver], **r})
     reference = rows[0]
     eligible = [r for r in rows[1:] if r["success"] >= reference["success"] - 0.01] or rows[:1]
@@ -111,7 +113,8 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
         "solver": solver.value, "steps": steps, "polish_iterations": polish_choice["polish_iterations"],
         "guidance": {"collision": best_guidance["collision"], "start_fraction": 0.25},
         "chosen_by": (f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
-                      f"evaluations within 1 point of the success of 30 RK4 steps, then the collision guidance "
+                      f"evaluations within 1 point of the success of 30 RK4 steps (both unguided, polish 30), then "
+                      f"the collision guidance "
                       f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
                       f"point of the best success and 0.05 of the best fraction valid"),
         "solver_table": rows,
