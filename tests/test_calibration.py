@@ -1,0 +1,25 @@
+"""`flowmp calibrate` on a tiny random checkpoint: every grid is measured and the card's
+recommendation is one of the measured rows, chosen by the documented rule."""
+import json
+
+from models.calibration import GUIDANCE_GRID, POLISH_GRID, SOLVER_GRID, calibrate_card
+
+from .conftest import write_tiny_checkpoint
+
+
+def test_calibration_writes_a_measured_recommendation(tmp_path):
+    card_path = write_tiny_checkpoint(tmp_path)
+    calibrate_card(card_path, queries=2, seed=7, progress=False)
+    rec = json.loads(card_path.read_text())["recommended"]
+    table = rec["solver_table"]
+    assert len(table) == 1 + sum(len(v) for v in SOLVER_GRID.values())
+    assert (table[0]["solver"], table[0]["steps"]) == ("rk4", 30)  # the paper's setting, the reference
+    assert {"solver": rec["solver"], "steps": rec["steps"]} in [{"solver": r["solver"], "steps": r["steps"]} for r in table]
+    assert [r["collision"] for r in rec["guidance_table"]] == list(GUIDANCE_GRID)
+    assert rec["guidance"]["collision"] in GUIDANCE_GRID
+    assert [r["polish_iterations"] for r in rec["polish_table"]] == list(POLISH_GRID)
+    assert rec["polish_iterations"] in POLISH_GRID
+    eligible = [r for r in table[1:] if r["success"] >= table[0]["success"] - 0.01] or table[:1]
+    assert min(r["evaluations"] for r in eligible) == next(
+        r["evaluations"] for r in table if (r["solver"], r["steps"]) == (rec["solver"], rec["steps"]))
+    assert "unguided" in rec["chosen_by"]
