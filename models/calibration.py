@@ -23,7 +23,7 @@ from .scenes import load_scene, random_scene
 # equal numbers of network evaluations across solvers: 4, 8, 16
 SOLVER_GRID = {Solver.EULER: (4, 8, 16), Solver.MIDPOINT: (2, 4, 8), Solver.RK4: (1, 2, 4)}
 POLISH_GRID = (0, 15, 30, 60)
-GUIDANCE_GRID = (0.0, 0.5, 1.0, 2.0)
+GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0.75 normalised units
 REFERENCE = (Solver.RK4, 30)
 
 
