@@ -239,3 +239,27 @@ def test_diffusion_sampler_refuses_flow_checkpoints_and_wrong_horizons(tiny_ddpm
         DiffusionSampler(flow)
     with pytest.raises(UnsupportedQuery, match="horizon"):
         DiffusionSampler(model).sample(query(horizon=16))
+
+
+@pytest.mark.parametrize("path_name", ["linear", "cubic"])
+def test_flowmp_sampler_returns_rest_to_rest_channels_for_each_path(tmp_path, path_name):
+    """FlowMP behind the benchmark interface (guided and prior only), any path."""
+    from models.baselines.flowmp import FlowMPSampler, recommended_weights
+    from models.field.path import get_path
+    from models.field.training import train_field
+    from models.requests import Solver
+
+    q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
+    config = TrainConfig(steps=2, batch_size=8, validate_every=1, base_channels=8, validation_fraction=0.0)
+    data = prepare_data(ROBOT, q, qd, qdd, ctx, config)
+    outcome = train_field(ROBOT, data, get_path(path_name), config, horizon=32, progress=False)
+    card = save_checkpoint(tmp_path, "m", outcome.network, {"robot": ROBOT.name, "scene": None, "path": path_name,
+                                                            "objective": "flow_matching",
+                                                            "normalisation": outcome.normalisation.to_dict()})
+    model = load_checkpoint(card)
+    for weight in (0.0, 1.0):
+        sampler = FlowMPSampler(model, Solver.RK4, 2, recommended_weights(model, weight))
+        assert sampler.evaluations == 8
+        assert_rest_to_rest(sampler.sample(query()), query())
+    with pytest.raises(UnsupportedQuery, match="horizon"):
+        FlowMPSampler(model).sample(query(horizon=64))
