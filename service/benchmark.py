@@ -273,6 +273,7 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
     for r in rows:
         lines.append(f"| {r.scene} | {'yes' if r.extra else 'no'} | {r.method} | {100 * r.success:.0f}% | "
                      f"{r.fraction_valid:.2f} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} |")
+    lines += ["", "## Against the targets of the point-mass slice", "", *target_summary(rows)]
     lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
     for m in registry.models.values():
         rec = m.recommended
@@ -293,6 +294,44 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
         lines.append("")
     (out_dir / "RESULTS.md").write_text("\n".join(lines) + "\n")
     _plot(out_dir, rows)
+
+
+def success_target(scene: str, extra: bool) -> float:
+    """Issue targets: >= 99% on simple2d, dense2d and spheres3d, >= 95% on narrow_passage2d,
+    maze2d and every scene with extra obstacles."""
+    return 0.99 if scene in ("simple2d", "dense2d", "spheres3d") and not extra else 0.95
+
+
+P50_TARGET_MS = 150.0
+
+
+def target_summary(rows: list[Row]) -> list[str]:
+    """One line per scene variant: the recommended FlowMP row against the success and p50
+    targets, and against the better of the two no-network controls."""
+    out = ["| scene | extra | FlowMP success (target) | fraction valid | p50 ms (target 150) | best control: success, "
+           "fraction valid | verdict |", "|---|---|---|---|---|---|---|"]
+    for scene, extra in dict.fromkeys((r.scene, r.extra) for r in rows):
+        mine = [r for r in rows if (r.scene, r.extra) == (scene, extra)]
+        ours = next((r for r in mine if r.method.endswith("(recommended)")), None)
+        controls = [r for r in mine if r.method.startswith("bent lines")]
+        if ours is None:
+            continue
+        target = success_target(scene, extra)
+        control = max((r.success for r in controls), default=float("nan"))
+        control_fraction = max((r.fraction_valid for r in controls), default=float("nan"))
+        misses = []
+        if ours.success < target:
+            misses.append(f"success {100 * (target - ours.success):.0f} points short")
+        if ours.p50_ms > P50_TARGET_MS:
+            misses.append(f"p50 {ours.p50_ms - P50_TARGET_MS:.0f} ms over")
+        if scene in ("maze2d", "narrow_passage2d"):
+            # clearly above: 5 points more success, or half as many valid trajectories again
+            if not (ours.success > control + 0.05 or ours.fraction_valid >= 1.5 * control_fraction):
+                misses.append("not clearly above the control")
+        out.append(f"| {scene} | {'yes' if extra else 'no'} | {100 * ours.success:.0f}% ({100 * target:.0f}%) | "
+                   f"{ours.fraction_valid:.2f} | {ours.p50_ms:.0f} | {100 * control:.0f}%, {control_fraction:.2f} | "
+                   f"{'; '.join(misses) or 'met'} |")
+    return out
 
 
 def _plot(out_dir: Path, rows: list[Row]):
