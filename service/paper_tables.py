@@ -38,8 +38,10 @@ from models.sampler import EVALUATIONS_PER_STEP
 from models.scenes import load_scene
 from models.verify import CollisionChecker
 
-TABLE_SCENES = [("point_mass_2d", "simple2d"), ("point_mass_2d", "dense2d"), ("point_mass_2d", "narrow_passage2d"),
-                ("point_mass_2d", "maze2d"), ("point_mass_3d", "spheres3d")]
+# narrow_passage2d last: it holds the path and horizon studies, whose checkpoints are loaded
+# when its turn comes (study_checkpoints is read per scene)
+TABLE_SCENES = [("point_mass_2d", "simple2d"), ("point_mass_2d", "dense2d"), ("point_mass_2d", "maze2d"),
+                ("point_mass_3d", "spheres3d"), ("point_mass_2d", "narrow_passage2d")]
 STUDY_DIR = Path(__file__).resolve().parents[1] / "bench" / "checkpoints"
 BATCH = 25
 
@@ -98,7 +100,8 @@ class _Acc:
             self.smooth.append(smoothness(qd).mean())
             self.jerk.append(mean_squared_jerk(ts, qdd).mean())
             self.variance.append(waypoint_variance(q))
-            self.classes.append(homotopy_classes(q, centres))
+            if q.shape[-1] == 2:  # winding numbers are planar
+                self.classes.append(homotopy_classes(q, centres))
         self.err_final.append(integration_error(ts, q, qd).mean(axis=0))
 
     def row(self, scene: str, method: str, length: int, evaluations: int = 0, note: str = "") -> TableRow:
@@ -153,7 +156,7 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
     if horizon == 64:
         out.append(Method("Stoch-GPMP 100 it", StochGPMP(iterations=100), (0,)))
         if not quick:
-            out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,), max_queries=10))
+            out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,), max_queries=5))
         out.append(Method("bent lines (control)", BentLines(bend=0.3), (max(30, polish),)))
     return out
 
@@ -299,12 +302,12 @@ def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scene
     budgets = (4, 16) if quick else (4, 8, 16, 32)
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
-    studies = study_checkpoints(studies_dir)
     started = time.perf_counter()
     rows, length_rows, nfe_rows = [], [], []
     for robot_name, scene_name in TABLE_SCENES:
         if scenes and scene_name not in scenes:
             continue
+        studies = study_checkpoints(studies_dir)
         default = registry.select(robot_name, scene_name)
         main, by_length = run_scene(robot_name, scene_name, default, studies, n, seed, quick, lengths)
         rows += main
@@ -363,15 +366,16 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
              "trajectories; integration error = per axis |romb(velocity) - displacement| (m), on the raw sampler "
              "output (phase units, before the final fit) and on the final timed trajectory; diversity = mean "
              "per-waypoint variance across the valid trajectories (m^2) and, in 2-D, the number of homotopy "
-             "classes (winding numbers around every obstacle centre).", "",
+             "classes (winding numbers around every obstacle centre). Stoch-GPMP 700 it runs on the first 5 "
+             "queries only (tens of seconds each).", "",
              "Study checkpoints (bench/checkpoints): " + (", ".join(
                  f"{m.id} ({m.card.get('objective')}, path {m.path}, H={m.horizon}, "
                  f"{m.card.get('training', {}).get('best_step')} steps)" for m in studies) or "none"), "",
-             "| scene | method | success | fraction valid | time ms (mean +- std) | NFE | path length | smoothness | "
-             "mean sq. jerk | int. error raw (per axis) | int. error final | waypoint var. | homotopy classes |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| scene | method | queries | success | fraction valid | time ms (mean +- std) | NFE | path length | "
+             "smoothness | mean sq. jerk | int. error raw (per axis) | int. error final | waypoint var. | homotopy classes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r.scene} | {r.method} | {100 * r.success:.0f}% | {r.fraction_valid:.2f} | "
+        lines.append(f"| {r.scene} | {r.method} | {r.queries} | {100 * r.success:.0f}% | {r.fraction_valid:.2f} | "
                      f"{r.time_mean_ms:.0f} +- {r.time_std_ms:.0f} | {r.evaluations or '-'} | {r.path_length:.2f} | "
                      f"{r.smoothness:.2f} | {r.mean_squared_jerk:.3g} | {_fmt_err(r.integration_error_raw)} | "
                      f"{_fmt_err(r.integration_error_final)} | {r.waypoint_variance:.3f} | {r.homotopy_classes:.1f} |")
