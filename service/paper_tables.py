@@ -303,7 +303,9 @@ def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scene
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
     started = time.perf_counter()
-    rows, length_rows, nfe_rows = [], [], []
+    # a run over some scenes (--scenes) keeps the other scenes' rows of the previous run
+    kept = previous_rows(out_dir, {s for _, s in TABLE_SCENES if scenes and s not in scenes}) if scenes else ([], [], [])
+    rows, length_rows, nfe_rows = kept
     for robot_name, scene_name in TABLE_SCENES:
         if scenes and scene_name not in scenes:
             continue
@@ -315,6 +317,36 @@ def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scene
         nfe_rows += run_nfe(robot_name, scene_name, default, max(2, n // 2), seed, budgets)
         write_tables(out_dir, rows, length_rows, nfe_rows, n, seed, quick, time.perf_counter() - started, studies)
     return out_dir / "tables.md"
+
+
+def _read_rows(path: Path, keep: set[str]) -> list[TableRow]:
+    if not path.exists():
+        return []
+    types = {k: f.type for k, f in TableRow.__dataclass_fields__.items()}
+    out = []
+    with open(path) as f:
+        for d in csv.DictReader(f):
+            if d["scene"] not in keep:
+                continue
+            values = {}
+            for k, v in d.items():
+                t = str(types[k])
+                values[k] = json.loads(v) if "list" in t else int(v) if t in ("int", "<class 'int'>") else (
+                    float(v) if t in ("float", "<class 'float'>") else v)
+            out.append(TableRow(**values))
+    return out
+
+
+def previous_rows(out_dir: Path, keep: set[str]) -> tuple[list[TableRow], list[TableRow], list[dict]]:
+    """The rows of `keep` scenes from the CSV files of an earlier run in out_dir."""
+    nfe = []
+    if (out_dir / "nfe.csv").exists():
+        with open(out_dir / "nfe.csv") as f:
+            for d in csv.DictReader(f):
+                if d["scene"] in keep:
+                    nfe.append({k: (v if k in ("scene", "solver") else float(v) if "." in v or "e" in v else int(v))
+                                for k, v in d.items()})
+    return _read_rows(out_dir / "tables.csv", keep), _read_rows(out_dir / "lengths.csv", keep), nfe
 
 
 def _fmt_err(v: list[float]) -> str:

@@ -26,3 +26,11 @@ def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
         assert {int(r["length"]) for r in csv.DictReader(f)} == {64, 256}
     for png in ("tables_success_time.png", "latency_vs_length.png", "nfe.png"):
         assert (tmp_path / png).stat().st_size > 1000
+    # a later run over other scenes keeps these rows (read back from the CSV files)
+    from service.paper_tables import previous_rows
+
+    kept, kept_lengths, kept_nfe = previous_rows(tmp_path, {"simple2d"})
+    assert [r.method for r in kept] == [r["method"] for r in rows]
+    assert kept[0].integration_error_final == json.loads(rows[0]["integration_error_final"])
+    assert len(kept_lengths) == 2 and all(isinstance(r["evaluations"], int) for r in kept_nfe)
+    assert previous_rows(tmp_path, {"maze2d"}) == ([], [], [])
