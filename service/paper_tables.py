@@ -315,7 +315,8 @@ def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scene
         rows += main
         length_rows += by_length
         nfe_rows += run_nfe(robot_name, scene_name, default, max(2, n // 2), seed, budgets)
-        write_tables(out_dir, rows, length_rows, nfe_rows, n, seed, quick, time.perf_counter() - started, studies)
+        write_tables(out_dir, rows, length_rows, nfe_rows, n, seed, quick, time.perf_counter() - started, studies,
+                     scenes)
     return out_dir / "tables.md"
 
 
@@ -371,7 +372,7 @@ def speed_ratios(rows: list[TableRow]) -> list[str]:
 
 
 def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow], nfe_rows: list[dict], n: int,
-                 seed: int, quick: bool, elapsed: float, studies: list[LoadedModel]):
+                 seed: int, quick: bool, elapsed: float, studies: list[LoadedModel], scenes: list[str] | None = None):
     from .benchmark import machine_description
 
     fields = [f for f in TableRow.__dataclass_fields__]
@@ -387,9 +388,12 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
             w.writeheader()
             w.writerows(nfe_rows)
     command = "flowmp bench --tables-only" + (" --quick" if quick else "") + (f" --table-queries {n}" if n not in (3, 20) else "")
+    if scenes:
+        command += " --scenes " + " ".join(scenes) + "` (the other scenes' rows: the previous run of the same command `"
+        command += "flowmp bench --tables-only"
     lines = ["# Paper tables: FlowMP against MPD, Stoch-GPMP, OMPL and the no-network control", "",
              f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
-             f"Wall time: {elapsed / 60:.1f} min. {n} held-out queries per scene (the seed of `flowmp bench`, "
+             f"Wall time of the last run: {elapsed / 60:.1f} min. {n} held-out queries per scene (the seed of `flowmp bench`, "
              f"never a training or calibration seed), batch {BATCH}, L = 64, all in-process.", "",
              "Definitions (models/metrics.py): success = at least one valid trajectory (Coal collision-free, "
              "Ruckig within limits, exact endpoints); time = mean +- std wall time per query (sampling + fit + "
