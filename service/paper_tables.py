@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from models.baselines.diffusion import DiffusionMode, DiffusionSampler
@@ -394,7 +395,8 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
     lines = ["# Paper tables: FlowMP against MPD, Stoch-GPMP, OMPL and the no-network control", "",
              f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
              f"Wall time of the last run: {elapsed / 60:.1f} min. {n} held-out queries per scene (the seed of `flowmp bench`, "
-             f"never a training or calibration seed), batch {BATCH}, L = 64, all in-process.", "",
+             f"never a training or calibration seed), batch {BATCH}, L = 64, all in-process "
+             f"(torch with {torch.get_num_threads()} threads; the service runs 1 per planner worker).", "",
              "Definitions (models/metrics.py): success = at least one valid trajectory (Coal collision-free, "
              "Ruckig within limits, exact endpoints); time = mean +- std wall time per query (sampling + fit + "
              "polish + timing + verification); path length, smoothness (total variation of the velocity, "
