@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from ..field.checkpoint import LoadedModel
-from ..planner import Channels
-from ..requests import Solver
+from ..planner import Channels, guidance_weights
+from ..requests import Guidance, Solver
 from ..sampler import EVALUATIONS_PER_STEP, GuidanceWeights, sample_trajectories
 from ..scenes import ObstacleTensors
 from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
@@ -17,10 +17,7 @@ from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_
 
 def recommended_weights(model: LoadedModel, collision: float | None = None) -> GuidanceWeights:
     """The card's calibrated guidance, optionally with another collision weight (0: prior only)."""
-    card = {k: v for k, v in model.recommended.get("guidance", {}).items() if k in GuidanceWeights.__dataclass_fields__}
-    if collision is not None:
-        card["collision"] = collision
-    return GuidanceWeights(**card)
+    return guidance_weights(model.recommended.get("guidance", {}), Guidance(collision=collision))
 
 
 @dataclass(frozen=True)
