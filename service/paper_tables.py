@@ -204,6 +204,14 @@ def run_scene(robot_name: str, scene_name: str, default: LoadedModel, studies: l
     return rows, length_rows
 
 
+def measure_query(acc: "_Acc", sampler: TrajectorySampler, query: BaselineQuery, polish: int, length: int,
+                  centres: np.ndarray) -> None:
+    """Sample, finish at `length` with `polish` iterations, and record the result in `acc`."""
+    channels, sampling_ms = sample_checked(sampler, query)
+    verified, stage = finish_channels(channels, query, polish, length)
+    acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())}, centres)
+
+
 def run_ompl_row(robot, scene_name, obstacles, queries, centres) -> TableRow:
     """OMPL RRT-Connect + simplify, then the quintic smoothing of the point benchmark, timed
     by the same rule; success = the smoothed path is collision-free and in bounds."""
@@ -246,10 +254,8 @@ def run_lengths(robot, scene_name, obstacles, queries, default: LoadedModel, stu
     for L in lengths:
         acc = _Acc()
         for i, q in enumerate(queries):
-            query = BaselineQuery(robot, q.start, q.goal, obstacles, batch=BATCH, horizon=64, seed=i)
-            channels, sampling_ms = sample_checked(guided, query)
-            verified, stage = finish_channels(channels, query, polish, L)
-            acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())}, centres)
+            measure_query(acc, guided, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i), polish, L,
+                          centres)
         rows.append(acc.row(scene_name, f"{guided.label} + polish {polish}", L, guided.evaluations))
         if L == 64:
             continue
@@ -258,10 +264,8 @@ def run_lengths(robot, scene_name, obstacles, queries, default: LoadedModel, stu
             polish_l = method.polishes[0]
             warm_up(method.sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, L, 99), polish_l)
             for i, q in enumerate(queries):
-                query = BaselineQuery(robot, q.start, q.goal, obstacles, batch=BATCH, horizon=L, seed=i)
-                channels, sampling_ms = sample_checked(method.sampler, query)
-                verified, stage = finish_channels(channels, query, polish_l, L)
-                acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())}, centres)
+                measure_query(acc, method.sampler, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, L, seed=i),
+                              polish_l, L, centres)
             rows.append(acc.row(scene_name, f"{method.label} + polish {polish_l}", L,
                                 getattr(method.sampler, "evaluations", 0)))
     return rows
@@ -285,11 +289,8 @@ def run_nfe(robot_name: str, scene_name: str, model: LoadedModel, n: int, seed: 
             if not out:
                 warm_up(sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, 99), polish)
             for i, q in enumerate(queries):
-                query = BaselineQuery(robot, q.start, q.goal, obstacles, batch=BATCH, horizon=64, seed=i)
-                channels, sampling_ms = sample_checked(sampler, query)
-                verified, stage = finish_channels(channels, query, polish, 64)
-                acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())},
-                                 np.zeros((0, 2)))
+                measure_query(acc, sampler, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i), polish,
+                              64, np.zeros((0, 2)))
             out.append({"scene": scene_name, "solver": solver.value, "steps": steps, "evaluations": sampler.evaluations,
                         "success": float(np.mean(acc.success)), "fraction_valid": float(np.mean(acc.fraction)),
                         "time_mean_ms": float(np.mean(acc.total_ms)), "sampling_ms": float(np.mean(acc.sampling_ms))})
