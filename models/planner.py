@@ -21,9 +21,8 @@ from .scenes import Obstacle, ObstacleTensors, load_scene
 from .splines import QuinticFit, minimum_duration
 from .verify import CollisionChecker, check_limits, positions_within_limits, verify_endpoints
 
-# Peaks of |S'|, |S''|, |S'''| between the dense grid points used for timing: 1% covers them.
-TIMING_MARGIN = 1.01
-TIMING_GRID = 512
+# Relative slack on the minimum duration, so the certificate survives float64 rounding.
+CERTIFICATE_TOLERANCE = 1e-9
 
 
 class PlanInputError(ValueError):
@@ -53,13 +52,19 @@ class DynamicLimits:
 
 @dataclass(frozen=True)
 class Timed:
-    """A timed batch at the requested length: durations (N,), q/qd/qdd/jerk (N, L, d)."""
+    """A timed batch at the requested length: durations (N,), q/qd/qdd/jerk (N, L, d).
+
+    certified (N,) bool: the continuous trajectory is proven within the velocity,
+    acceleration and jerk limits at every instant (sound peak bounds,
+    QuinticFit.derivative_bounds), so between any two of its waypoints the trajectory itself
+    is a motion within the limits lasting exactly dt."""
 
     duration: torch.Tensor
     q: torch.Tensor
     qd: torch.Tensor
     qdd: torch.Tensor
     jerk: torch.Tensor
+    certified: torch.Tensor
 
 
 def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
@@ -124,17 +129,24 @@ def sample_channels(model: LoadedModel, robot: Robot, start: np.ndarray, goal: n
 
 def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
                       duration: float | None) -> Timed:
-    """Shortest duration within the limits (or the requested one), evaluated at `length`."""
-    dense = fit.evaluate(control, max(TIMING_GRID, 4 * length), (1, 2, 3))
+    """Shortest duration within the limits (or the requested one), evaluated at `length`.
+
+    Timed on sound peak bounds of the phase derivatives, not on a sampled grid: the
+    minimum-duration trajectory is within the limits at every instant, and neither the timing
+    nor its certificate costs more at a larger L."""
+    peaks = fit.derivative_bounds(control, (1, 2, 3))                         # each (N, d)
     as_t = lambda v: torch.as_tensor(v, dtype=control.dtype)
+    limit = (as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk))
     if duration is None:
-        T = minimum_duration(*dense, as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk),
-                             margin=TIMING_MARGIN)
+        T = minimum_duration(*(p[:, None, :] for p in peaks), *limit) * (1.0 + CERTIFICATE_TOLERANCE)
     else:
         T = torch.full((control.shape[0],), float(duration), dtype=control.dtype)
+    certified = torch.ones(control.shape[0], dtype=torch.bool)
+    for k, (peak, lim) in enumerate(zip(peaks, limit), start=1):
+        certified &= (peak / T[:, None] ** k <= lim).all(dim=1)
     s0, s1, s2, s3 = fit.evaluate(control, length, (0, 1, 2, 3))
     Tc = T[:, None, None]
-    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3)
+    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified)
 
 
 def trajectory_costs(timed: Timed) -> np.ndarray:
@@ -163,13 +175,29 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     collision = checker.check(q)
     in_bounds = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)
-    # Ruckig's per-segment check certifies the candidates only: the others are invalid anyway
-    # and keep the waypoint-state verdict (verify.check_limits, segments_for)
+    # Ruckig's per-segment check runs for the candidates only (the others are invalid anyway and
+    # keep the waypoint-state verdict), and not for those the timing certified: their segments
+    # have the trajectory itself as a witness (verify.check_limits, segments_for / certified)
+    candidates = collision.collision_free & in_bounds & ends_ok
+    certified = timed.certified.numpy()
     lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
-                       segments_for=collision.collision_free & in_bounds & ends_ok)
+                       segments_for=candidates, certified=certified)
     costs = trajectory_costs(timed)
     within = lim.within_limits & in_bounds
     valid = collision.collision_free & within & ends_ok
+    # Ruckig still checks every segment of the best certified trajectory, so what the service
+    # ranks first is Ruckig-verified whatever the certificate says (one trajectory: ~1 ms at L = 256)
+    while True:
+        best = int(np.lexsort((costs, ~valid))[0])
+        if not (valid[best] and certified[best]):
+            break
+        audit = check_limits(q[best:best + 1], qd[best:best + 1], qdd[best:best + 1], dt[best:best + 1],
+                             limits.velocity, limits.acceleration, limits.jerk)
+        if audit.within_limits[0]:
+            break
+        # the certificate was wrong here: Ruckig's verdict stands, and the next one is audited
+        valid[best] = within[best] = False
+        lim.limit_ratio[best] = audit.limit_ratio[0]
     t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
     trajectories = tuple(
         TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], bool(collision.collision_free[i]),

@@ -90,6 +90,42 @@ class QuinticFit:
         """S^(k) at `length` evenly spaced phases for each k in `orders`; each (N, length, d)."""
         return [torch.einsum("lc,ncd->nld", self.basis(length, k, control), control) for k in orders]
 
+    def derivative_bounds(self, control: torch.Tensor, orders: tuple[int, ...] = (1, 2, 3)) -> list[torch.Tensor]:
+        """Upper bounds (N, d) of max over s in [0, 1] of |S^(k)(s)| per axis, for each k.
+
+        Sound, not sampled: S^(k) is a B-spline of degree 5 - k whose values lie in the convex
+        hull of its control points; after refining its knots BOUND_REFINE-fold those control
+        points are within ~1% of the curve's peaks (median 0.01%, tests/test_splines.py). The
+        cost does not depend on how densely the trajectory is later sampled.
+        """
+        out = []
+        for k in orders:
+            op = torch.as_tensor(refined_derivative_operator(self.n_ctrl, k), dtype=control.dtype, device=control.device)
+            out.append(torch.einsum("rc,ncd->nrd", op, control).abs().amax(dim=1))
+        return out
+
+
+BOUND_REFINE = 16
+
+
+@lru_cache(maxsize=16)
+def refined_derivative_operator(n_ctrl: int, order: int, refine: int = BOUND_REFINE) -> np.ndarray:
+    """(R, n_ctrl) matrix: control points of S^(order) on a knot vector with every interval
+    split into `refine` equal parts (exact knot insertion: the refined spline is the same
+    curve, solved for at the refined Greville abscissae)."""
+    derivative = BSpline(clamped_knots(n_ctrl), np.eye(n_ctrl), DEGREE).derivative(order)
+    k, t = derivative.k, derivative.t
+    breaks = np.unique(t)
+    fine = np.concatenate([np.linspace(a, b, refine + 1)[:-1] for a, b in zip(breaks[:-1], breaks[1:])] + [breaks[-1:]])
+    t_fine = np.concatenate([np.zeros(k), fine, np.ones(k)])
+    n_fine = len(t_fine) - k - 1
+    if k == 0:
+        greville = 0.5 * (t_fine[:-1] + t_fine[1:])
+    else:
+        greville = np.array([t_fine[i + 1:i + k + 1].mean() for i in range(n_fine)])
+    collocation = BSpline(t_fine, np.eye(n_fine), k)(greville)
+    return np.linalg.solve(collocation, derivative(greville))
+
 
 @lru_cache(maxsize=16)
 def smoothing_operators(horizon: int, n_ctrl: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -7,7 +7,9 @@ exceeds `prefilter_margin` are free; the rest go to Coal one by one.
 
 The limit verdict: waypoint states must be within the velocity / acceleration limits, and
 every segment k -> k+1 must be reachable by Ruckig's time-optimal jerk-limited motion within
-the trajectory's time step dt.
+the trajectory's time step dt. Trajectories the timing proved within the limits at every
+instant (planner.Timed.certified) skip the per-segment Ruckig step, as points far from every
+obstacle skip Coal: the trajectory between two waypoints is itself such a motion.
 
 Coal notes (coal 3.0 on this machine):
 - `CollisionObject.setTranslation` / `setTransform` do NOT refresh the object's AABB; the
@@ -379,7 +381,7 @@ def _per_axis(value, d: int) -> np.ndarray:
 
 
 def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
-                 lower=None, upper=None, segments_for=None) -> LimitReport:
+                 lower=None, upper=None, segments_for=None, certified=None) -> LimitReport:
     """Velocity / acceleration / jerk verification of (N, L, d) timed trajectories sampled
     at uniform time step dt (scalar or (N,)).
 
@@ -393,6 +395,14 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
     `segments_for` (N,) bool restricts step 2 to those trajectories (the planner passes the
     collision-free ones: a trajectory already invalid is not worth 5 us per segment); the
     others get the step-1 verdict and the vectorised ratio only.
+
+    `certified` (N,) bool marks trajectories proven within the limits at every instant
+    (planner.Timed.certified). Step 2 is skipped for them, the way the analytic clearance
+    prefilters Coal: between waypoints k and k+1 the trajectory itself is a motion within the
+    limits lasting exactly dt, so Ruckig (complete for this problem) finds one too. What is
+    not certified still goes through Ruckig segment by segment; tests/test_verify.py holds
+    the certificate to Ruckig, and the planner still runs Ruckig over every segment of the
+    trajectory it ranks first.
 
     Cost (measured on the 2-core dev CPU, 2-D, 25 x 64 timed quintic splines): 7.5-8.5 ms
     when all 1575 segments pass through Ruckig (~5 us per segment: ~3.8 us Ruckig's
@@ -439,6 +449,8 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
     ruckig_upto = np.where(any_wp_bad, np.maximum(first_wp - 1, 0), n_seg)
     if segments_for is not None:
         ruckig_upto = np.where(np.asarray(segments_for, dtype=bool).reshape(n), ruckig_upto, 0)
+    if certified is not None:
+        ruckig_upto = np.where(_as_numpy(certified).astype(bool).reshape(n) & ~any_wp_bad, 0, ruckig_upto)
     for i in np.flatnonzero(any_wp_bad):
         w = first_wp[i]
         failing[i] = max(w - 1, 0)
@@ -452,12 +464,11 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
         inp.max_velocity = v_max.tolist()
         inp.max_acceleration = a_max.tolist()
         inp.max_jerk = j_max.tolist()
-        q_l, qd_l, qdd_l = q.tolist(), qd.tolist(), qdd.tolist()
         for i in np.flatnonzero(ruckig_upto > 0).tolist():
             step = float(dt[i])
             limit = step + DURATION_TOLERANCE
             inp.minimum_duration = step
-            qi, qdi, qddi = q_l[i], qd_l[i], qdd_l[i]
+            qi, qdi, qddi = q[i].tolist(), qd[i].tolist(), qdd[i].tolist()
             for k in range(int(ruckig_upto[i])):
                 inp.current_position = qi[k]
                 inp.current_velocity = qdi[k]

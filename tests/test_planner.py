@@ -176,3 +176,27 @@ def test_guidance_collision_gradient_matches_autograd(tiny_model):
     assert active.any() and (~active).any()
     assert torch.allclose(ours[active], ref[active], atol=1e-5)
     assert torch.all(ours[~active] == 0)
+
+
+def test_ruckig_audits_the_best_trajectory_even_when_certified():
+    """A wrong certificate cannot put a trajectory Ruckig rejects first: verify_and_rank runs
+    Ruckig over every segment of the best certified one and falls back to the next."""
+    import dataclasses
+    from models.planner import DynamicLimits, time_trajectories, verify_and_rank
+    from tests.test_splines import _via_point_controls
+    robot = get_robot("point_mass_2d")
+    fit, control = _via_point_controls(n=6, seed=3)
+    big = np.full(2, 100.0)
+    limits = DynamicLimits(big, big, np.asarray(robot.max_jerk))
+    timed = time_trajectories(fit, control, 64, limits, None)
+    ok = verify_and_rank(robot, CollisionChecker(robot, ()), timed, limits, control[0, 0].numpy(), control[0, -1].numpy())
+    assert all(t.valid for t in ok.trajectories)
+    # the same paths 20% faster: only the jerk between waypoints is over; claim them certified
+    fast = time_trajectories(fit, control, 64, limits, None)
+    fast = time_trajectories(fit, control, 64, limits, float(fast.duration.max()) / 1.2)
+    lying = dataclasses.replace(fast, certified=torch.ones(6, dtype=torch.bool))
+    assert np.all(np.abs(lying.qd.numpy()) <= 100) and np.all(np.abs(lying.qdd.numpy()) <= 100)
+    ranked = verify_and_rank(robot, CollisionChecker(robot, ()), lying, limits, control[0, 0].numpy(),
+                             control[0, -1].numpy())
+    assert not ranked.trajectories[ranked.order[0]].valid  # every audit failed, so none is ranked valid
+    assert not any(t.valid for t in ranked.trajectories)

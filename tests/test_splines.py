@@ -68,3 +68,29 @@ def test_minimum_duration_meets_the_tightest_limit():
     ])
     assert torch.allclose(ratios.amax(dim=0), torch.ones(4, dtype=ratios.dtype), atol=1e-9)
     assert (ratios <= 1 + 1e-9).all()
+
+
+def _via_point_controls(n=40, seed=5):
+    rng = np.random.default_rng(seed)
+    start, goal = np.array([-0.8, -0.6]), np.array([0.7, 0.8])
+    vias = rng.uniform(-0.6, 0.6, size=(n, 3, 2))  # stays inside [-1, 1]
+    nodes = np.concatenate([np.broadcast_to(start, (n, 1, 2)), vias, np.broadcast_to(goal, (n, 1, 2))], axis=1)
+    channels = [torch.as_tensor(np.einsum("lk,nkd->nld", op, nodes)) for op in via_point_operators(3, 64)]
+    fit = QuinticFit.build(64, 32)
+    return fit, fit.fit(*channels)
+
+
+def test_derivative_bounds_are_sound_and_tight():
+    """The refined control polygon bounds |S^(k)| from above everywhere (also for rough
+    control polygons, where it is loosest), and is within 1% of the peaks of smooth curves."""
+    fit = QuinticFit.build(64, 32)
+    rough = torch.cumsum(torch.randn(60, 32, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 0.1,
+                         dim=1)
+    _, smooth = _via_point_controls()
+    for control, slack in ((rough, 1.02), (smooth, 1.01)):
+        bounds = fit.derivative_bounds(control, (1, 2, 3))
+        peaks = [d.abs().amax(dim=1) for d in fit.evaluate(control, 20001, (1, 2, 3))]
+        for bound, peak in zip(bounds, peaks):
+            assert bound.shape == peak.shape
+            assert torch.all(bound >= peak * (1 - 1e-12))
+            assert torch.all(bound <= peak * slack + 1e-12)

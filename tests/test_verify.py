@@ -378,3 +378,34 @@ def test_end_to_end_in_dense2d():
     for r in reports:
         assert r.valid == (r.collision_free and r.within_limits and r.endpoints_ok)
         assert r.verdict in (Verdict.OK, Verdict.COLLISION, Verdict.POSITION_LIMIT)
+
+
+@pytest.mark.parametrize("length", [64, 256])
+def test_certified_trajectories_pass_ruckig_on_every_segment(length):
+    """The certificate the timing issues (planner.Timed.certified) is held to Ruckig: every
+    certified trajectory passes the full per-segment check; a too-short requested duration
+    is not certified and Ruckig still catches it when given the certificate."""
+    from models.planner import DynamicLimits, time_trajectories
+    from tests.test_splines import _via_point_controls
+    fit, control = _via_point_controls(n=25, seed=length)
+    limits = DynamicLimits(np.asarray(V), np.asarray(A), np.asarray(J))
+    timed = time_trajectories(fit, control, length, limits, None)
+    assert timed.certified.all()
+    args = [t.numpy() for t in (timed.q, timed.qd, timed.qdd)] + [(timed.duration / (length - 1)).numpy()]
+    full = check_limits(*args, V, A, J)
+    assert full.within_limits.all(), (full.failing_segment, full.verdict)
+
+    fast = time_trajectories(fit, control, length, limits, float(timed.duration.min()) * 0.8)
+    assert not fast.certified.any()
+    args = [t.numpy() for t in (fast.q, fast.qd, fast.qdd)] + [(fast.duration / (length - 1)).numpy()]
+    assert not check_limits(*args, V, A, J, certified=fast.certified).within_limits.any()
+
+
+def test_certified_skips_ruckig_but_not_bad_waypoint_states():
+    big = np.full(2, 100.0)
+    q, qd, qdd, dt, _, _ = _timed_splines(n=4, v=big, a=big, j=J, speedup=1.2)   # jerk-only violation
+    claimed = np.array([True, True, False, False])
+    report = check_limits(q, qd, qdd, dt, big, big, J, certified=claimed)
+    np.testing.assert_array_equal(report.within_limits, claimed)  # skipped where claimed, caught elsewhere
+    q, qd, qdd, dt, _, _ = _timed_splines(n=2, speedup=1.2)                         # waypoint states out
+    assert not check_limits(q, qd, qdd, dt, V, A, J, certified=np.ones(2, bool)).within_limits.any()
