@@ -157,7 +157,7 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
     if horizon == 64:
         out.append(Method("Stoch-GPMP 100 it", StochGPMP(iterations=100), (0,)))
         if not quick:
-            out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,), max_queries=5))
+            out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,)))  # 9-64 s a query
         out.append(Method("bent lines (control)", BentLines(bend=0.3), (max(30, polish),)))
     return out
 
@@ -249,14 +249,23 @@ def run_lengths(robot, scene_name, obstacles, queries, default: LoadedModel, stu
     rows = []
     rec = default.recommended
     polish = int(rec.get("polish_iterations", 30))
-    guided = FlowMPSampler.recommended(default, label="FlowMP linear recommended (H=64, fit at L)")
-    warm_up(guided, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, 99), polish)
+    fixed = [FlowMPSampler.recommended(default, label="FlowMP linear recommended (H=64, fit at L)")]
+    # H = 64 study models with the training budget of the trained-at-L ones, so that horizon and
+    # training length are told apart where the shipped model trained longer
+    for model in studies:
+        if (model.robot, model.scene, model.horizon, model.path) == (robot.name, scene_name, 64, "linear") and \
+                model.card.get("objective") == "flow_matching":
+            fixed.append(FlowMPSampler(model, fixed[0].solver, fixed[0].steps, fixed[0].weights,
+                                       f"FlowMP linear, {training_steps(model)} steps (H=64, fit at L)"))
+    for sampler in fixed:
+        warm_up(sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, 99), polish)
     for L in lengths:
-        acc = _Acc()
-        for i, q in enumerate(queries):
-            measure_query(acc, guided, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i), polish, L,
-                          centres)
-        rows.append(acc.row(scene_name, f"{guided.label} + polish {polish}", L, guided.evaluations))
+        for sampler in fixed:
+            acc = _Acc()
+            for i, q in enumerate(queries):
+                measure_query(acc, sampler, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i), polish,
+                              L, centres)
+            rows.append(acc.row(scene_name, f"{sampler.label} + polish {polish}", L, sampler.evaluations))
         if L == 64:
             continue
         for method in methods_for(robot.name, scene_name, default, studies, quick, horizon=L):
@@ -373,6 +382,17 @@ def speed_ratios(rows: list[TableRow]) -> list[str]:
     return lines
 
 
+def length_ratios(length_rows: list[TableRow]) -> list[str]:
+    lines = []
+    for (scene, method) in dict.fromkeys((r.scene, r.method) for r in length_rows):
+        sel = {r.length: r for r in length_rows if r.scene == scene and r.method == method}
+        if 64 not in sel:
+            continue
+        for L in sorted(k for k in sel if k != 64):
+            lines.append(f"| {scene} | {method} | {L} | {sel[L].time_mean_ms / sel[64].time_mean_ms:.2f}x |")
+    return lines
+
+
 def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow], nfe_rows: list[dict], n: int,
                  seed: int, quick: bool, elapsed: float, studies: list[LoadedModel], scenes: list[str] | None = None):
     from .benchmark import machine_description
@@ -405,8 +425,8 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
              "trajectories; integration error = per axis |romb(velocity) - displacement| (m), on the raw sampler "
              "output (phase units, before the final fit) and on the final timed trajectory; diversity = mean "
              "per-waypoint variance across the valid trajectories (m^2) and, in 2-D, the number of homotopy "
-             "classes (winding numbers around every obstacle centre). Stoch-GPMP 700 it runs on the first 5 "
-             "queries only (tens of seconds each).", "",
+             "classes (winding numbers around every obstacle centre). Stoch-GPMP 700 it (the paper's setting, "
+             "tens of seconds a query) runs on every query but only in the full run.", "",
              "Study checkpoints (bench/checkpoints): " + (", ".join(
                  f"{m.id} ({m.card.get('objective')}, path {m.path}, H={m.horizon}, "
                  f"{m.card.get('training', {}).get('best_step')} steps)" for m in studies) or "none"), "",
@@ -425,6 +445,9 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
     for r in length_rows:
         lines.append(f"| {r.scene} | {r.method} | {r.length} | {100 * r.success:.0f}% | {r.fraction_valid:.2f} | "
                      f"{r.time_mean_ms:.0f} +- {r.time_std_ms:.0f} |")
+    lines += ["", "Latency at L against L = 64, for the models sampled at H = 64 and fit at L (target at L = 256: "
+              "within 1.1x):", "", "| scene | method | L | time / time at L = 64 |", "|---|---|---|---|",
+              *length_ratios(length_rows)]
     lines += ["", "## FlowMP against the number of network evaluations (guided, the card's polish)", "",
               "| scene | solver | steps | NFE | success | fraction valid | time ms | sampling ms |", "|---|---|---|---|---|---|---|---|"]
     for r in nfe_rows:
