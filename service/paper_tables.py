@@ -419,7 +419,8 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
              f"never a training or calibration seed), batch {BATCH}, L = 64, all in-process "
              f"(torch with {torch.get_num_threads()} threads; the service runs 1 per planner worker).", "",
              "Definitions (models/metrics.py): success = at least one valid trajectory (Coal collision-free, "
-             "Ruckig within limits, exact endpoints); time = mean +- std wall time per query (sampling + fit + "
+             "within limits: certified by the timing's spline bounds or by Ruckig per segment, Ruckig always on the "
+             "best; exact endpoints); time = mean +- std wall time per query (sampling + fit + "
              "polish + timing + verification); path length, smoothness (total variation of the velocity, "
              "sum |qd_k+1 - qd_k|, m/s) and mean squared jerk ((1/T) int |q'''|^2 dt) are means over the valid "
              "trajectories; integration error = per axis |romb(velocity) - displacement| (m), on the raw sampler "

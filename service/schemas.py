@@ -136,9 +136,11 @@ class TrajectoryOut(_Out):
     qdd: list[list[float]] = Field(description="[L][d] accelerations")
     collision_free: bool
     min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
-    within_limits: bool = Field(description="velocity / acceleration / jerk within limits: every segment certified "
-                                            "by Ruckig for collision-free trajectories; waypoint states only for "
-                                            "trajectories already in collision")
+    within_limits: bool = Field(description="velocity / acceleration / jerk within limits. For collision-free "
+                                            "trajectories: the continuous trajectory proven within the limits by "
+                                            "the timing's spline bounds (the one ranked first also passes Ruckig "
+                                            "on every segment), otherwise every segment checked by Ruckig; "
+                                            "waypoint states only for trajectories already in collision")
     limit_ratio: float | None = Field(description="worst used fraction of a limit; null where Ruckig failed (+inf)")
     cost: float | None
     valid: bool
