@@ -266,8 +266,9 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
              f"{n} start/goal queries per scene, drawn with a fixed seed from free space (at least 1.0 apart), "
              f"never the training seed; {BATCH} trajectories of {LENGTH} waypoints per query. FlowMP rows go "
              "through the HTTP service (latency = client wall time per request); the control and OMPL run "
-             "in-process. Success = at least one valid trajectory (Coal collision-free, within limits: certified by the timing's "
-             "spline bounds or by Ruckig per segment, exact endpoints); fraction valid = valid / 25; jerk = RMS jerk of the best trajectory (m/s^3).", "",
+             "in-process. Success = at least one valid trajectory (Coal collision-free, within limits: "
+             "certified by the timing's spline bounds or by Ruckig per segment, exact endpoints); fraction "
+             "valid = valid / 25; jerk = RMS jerk of the best trajectory (m/s^3).", "",
              "| scene | extra obstacles | method | success | mean fraction valid | p50 ms | p95 ms | RMS jerk |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
