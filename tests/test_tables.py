@@ -24,6 +24,7 @@ def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
     assert float(ours["success"]) == 1.0 and float(ours["homotopy_classes"]) >= 1
     with open(tmp_path / "lengths.csv") as f:
         assert {int(r["length"]) for r in csv.DictReader(f)} == {64, 256}
+    assert "| simple2d | FlowMP linear recommended (H=64, fit at L)" in text and "| 256 | " in text.split("time / time at L = 64")[1]
     for png in ("tables_success_time.png", "latency_vs_length.png", "nfe.png"):
         assert (tmp_path / png).stat().st_size > 1000
     # a later run over other scenes keeps these rows (read back from the CSV files)
