@@ -54,6 +54,9 @@ DURATION_TOLERANCE = 1e-9   # absolute (s), on Ruckig's duration vs dt
 # one, which cost more than the whole rest of the verification at L = 256.
 PREFILTER_MARGIN = 1e-3
 _SDF_CHUNK = 1 << 16        # points per torch signed-distance call (bounds memory)
+# Longer paths get their waypoint clearance coarse-to-fine (CollisionChecker._waypoint_clearance):
+# the check then costs about the same at L = 256 as at L = 64.
+COARSE_SEGMENTS = 63
 _RuckigError = ruckig.RuckigError
 _WORKING = ruckig.Result.Working
 
@@ -276,6 +279,38 @@ class CollisionChecker:
         seg = np.where((j == 0) & (seg > 0), seg - 1, seg)
         return points, traj, seg
 
+    def _waypoint_clearance(self, q: np.ndarray) -> np.ndarray:
+        """Clearance (N, L) at every waypoint, or +inf where a waypoint provably cannot matter.
+
+        Up to COARSE_SEGMENTS segments every waypoint is evaluated. Beyond, only every
+        stride-th one is at first: the sdf is 1-Lipschitz, so every point of the polyline
+        between two of them (arc length S) has clearance >= (c_a + c_b - S) / 2. Where that
+        bound exceeds the prefilter margin and the smallest evaluated clearance, no point in
+        between can go to Coal or set min_clearance, and those waypoints stay +inf (check()
+        then skips their segments too). The rest are evaluated: the cost follows the path's
+        length near obstacles, not L."""
+        n, length, d = q.shape
+        stride = math.ceil((length - 1) / COARSE_SEGMENTS) if length > 1 else 1
+        if stride <= 1:
+            return np.nan_to_num(self.clearance(q), nan=-np.inf)
+        coarse = np.unique(np.append(np.arange(0, length, stride), length - 1))
+        c_coarse = np.nan_to_num(self.clearance(q[:, coarse]), nan=-np.inf)             # (N, C)
+        seg_len = np.linalg.norm(q[:, 1:] - q[:, :-1], axis=-1)
+        arc = np.concatenate([np.zeros((n, 1)), np.cumsum(seg_len, axis=1)], axis=1)[:, coarse]
+        bound = 0.5 * (c_coarse[:, :-1] + c_coarse[:, 1:] - np.diff(arc, axis=1))     # (N, C - 1)
+        need = ~(bound > self.prefilter_margin) | ~(bound >= c_coarse.min(axis=1, keepdims=True))
+        c_wp = np.full((n, length), np.inf)
+        c_wp[:, coarse] = c_coarse
+        t_idx, j_idx = np.nonzero(need)
+        if len(t_idx):
+            first, last = coarse[j_idx] + 1, coarse[j_idx + 1]                             # interior waypoints
+            count = last - first
+            rep = np.repeat(np.arange(len(t_idx)), count)
+            k_idx = np.repeat(first, count) + np.arange(len(rep)) - np.repeat(np.cumsum(count) - count, count)
+            tt = t_idx[rep]
+            c_wp[tt, k_idx] = np.nan_to_num(self.clearance(q[tt, k_idx]), nan=-np.inf)
+        return c_wp
+
     def check(self, q: np.ndarray) -> CollisionReport:
         """Collision report for (N, L, d) position paths (linear between waypoints).
 
@@ -296,7 +331,7 @@ class CollisionChecker:
         if not self.obstacles:
             return CollisionReport(np.ones(n, dtype=bool), np.full(n, np.inf), first)
         margin = self.prefilter_margin
-        c_wp = np.nan_to_num(self.clearance(q), nan=-np.inf)                       # (N, L)
+        c_wp = self._waypoint_clearance(q)                                         # (N, L)
         min_clearance = c_wp.min(axis=1)
         # candidate waypoints: (traj, key along the path, segment, point)
         wp_t, wp_k = np.nonzero(~(c_wp > margin))

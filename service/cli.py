@@ -141,7 +141,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         run_benchmark(quick=args.quick, out_dir=out, queries=args.queries, seed=args.seed,
                       scenes=args.scenes, paper_queries=args.paper_queries)
     if not args.no_tables:
-        print(run_tables(out, args.quick, args.table_queries, args.seed, args.scenes).read_text())
+        print(run_tables(out, args.quick, args.table_queries, args.seed, args.scenes, parts=tuple(args.table_parts)).read_text())
     print(f"flowmp bench finished in {(time.perf_counter() - started) / 60:.1f} min")
     return 0
 
@@ -220,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="queries per scene for the paper tables (default 20, --quick 3)")
     p.add_argument("--tables-only", action="store_true", help="only the paper tables (bench/tables.md)")
     p.add_argument("--no-tables", action="store_true", help="only the service benchmark (bench/RESULTS.md)")
+    p.add_argument("--table-parts", nargs="+", default=["main", "lengths", "nfe"], choices=("main", "lengths", "nfe"),
+                   help="which parts of the paper tables to run; the others keep the previous run's rows")
     p.set_defaults(func=_cmd_bench)
     return parser
 

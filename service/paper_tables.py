@@ -174,15 +174,16 @@ def warm_up(sampler: TrajectorySampler, query: BaselineQuery, polish: int) -> No
 
 
 def run_scene(robot_name: str, scene_name: str, default: LoadedModel, studies: list[LoadedModel], n: int, seed: int,
-              quick: bool, lengths: tuple[int, ...]) -> tuple[list[TableRow], list[TableRow]]:
-    """Main table rows at L = 64 and the length study rows for one scene."""
+              quick: bool, lengths: tuple[int, ...], parts: tuple[str, ...] = ("main", "lengths")
+              ) -> tuple[list[TableRow], list[TableRow]]:
+    """Main table rows at L = 64 and the length study rows for one scene (those of `parts`)."""
     robot, scene = get_robot(robot_name), load_scene(scene_name)
     obstacles = tuple(scene.obstacles)
     centres = obstacle_centres(obstacles)
     queries = sample_queries(robot, obstacles, n, seed=seed)
     rows: list[TableRow] = []
-    for method in tqdm(methods_for(robot_name, scene_name, default, studies, quick), desc=f"tables {scene_name}",
-                       leave=False):
+    methods = methods_for(robot_name, scene_name, default, studies, quick) if "main" in parts else []
+    for method in tqdm(methods, desc=f"tables {scene_name}", leave=False):
         sampler, label = method.sampler, method.label
         accs = {p: _Acc() for p in method.polishes}
         warm_up(sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, seed=99),
@@ -198,9 +199,10 @@ def run_scene(robot_name: str, scene_name: str, default: LoadedModel, studies: l
         evaluations = getattr(sampler, "evaluations", 0)
         for p, acc in accs.items():
             rows.append(acc.row(scene_name, f"{label}" + (f" + polish {p}" if p else ""), 64, evaluations))
-    rows.append(run_ompl_row(robot, scene_name, obstacles, queries, centres))
+    if "main" in parts:
+        rows.append(run_ompl_row(robot, scene_name, obstacles, queries, centres))
     length_rows = run_lengths(robot, scene_name, obstacles, queries[: max(2, n // 2)], default, studies, quick, lengths,
-                              centres)
+                              centres) if "lengths" in parts else []
     return rows, length_rows
 
 
@@ -257,15 +259,18 @@ def run_lengths(robot, scene_name, obstacles, queries, default: LoadedModel, stu
                 model.card.get("objective") == "flow_matching":
             fixed.append(FlowMPSampler(model, fixed[0].solver, fixed[0].steps, fixed[0].weights,
                                        f"FlowMP linear, {training_steps(model)} steps (H=64, fit at L)"))
-    for sampler in fixed:
+    # every query at every L back to back: the L / 64 latency ratio is then not at the mercy of
+    # the machine drifting between blocks (the same settings measured 150-196 ms in three blocks)
+    fixed_acc = {(j, L): _Acc() for j in range(len(fixed)) for L in lengths}
+    for j, sampler in enumerate(fixed):
         warm_up(sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, 99), polish)
+        for i, q in enumerate(queries):
+            for L in lengths:
+                measure_query(fixed_acc[j, L], sampler, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i),
+                              polish, L, centres)
     for L in lengths:
-        for sampler in fixed:
-            acc = _Acc()
-            for i, q in enumerate(queries):
-                measure_query(acc, sampler, BaselineQuery(robot, q.start, q.goal, obstacles, BATCH, 64, seed=i), polish,
-                              L, centres)
-            rows.append(acc.row(scene_name, f"{sampler.label} + polish {polish}", L, sampler.evaluations))
+        for j, sampler in enumerate(fixed):
+            rows.append(fixed_acc[j, L].row(scene_name, f"{sampler.label} + polish {polish}", L, sampler.evaluations))
         if L == 64:
             continue
         for method in methods_for(robot.name, scene_name, default, studies, quick, horizon=L):
@@ -306,28 +311,42 @@ def run_nfe(robot_name: str, scene_name: str, model: LoadedModel, n: int, seed: 
     return out
 
 
+TABLE_PARTS = ("main", "lengths", "nfe")
+
+
 def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scenes: list[str] | None,
-               studies_dir: Path = STUDY_DIR) -> Path:
+               studies_dir: Path = STUDY_DIR, parts: tuple[str, ...] = TABLE_PARTS) -> Path:
+    """Run the tables for `scenes` (default all) and `parts` (main table, length study, NFE
+    study); the rows of every other scene and part come from the previous run's CSV files."""
     n = queries or (3 if quick else 20)
     lengths = (64, 256) if quick else (64, 128, 256)
     budgets = (4, 16) if quick else (4, 8, 16, 32)
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
-    started = time.perf_counter()
+    started, started_at = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%S")
     # a run over some scenes (--scenes) keeps the other scenes' rows of the previous run
-    kept = previous_rows(out_dir, {s for _, s in TABLE_SCENES if scenes and s not in scenes}) if scenes else ([], [], [])
-    rows, length_rows, nfe_rows = kept
+    unknown = set(parts) - set(TABLE_PARTS)
+    if unknown:
+        raise ValueError(f"unknown table parts {sorted(unknown)}; choose from {TABLE_PARTS}")
+    rerun = [s for _, s in TABLE_SCENES if not scenes or s in scenes]
+    partial = bool(scenes) or set(parts) != set(TABLE_PARTS)
+    prev_rows, prev_lengths, prev_nfe = previous_rows(out_dir, {s for _, s in TABLE_SCENES}) if partial else ([], [], [])
+    keep = lambda part, scene: scene not in rerun or part not in parts
+    rows = [r for r in prev_rows if keep("main", r.scene)]
+    length_rows = [r for r in prev_lengths if keep("lengths", r.scene)]
+    nfe_rows = [r for r in prev_nfe if keep("nfe", r["scene"])]
     for robot_name, scene_name in TABLE_SCENES:
-        if scenes and scene_name not in scenes:
+        if scene_name not in rerun:
             continue
         studies = study_checkpoints(studies_dir)
         default = registry.select(robot_name, scene_name)
-        main, by_length = run_scene(robot_name, scene_name, default, studies, n, seed, quick, lengths)
+        main, by_length = run_scene(robot_name, scene_name, default, studies, n, seed, quick, lengths, parts)
         rows += main
         length_rows += by_length
-        nfe_rows += run_nfe(robot_name, scene_name, default, max(2, n // 2), seed, budgets)
+        if "nfe" in parts:
+            nfe_rows += run_nfe(robot_name, scene_name, default, max(2, n // 2), seed, budgets)
         write_tables(out_dir, rows, length_rows, nfe_rows, n, seed, quick, time.perf_counter() - started, studies,
-                     scenes)
+                     scenes, parts, started_at)
     return out_dir / "tables.md"
 
 
@@ -393,8 +412,21 @@ def length_ratios(length_rows: list[TableRow]) -> list[str]:
     return lines
 
 
+def record_run(out_dir: Path, command: str, elapsed: float, partial: bool, started_at: str) -> list[dict]:
+    """The runs whose rows the tables hold (bench/tables_runs.json): a full run starts the list,
+    a partial one (--scenes, --table-parts) is added to it; a run writing again after each
+    scene replaces its own entry."""
+    path = out_dir / "tables_runs.json"
+    runs = json.loads(path.read_text()) if partial and path.exists() else []
+    entry = {"command": command, "minutes": round(elapsed / 60, 1), "started": started_at}
+    runs = [r for r in runs if r.get("started") != started_at] + [entry]
+    path.write_text(json.dumps(runs, indent=1) + "\n")
+    return runs
+
+
 def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow], nfe_rows: list[dict], n: int,
-                 seed: int, quick: bool, elapsed: float, studies: list[LoadedModel], scenes: list[str] | None = None):
+                 seed: int, quick: bool, elapsed: float, studies: list[LoadedModel], scenes: list[str] | None = None,
+                 parts: tuple[str, ...] = TABLE_PARTS, started_at: str = ""):
     from .benchmark import machine_description
 
     fields = [f for f in TableRow.__dataclass_fields__]
@@ -411,11 +443,14 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
             w.writerows(nfe_rows)
     command = "flowmp bench --tables-only" + (" --quick" if quick else "") + (f" --table-queries {n}" if n not in (3, 20) else "")
     if scenes:
-        command += " --scenes " + " ".join(scenes) + "` (the other scenes' rows: the previous run of the same command `"
-        command += "flowmp bench --tables-only"
+        command += " --scenes " + " ".join(scenes)
+    if set(parts) != set(TABLE_PARTS):
+        command += " --table-parts " + " ".join(parts)
+    runs = record_run(out_dir, command, elapsed, bool(scenes) or set(parts) != set(TABLE_PARTS), started_at)
+    made_by = "; then ".join(f"`{r['command']}` ({r['minutes']:.1f} min)" for r in runs)
     lines = ["# Paper tables: FlowMP against MPD, Stoch-GPMP, OMPL and the no-network control", "",
-             f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
-             f"Wall time of the last run: {elapsed / 60:.1f} min. {n} held-out queries per scene (the seed of `flowmp bench`, "
+             f"Machine: {machine_description()}, no GPU. Made by {made_by} (seed {seed}; a later run replaces the "
+             f"rows of the scenes and parts it ran). {n} held-out queries per scene (the seed of `flowmp bench`, "
              f"never a training or calibration seed), batch {BATCH}, L = 64, all in-process "
              f"(torch with {torch.get_num_threads()} threads; the service runs 1 per planner worker).", "",
              "Definitions (models/metrics.py): success = at least one valid trajectory (Coal collision-free, "

@@ -35,3 +35,11 @@ def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
     assert kept[0].integration_error_final == json.loads(rows[0]["integration_error_final"])
     assert len(kept_lengths) == 2 and all(isinstance(r["evaluations"], int) for r in kept_nfe)
     assert previous_rows(tmp_path, {"maze2d"}) == ([], [], [])
+    # --table-parts: only the length study reruns; the main rows stay, and both runs are named
+    run_tables(tmp_path, quick=True, queries=1, seed=2026, scenes=["simple2d"], studies_dir=tmp_path / "none",
+               parts=("lengths",))
+    with open(tmp_path / "tables.csv") as f:
+        assert [r["method"] for r in csv.DictReader(f)] == [r["method"] for r in rows]
+    runs = json.loads((tmp_path / "tables_runs.json").read_text())
+    assert [r["command"].endswith("--table-parts lengths") for r in runs] == [False, True]
+    assert "--table-parts lengths" in (tmp_path / "tables.md").read_text()

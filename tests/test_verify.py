@@ -163,15 +163,16 @@ def test_dense_points_respect_check_step():
         assert np.all(np.diff(seg[traj == i]) >= 0)
 
 
-@pytest.mark.parametrize("name", ["dense2d", "spheres3d", "maze2d"])
-def test_check_matches_brute_force(name):
+@pytest.mark.parametrize("name,length", [("dense2d", 32), ("spheres3d", 32), ("maze2d", 32), ("dense2d", 256),
+                                         ("maze2d", 200)])
+def test_check_matches_brute_force(name, length):
     """The prefilters change nothing: same verdict, first segment and min clearance as
-    Coal on every dense point."""
+    Coal on every dense point (L > 64 also takes the coarse-to-fine waypoint clearance)."""
     scene = load_scene(name)
     robot = _robot(scene.dim)
     checker = CollisionChecker(robot, scene.obstacles)
     rng = np.random.default_rng(4)
-    n, length = 16, 32
+    n = 16
     s = np.linspace(0, 1, length)[None, :, None]
     a = rng.uniform(-0.9, 0.9, (n, 1, scene.dim))
     b = rng.uniform(-0.9, 0.9, (n, 1, scene.dim))
