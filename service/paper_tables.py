@@ -318,16 +318,16 @@ def run_tables(out_dir: Path, quick: bool, queries: int | None, seed: int, scene
                studies_dir: Path = STUDY_DIR, parts: tuple[str, ...] = TABLE_PARTS) -> Path:
     """Run the tables for `scenes` (default all) and `parts` (main table, length study, NFE
     study); the rows of every other scene and part come from the previous run's CSV files."""
+    unknown = set(parts) - set(TABLE_PARTS)
+    if unknown:
+        raise ValueError(f"unknown table parts {sorted(unknown)}; choose from {TABLE_PARTS}")
     n = queries or (3 if quick else 20)
     lengths = (64, 256) if quick else (64, 128, 256)
     budgets = (4, 16) if quick else (4, 8, 16, 32)
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
     started, started_at = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%S")
-    # a run over some scenes (--scenes) keeps the other scenes' rows of the previous run
-    unknown = set(parts) - set(TABLE_PARTS)
-    if unknown:
-        raise ValueError(f"unknown table parts {sorted(unknown)}; choose from {TABLE_PARTS}")
+    # a partial run (--scenes, --table-parts) keeps every other (scene, part) row of the previous run
     rerun = [s for _, s in TABLE_SCENES if not scenes or s in scenes]
     partial = bool(scenes) or set(parts) != set(TABLE_PARTS)
     prev_rows, prev_lengths, prev_nfe = previous_rows(out_dir, {s for _, s in TABLE_SCENES}) if partial else ([], [], [])
