@@ -6,6 +6,7 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch>=2.4,<3"
 COPY pyproject.toml README.md ./
 COPY models ./models
 COPY service ./service
+COPY bench/*.py ./bench/
 COPY clients ./clients
 RUN pip install . ./clients
 EXPOSE 8000

@@ -26,7 +26,7 @@ class NoModelError(LookupError):
 
 
 def shipped_checkpoint_dir() -> Path:
-    return Path(str(resources.files("models") / "checkpoints"))
+    return Path(str(resources.files("flowmp.models") / "checkpoints"))
 
 
 def default_device() -> torch.device:

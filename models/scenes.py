@@ -106,12 +106,12 @@ def scene_from_dict(d: dict) -> Scene:
 
 
 def scene_names() -> list[str]:
-    folder = resources.files("models") / "data" / "scenes"
+    folder = resources.files("flowmp.models") / "data" / "scenes"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
 def load_scene(name: str) -> Scene:
-    path = resources.files("models") / "data" / "scenes" / f"{name}.json"
+    path = resources.files("flowmp.models") / "data" / "scenes" / f"{name}.json"
     if not path.is_file():
         raise UnknownSceneError(f"unknown scene {name!r}; known: {', '.join(scene_names())}")
     return scene_from_dict(json.loads(path.read_text()))

@@ -20,7 +20,6 @@ import uuid
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from importlib import metadata
-from pathlib import Path
 
 import torch
 from fastapi import FastAPI, Request
@@ -29,10 +28,10 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from models.planner import PlanInputError
-from models.registry import NoModelError, UnknownModelError
-from models.robots import UnknownRobotError
-from models.scenes import SceneFormatError, UnknownSceneError
+from flowmp.models.planner import PlanInputError
+from flowmp.models.registry import NoModelError, UnknownModelError
+from flowmp.models.robots import UnknownRobotError
+from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
 from .routers import health, models, plan
 from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
@@ -49,14 +48,8 @@ _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 def service_version() -> str:
     try:
         return metadata.version("flowmp")
-    except metadata.PackageNotFoundError:  # running from a source tree
-        pyproject = Path(__file__).resolve().parent.parent / "pyproject.toml"
-        try:
-            import tomllib
-
-            return str(tomllib.loads(pyproject.read_text())["project"]["version"])
-        except Exception:
-            return "0+unknown"
+    except metadata.PackageNotFoundError:  # not installed: imported from a bare source tree
+        return "0+unknown"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

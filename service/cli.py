@@ -35,8 +35,8 @@ def _single_threaded_math() -> None:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     _single_threaded_math()
-    from models.experts import generate_dataset, summary
-    from models.robots import get_robot
+    from flowmp.models.experts import generate_dataset, summary
+    from flowmp.models.robots import get_robot
 
     robot = get_robot(args.robot)
     out = Path(args.out or f"runs/datasets/{args.robot}-{args.scene}.npz")
@@ -55,11 +55,11 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     import torch
 
-    from models.experts import ExpertSet
-    from models.field.checkpoint import file_sha256, save_checkpoint
-    from models.field.path import get_path
-    from models.field.training import TrainConfig, prepare_data, train_field
-    from models.robots import get_robot
+    from flowmp.models.experts import ExpertSet
+    from flowmp.models.field.checkpoint import file_sha256, save_checkpoint
+    from flowmp.models.field.path import get_path
+    from flowmp.models.field.training import TrainConfig, prepare_data, train_field
+    from flowmp.models.robots import get_robot
 
     torch.set_num_threads(args.threads) if args.threads else None
     data = ExpertSet.load(args.dataset)
@@ -72,7 +72,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, config)
     objective_fields = {"path": args.path, "objective": "flow_matching"}
     if args.objective == "ddpm":
-        from models.baselines.diffusion import DDPMSchedule, ddpm_card_fields, train_ddpm
+        from flowmp.models.baselines.diffusion import DDPMSchedule, ddpm_card_fields, train_ddpm
 
         schedule = DDPMSchedule()
         outcome = train_ddpm(robot, prepared, config, horizon=data.q.shape[1], progress=not args.quiet,
@@ -103,7 +103,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from models.calibration import calibrate_card
+    from flowmp.models.calibration import calibrate_card
 
     report = calibrate_card(Path(args.card), queries=args.queries, seed=args.seed, progress=not args.quiet)
     print(json.dumps(report, indent=1))
@@ -111,9 +111,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    from models.planner import plan
-    from models.registry import ModelRegistry
-    from service.schemas import PlanRequestIn, plan_response, to_plan_request
+    from flowmp.models.planner import plan
+    from flowmp.models.registry import ModelRegistry
+    from flowmp.service.schemas import PlanRequestIn, plan_response, to_plan_request
 
     body = PlanRequestIn.model_validate_json(Path(args.request).read_text())
     registry = ModelRegistry.from_directory(args.checkpoints, device=args.device)
@@ -132,8 +132,8 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from .benchmark import run_benchmark
-    from .paper_tables import run_tables
+    from flowmp.bench.service_benchmark import run_benchmark
+    from flowmp.bench.paper_tables import run_tables
 
     started = time.perf_counter()
     out = Path(args.out)

@@ -14,11 +14,11 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from models.planner import PlanInputError
-from models.requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+from flowmp.models.planner import PlanInputError
+from flowmp.models.requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
                              TrajectoryResult)
-from models.robots import Robot
-from models.scenes import Box, Obstacle, Scene, Sphere
+from flowmp.models.robots import Robot
+from flowmp.models.scenes import Box, Obstacle, Scene, Sphere
 
 MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
 MAX_OBSTACLES = 512

@@ -26,11 +26,11 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "clients") not in sys.path:  # the client distribution, when not pip-installed
     sys.path.append(str(ROOT / "clients"))
 
-from models.field.checkpoint import Normalisation, save_checkpoint  # noqa: E402
-from models.field.network import NetworkConfig, TemporalUNet  # noqa: E402
-from models.registry import shipped_checkpoint_dir  # noqa: E402
-from service.app import create_app  # noqa: E402
-from service.settings import Settings  # noqa: E402
+from flowmp.models.field.checkpoint import Normalisation, save_checkpoint  # noqa: E402
+from flowmp.models.field.network import NetworkConfig, TemporalUNet  # noqa: E402
+from flowmp.models.registry import shipped_checkpoint_dir  # noqa: E402
+from flowmp.service.app import create_app  # noqa: E402
+from flowmp.service.settings import Settings  # noqa: E402
 
 TINY_MODEL_ID = "tiny_point_mass_2d_simple2d"
 STARTUP_TIMEOUT_S = 60.0

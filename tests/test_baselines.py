@@ -6,17 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from models.baselines.diffusion import (DDPMPath, DDPMSchedule, DiffusionMode, DiffusionSampler, ddpm_card_fields,
+from flowmp.models.baselines.diffusion import (DDPMPath, DDPMSchedule, DiffusionMode, DiffusionSampler, ddpm_card_fields,
                                         ddpm_loss, train_ddpm)
-from models.baselines.interface import BaselineQuery, BentLines, TrajectorySampler, UnsupportedQuery, run_sampler
-from models.baselines.stoch_gpmp import StochGPMP, gp_cost, gp_prior
-from models.field.checkpoint import CheckpointError, LoadedModel, Normalisation, load_checkpoint, save_checkpoint
-from models.field.network import NetworkConfig, TemporalUNet
-from models.field.training import TrainConfig, prepare_data
-from models.planner import Channels
-from models.polish import collision_hinge
-from models.robots import get_robot
-from models.scenes import ObstacleTensors, Sphere, signed_distance
+from flowmp.models.baselines.interface import BaselineQuery, BentLines, TrajectorySampler, UnsupportedQuery, run_sampler
+from flowmp.models.baselines.stoch_gpmp import StochGPMP, gp_cost, gp_prior
+from flowmp.models.field.checkpoint import CheckpointError, LoadedModel, Normalisation, load_checkpoint, save_checkpoint
+from flowmp.models.field.network import NetworkConfig, TemporalUNet
+from flowmp.models.field.training import TrainConfig, prepare_data
+from flowmp.models.planner import Channels
+from flowmp.models.polish import collision_hinge
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import ObstacleTensors, Sphere, signed_distance
 from tests.test_training import tiny_expert_arrays
 
 ROBOT = get_robot("point_mass_2d")
@@ -244,10 +244,10 @@ def test_diffusion_sampler_refuses_flow_checkpoints_and_wrong_horizons(tiny_ddpm
 @pytest.mark.parametrize("path_name", ["linear", "cubic"])
 def test_flowmp_sampler_returns_rest_to_rest_channels_for_each_path(tmp_path, path_name):
     """FlowMP behind the benchmark interface (guided and prior only), any path."""
-    from models.baselines.flowmp import FlowMPSampler, recommended_weights
-    from models.field.path import get_path
-    from models.field.training import train_field
-    from models.requests import Solver
+    from flowmp.models.baselines.flowmp import FlowMPSampler, recommended_weights
+    from flowmp.models.field.path import get_path
+    from flowmp.models.field.training import train_field
+    from flowmp.models.requests import Solver
 
     q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
     config = TrainConfig(steps=2, batch_size=8, validate_every=1, base_channels=8, validation_fraction=0.0)

@@ -2,7 +2,7 @@
 recommendation is one of the measured rows, chosen by the documented rule."""
 import json
 
-from models.calibration import GUIDANCE_GRID, POLISH_GRID, SOLVER_GRID, calibrate_card
+from flowmp.models.calibration import GUIDANCE_GRID, POLISH_GRID, SOLVER_GRID, calibrate_card
 
 from .conftest import write_tiny_checkpoint
 

@@ -16,7 +16,7 @@ import flowmp_client
 from flowmp_client import (APIError, AsyncFlowMPClient, Box, FlowMPClient, FlowMPError, FlowMPTimeout,
                            NotFoundError, PayloadTooLargeError, PlanResult, PlanStatus, ProtocolError, RejectedError,
                            ServerError, ServiceUnavailableError, Sphere, TransportError, build_plan_body)
-from service.app import create_app
+from flowmp.service.app import create_app
 
 from .conftest import ROOT, TINY_MODEL_ID, tiny_settings
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt_connect, resample_path
-from models.experts import ExpertSet, _Field, generate_dataset, summary
-from models.robots import get_robot
-from models.scenes import load_scene, random_scene, signed_distance
-from models.verify import CollisionChecker, positions_within_limits
+from flowmp.models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt_connect, resample_path
+from flowmp.models.experts import ExpertSet, _Field, generate_dataset, summary
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import load_scene, random_scene, signed_distance
+from flowmp.models.verify import CollisionChecker, positions_within_limits
 
 ROBOT_2D = get_robot("point_mass_2d")
 
@@ -109,7 +109,7 @@ def test_random_scene_contexts_keep_their_obstacles():
     assert set(fields) == {"0", "1"} and all(len(f) >= 4 for f in fields.values())
     # each context's field is reproducible from (seed, index) and its trajectories avoid it
     for c in np.unique(es.context):
-        from models.scenes import obstacle_from_dict
+        from flowmp.models.scenes import obstacle_from_dict
 
         obstacles = [obstacle_from_dict(o, 2) for o in fields[str(c)]]
         report = CollisionChecker(ROBOT_2D, obstacles).check(es.q[es.context == c].astype(np.float64))
@@ -169,8 +169,8 @@ def test_resample_path_by_arc_length():
 def test_resampling_a_dataset_to_another_horizon_is_exact():
     """Experts are interpolating quintics through their via-points: at_horizon recovers
     them and evaluates the same splines at the new length (checked against a direct build)."""
-    from models.experts import ExpertSet
-    from models.splines import via_point_operators
+    from flowmp.models.experts import ExpertSet
+    from flowmp.models.splines import via_point_operators
 
     rng = np.random.default_rng(3)
     n_via, n = 5, 6

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from models.metrics import (homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness,
+from flowmp.models.metrics import (homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness,
                             waypoint_variance, winding_numbers)
-from models.splines import QuinticFit
+from flowmp.models.splines import QuinticFit
 
 
 def test_integration_error_vanishes_for_a_consistent_spline_and_measures_a_scaled_velocity():

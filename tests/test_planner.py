@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from models.baselines.straight_lines import bent_lines
-from models.field.checkpoint import load_checkpoint
-from models.planner import PlanInputError, finish, plan, resolve_limits, sanitise
-from models.polish import PolishConfig
-from models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
-from models.robots import get_robot
-from models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
-from models.splines import QuinticFit
-from models.verify import CollisionChecker
+from flowmp.models.baselines.straight_lines import bent_lines
+from flowmp.models.field.checkpoint import load_checkpoint
+from flowmp.models.planner import PlanInputError, finish, plan, resolve_limits, sanitise
+from flowmp.models.polish import PolishConfig
+from flowmp.models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
+from flowmp.models.splines import QuinticFit
+from flowmp.models.verify import CollisionChecker
 
 from .conftest import write_tiny_checkpoint
 
@@ -74,7 +74,7 @@ def test_wrong_dimensions_are_input_errors(tiny_model):
 
 
 def test_control_lines_go_through_the_same_stages_and_polish_helps():
-    from models.queries import sample_queries
+    from flowmp.models.queries import sample_queries
 
     robot = get_robot("point_mass_2d")
     scene = load_scene("dense2d")
@@ -109,7 +109,7 @@ def test_runaway_samples_are_replaced_by_the_straight_line():
 
 def _autograd_polish(control, fit, obstacles, radius, lower, upper, config):
     """The polish loss differentiated by autograd: the reference for the analytic gradient."""
-    from models.polish import FIXED, collision_hinge
+    from flowmp.models.polish import FIXED, collision_hinge
 
     head, tail = control[:, :FIXED], control[:, -FIXED:]
     free = control[:, FIXED:-FIXED].clone().requires_grad_(True)
@@ -132,7 +132,7 @@ def _autograd_polish(control, fit, obstacles, radius, lower, upper, config):
 @pytest.mark.parametrize("scene_name,robot_name", [("dense2d", "point_mass_2d"), ("maze2d", "point_mass_2d"),
                                                    ("spheres3d", "point_mass_3d")])
 def test_polish_analytic_gradient_matches_autograd(scene_name, robot_name):
-    from models.polish import polish
+    from flowmp.models.polish import polish
 
     robot, scene = get_robot(robot_name), load_scene(scene_name)
     d = robot.dof
@@ -155,7 +155,7 @@ def test_polish_analytic_gradient_matches_autograd(scene_name, robot_name):
 def test_guidance_collision_gradient_matches_autograd(tiny_model):
     """The posterior field's analytic hinge gradient (before clipping and smoothing) equals
     autograd through decode and the signed distance."""
-    from models.sampler import Condition, GuidanceWeights, PosteriorField
+    from flowmp.models.sampler import Condition, GuidanceWeights, PosteriorField
 
     scene = load_scene("dense2d")
     obstacles = ObstacleTensors.from_obstacles(scene.obstacles, 2)
@@ -182,7 +182,7 @@ def test_ruckig_audits_the_best_trajectory_even_when_certified():
     """A wrong certificate cannot put a trajectory Ruckig rejects first: verify_and_rank runs
     Ruckig over every segment of the best certified one and falls back to the next."""
     import dataclasses
-    from models.planner import DynamicLimits, time_trajectories, verify_and_rank
+    from flowmp.models.planner import DynamicLimits, time_trajectories, verify_and_rank
     from tests.test_splines import _via_point_controls
     robot = get_robot("point_mass_2d")
     fit, control = _via_point_controls(n=6, seed=3)

@@ -4,9 +4,9 @@ import math
 import pytest
 import torch
 
-from models.field.path import LinearPath, get_path
-from models.requests import Solver
-from models.sampler import EVALUATIONS_PER_STEP, integrate
+from flowmp.models.field.path import LinearPath, get_path
+from flowmp.models.requests import Solver
+from flowmp.models.sampler import EVALUATIONS_PER_STEP, integrate
 
 
 def test_linear_path_target_is_time_derivative_of_interpolant():

@@ -14,9 +14,9 @@ import pytest
 import torch
 
 from flowmp_client import FlowMPClient, PlanStatus
-from models.robots import get_robot
-from models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
-from service.app import create_app
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
+from flowmp.service.app import create_app
 
 from .conftest import TINY_MODEL_ID, run_server, shipped_cards, tiny_settings, write_tiny_checkpoint
 

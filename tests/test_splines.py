@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.splines import QuinticFit, minimum_duration, via_point_operators
+from flowmp.models.splines import QuinticFit, minimum_duration, via_point_operators
 
 
 def _random_rest_to_rest(n: int, d: int, seed: int = 0, length: int = 64):

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import torch
 
-from models.field.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from models.field.path import get_path
-from models.field.training import TrainConfig, flow_matching_loss, prepare_data, train_field
-from models.robots import get_robot
-from models.splines import via_point_operators
+from flowmp.models.field.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from flowmp.models.field.path import get_path
+from flowmp.models.field.training import TrainConfig, flow_matching_loss, prepare_data, train_field
+from flowmp.models.robots import get_robot
+from flowmp.models.splines import via_point_operators
 
 
 def tiny_expert_arrays(n_contexts=24, per_context=4, horizon=32, seed=0):
@@ -36,7 +36,7 @@ def test_short_training_run_lowers_the_loss(tmp_path):
     assert len(data.val_x) == 2 * 5 * 4 and len(data.train_x) == 2 * 19 * 4
     path = get_path("linear")
     torch.manual_seed(0)
-    from models.field.network import NetworkConfig, TemporalUNet
+    from flowmp.models.field.network import NetworkConfig, TemporalUNet
     untrained = TemporalUNet(NetworkConfig(dof=2, horizon=32, base_channels=8, output=config.output, spline_ctrl=16))
     untrained.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
     g = torch.Generator().manual_seed(3)
@@ -80,7 +80,7 @@ def test_normalisation_round_trips():
 
 
 def test_endpoint_head_starts_and_ends_at_rest_where_asked():
-    from models.field.network import NetworkConfig, TemporalUNet
+    from flowmp.models.field.network import NetworkConfig, TemporalUNet
 
     torch.manual_seed(0)
     net = TemporalUNet(NetworkConfig(dof=3, horizon=32, base_channels=8, output="endpoint_spline", spline_ctrl=16))
@@ -97,8 +97,8 @@ def test_higher_order_path_trains_saves_and_plans(tmp_path, path_name):
     """A tiny model on a higher-order path: its loss falls, its checkpoint round-trips, and
     the planner samples it through the path's flow-time ODE to trajectories that start and
     end where asked."""
-    from models.planner import plan
-    from models.requests import PlanRequest, ReturnMode, Solver
+    from flowmp.models.planner import plan
+    from flowmp.models.requests import PlanRequest, ReturnMode, Solver
 
     robot = get_robot("point_mass_2d")
     q, qd, qdd, ctx = tiny_expert_arrays()
@@ -125,7 +125,7 @@ def test_higher_order_path_trains_saves_and_plans(tmp_path, path_name):
 
 
 def test_registry_skips_cards_of_other_objectives(tmp_path):
-    from models.registry import ModelRegistry
+    from flowmp.models.registry import ModelRegistry
 
     robot = get_robot("point_mass_2d")
     q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
@@ -141,8 +141,8 @@ def test_registry_skips_cards_of_other_objectives(tmp_path):
 
 @pytest.mark.parametrize("extra,objective,path_name", [([], "ddpm", "ddpm"), (["--path", "cubic"], "flow_matching", "cubic")])
 def test_cli_train_writes_a_card_for_each_objective_and_path(tmp_path, extra, objective, path_name):
-    from models.experts import ExpertSet
-    from service.cli import main
+    from flowmp.models.experts import ExpertSet
+    from flowmp.service.cli import main
 
     q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=8, per_context=2)
     dataset = tmp_path / "tiny.npz"

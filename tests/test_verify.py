@@ -8,10 +8,10 @@ import pytest
 import ruckig
 import torch
 
-from models.robots import get_robot
-from models.scenes import Box, Sphere, load_scene, signed_distance
-from models.splines import QuinticFit, minimum_duration, via_point_operators
-from models.verify import (CollisionChecker, CollisionReport, LimitReport, Verdict, _ruckig_duration,
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import Box, Sphere, load_scene, signed_distance
+from flowmp.models.splines import QuinticFit, minimum_duration, via_point_operators
+from flowmp.models.verify import (CollisionChecker, CollisionReport, LimitReport, Verdict, _ruckig_duration,
                            check_limits, coal_geometry, combine, positions_within_limits, verify_endpoints)
 
 ROBOT2 = get_robot("point_mass_2d")
@@ -386,7 +386,7 @@ def test_certified_trajectories_pass_ruckig_on_every_segment(length):
     """The certificate the timing issues (planner.Timed.certified) is held to Ruckig: every
     certified trajectory passes the full per-segment check; a too-short requested duration
     is not certified and Ruckig still catches it when given the certificate."""
-    from models.planner import DynamicLimits, time_trajectories
+    from flowmp.models.planner import DynamicLimits, time_trajectories
     from tests.test_splines import _via_point_controls
     fit, control = _via_point_controls(n=25, seed=length)
     limits = DynamicLimits(np.asarray(V), np.asarray(A), np.asarray(J))

@@ -11,11 +11,11 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from models.field.checkpoint import LoadedModel
-from models.planner import plan
-from models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
-from models.requests import PlanRequest, PlanResult
-from models.robots import get_robot
+from flowmp.models.field.checkpoint import LoadedModel
+from flowmp.models.planner import plan
+from flowmp.models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
+from flowmp.models.requests import PlanRequest, PlanResult
+from flowmp.models.robots import get_robot
 
 from ..settings import Settings
 from .metrics import Metrics

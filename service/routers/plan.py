@@ -9,10 +9,10 @@ import time
 import torch
 from fastapi import APIRouter, Response
 
-from models.planner import PlanInputError, model_info
-from models.registry import NoModelError, UnknownModelError
-from models.robots import UnknownRobotError, get_robot
-from models.scenes import SceneFormatError, UnknownSceneError, load_scene
+from flowmp.models.planner import PlanInputError, model_info
+from flowmp.models.registry import NoModelError, UnknownModelError
+from flowmp.models.robots import UnknownRobotError, get_robot
+from flowmp.models.scenes import SceneFormatError, UnknownSceneError, load_scene
 
 from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, check_against_robot, plan_response,
                        timed_out_result, to_plan_request)

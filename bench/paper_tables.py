@@ -22,28 +22,29 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.baselines.diffusion import DiffusionMode, DiffusionSampler
-from models.baselines.flowmp import FlowMPSampler, recommended_weights
-from models.baselines.interface import BaselineQuery, BentLines, TrajectorySampler, finish_channels, sample_checked
-from models.baselines.ompl_rrt import path_length as polyline_length
-from models.baselines.ompl_rrt import plan_rrt_connect, resample_path
-from models.baselines.stoch_gpmp import StochGPMP
-from models.field.checkpoint import LoadedModel, load_checkpoint
-from models.metrics import homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness, waypoint_variance
-from models.planner import Verified, resolve_limits
-from models.queries import sample_queries
-from models.registry import ModelRegistry
-from models.requests import Limits, Solver
-from models.robots import get_robot
-from models.sampler import EVALUATIONS_PER_STEP
-from models.scenes import load_scene
-from models.verify import CollisionChecker
+from flowmp.models.baselines.diffusion import DiffusionMode, DiffusionSampler
+from flowmp.models.baselines.flowmp import FlowMPSampler, recommended_weights
+from flowmp.models.baselines.interface import BaselineQuery, BentLines, TrajectorySampler, finish_channels, sample_checked
+from flowmp.models.baselines.ompl_rrt import path_length as polyline_length
+from flowmp.models.baselines.ompl_rrt import plan_rrt_connect, resample_path
+from flowmp.models.baselines.stoch_gpmp import StochGPMP
+from flowmp.models.field.checkpoint import LoadedModel, load_checkpoint
+from flowmp.models.metrics import homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness, waypoint_variance
+from flowmp.models.planner import Verified, resolve_limits
+from flowmp.models.queries import sample_queries
+from flowmp.models.registry import ModelRegistry
+from flowmp.models.requests import Limits, Solver
+from flowmp.models.robots import get_robot
+from flowmp.models.sampler import EVALUATIONS_PER_STEP
+from flowmp.models.scenes import load_scene
+from flowmp.models.verify import CollisionChecker
 
 # narrow_passage2d last: it holds the path and horizon studies, whose checkpoints are loaded
 # when its turn comes (study_checkpoints is read per scene)
 TABLE_SCENES = [("point_mass_2d", "simple2d"), ("point_mass_2d", "dense2d"), ("point_mass_2d", "maze2d"),
                 ("point_mass_3d", "spheres3d"), ("point_mass_2d", "narrow_passage2d")]
-STUDY_DIR = Path(__file__).resolve().parents[1] / "bench" / "checkpoints"
+# the study checkpoints of the source checkout (flowmp bench runs from its root); not in the wheel
+STUDY_DIR = Path("bench") / "checkpoints"
 BATCH = 25
 
 
@@ -217,7 +218,7 @@ def measure_query(acc: "_Acc", sampler: TrajectorySampler, query: BaselineQuery,
 def run_ompl_row(robot, scene_name, obstacles, queries, centres) -> TableRow:
     """OMPL RRT-Connect + simplify, then the quintic smoothing of the point benchmark, timed
     by the same rule; success = the smoothed path is collision-free and in bounds."""
-    from .benchmark import smooth_path
+    from .service_benchmark import smooth_path
 
     checker = CollisionChecker(robot, obstacles)
     limits = resolve_limits(robot, Limits())
@@ -427,7 +428,7 @@ def record_run(out_dir: Path, command: str, elapsed: float, partial: bool, start
 def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow], nfe_rows: list[dict], n: int,
                  seed: int, quick: bool, elapsed: float, studies: list[LoadedModel], scenes: list[str] | None = None,
                  parts: tuple[str, ...] = TABLE_PARTS, started_at: str = ""):
-    from .benchmark import machine_description
+    from .service_benchmark import machine_description
 
     fields = [f for f in TableRow.__dataclass_fields__]
     for name, data in (("tables.csv", rows), ("lengths.csv", length_rows)):

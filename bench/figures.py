@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.field.checkpoint import LoadedModel
-from models.planner import plan
-from models.requests import PlanRequest, ReturnMode, Solver
-from models.sampler import Condition, GuidanceWeights, PosteriorField, inpaint_endpoints, integrate
-from models.robots import get_robot
-from models.scenes import Box, Scene, Sphere
+from flowmp.models.field.checkpoint import LoadedModel
+from flowmp.models.planner import plan
+from flowmp.models.requests import PlanRequest, ReturnMode, Solver
+from flowmp.models.sampler import Condition, GuidanceWeights, PosteriorField, inpaint_endpoints, integrate
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import Box, Scene, Sphere
 
 
 def _draw_scene(ax, scene: Scene):

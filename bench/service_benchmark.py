@@ -22,16 +22,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from models.baselines.ompl_rrt import plan_rrt_connect, resample_path
-from models.baselines.interface import BaselineQuery, BentLines, run_sampler
-from models.planner import DynamicLimits, resolve_limits
-from models.queries import sample_queries
-from models.registry import ModelRegistry
-from models.requests import Limits
-from models.robots import get_robot
-from models.scenes import load_scene
-from models.splines import minimum_duration, via_point_operators
-from models.verify import CollisionChecker
+from flowmp.models.baselines.ompl_rrt import plan_rrt_connect, resample_path
+from flowmp.models.baselines.interface import BaselineQuery, BentLines, run_sampler
+from flowmp.models.planner import DynamicLimits, resolve_limits
+from flowmp.models.queries import sample_queries
+from flowmp.models.registry import ModelRegistry
+from flowmp.models.requests import Limits
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import load_scene
+from flowmp.models.splines import minimum_duration, via_point_operators
+from flowmp.models.verify import CollisionChecker
 
 VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
             for extra in (False, True)] + [("point_mass_3d", "spheres3d", False), ("point_mass_3d", "spheres3d", True)]
@@ -65,10 +65,10 @@ class Server:
 
     def __init__(self, checkpoints: Path | None = None):
         self.port = _free_port()
-        args = [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--log-level", "warning"]
+        args = [sys.executable, "-m", "flowmp.service.cli", "serve", "--port", str(self.port), "--log-level", "warning"]
         if checkpoints:
             args += ["--checkpoints", str(checkpoints)]
-        self.proc = subprocess.Popen(args, cwd=Path(__file__).resolve().parents[1])
+        self.proc = subprocess.Popen(args)
         self.url = f"http://127.0.0.1:{self.port}"
 
     def __enter__(self):
