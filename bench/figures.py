@@ -11,7 +11,7 @@ import torch
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.planner import plan
 from flowmp.models.requests import PlanRequest, ReturnMode, Solver
-from flowmp.models.sampler import Condition, GuidanceWeights, PosteriorField, inpaint_endpoints, integrate
+from flowmp.models.sampler import GuidanceWeights, sample_flow
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, Scene, Sphere
 
@@ -34,28 +34,13 @@ def _draw_scene(ax, scene: Scene):
 def flow_snapshots(model: LoadedModel, scene: Scene, start, goal, batch: int = 25, steps: int = 30,
                    solver: Solver = Solver.RK4, weights: GuidanceWeights = GuidanceWeights(), seed: int = 0,
                    times=(0.0, 0.25, 0.5, 0.75, 1.0)) -> dict[float, np.ndarray]:
-    """Positions (B, H, 2) of the guided samples at the requested flow times."""
-    norm = model.normalisation
-    as_t = lambda v: torch.as_tensor(v, dtype=torch.float32)
-    cond = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
-    g = torch.Generator().manual_seed(seed)
-    noise = torch.randn((batch, 3 * len(start), model.horizon), generator=g)
-    field = PosteriorField(model, cond, scene.tensors(), get_robot(model.robot).collision_radius, weights)
-    project = inpaint_endpoints(noise, cond, field.path)
-    x0 = project(field.path.initial_state(noise), 0.0)
-    d3 = 3 * len(start)
-    snapshots = {0.0: norm.decode(x0[:, :d3])[0].numpy()}
-    wanted = sorted(t for t in times if t > 0)
-
-    def record(x, t):
-        x = project(x, t)
-        for w in wanted:
-            if abs(t - w) < 0.5 / steps and w not in snapshots:
-                snapshots[w] = norm.decode(x[:, :d3])[0].numpy()
-        return x
-
-    integrate(field, x0, steps, solver, record)
-    return snapshots
+    """Positions (B, H, 2) of the guided samples at the requested flow times (the nearest
+    step of the same sampler the service runs)."""
+    flow = sample_flow(model, np.asarray(start, dtype=float), np.asarray(goal, dtype=float), batch, scene.tensors(),
+                       get_robot(model.robot).collision_radius, weights, steps, solver,
+                       torch.Generator().manual_seed(seed), keep_states=True)
+    by_time = dict(flow.positions_by_time)
+    return {w: by_time[min(by_time, key=lambda t: abs(t - w))] for w in times}
 
 
 def plot_flow(model: LoadedModel, scene: Scene, start, goal, path: Path, seed: int = 0):

@@ -13,10 +13,10 @@ import torch
 
 from .field.checkpoint import LoadedModel
 from .polish import PolishConfig, polish
-from .requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+from .requests import (Channels, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
                        TrajectoryResult)
 from .robots import Robot, get_robot
-from .sampler import GuidanceWeights, sample_trajectories
+from .sampler import GuidanceWeights, sample_flow
 from .scenes import Obstacle, ObstacleTensors, load_scene
 from .splines import QuinticFit, minimum_duration
 from .verify import CollisionChecker, check_limits, positions_within_limits, verify_endpoints
@@ -32,15 +32,6 @@ class PlanInputError(ValueError):
         super().__init__(f"{field}: {reason}")
         self.field = field
         self.reason = reason
-
-
-@dataclass(frozen=True)
-class Channels:
-    """Sampled channels in physical phase units: Q, Q', Q'' each (N, H, d)."""
-
-    q: torch.Tensor
-    qd: torch.Tensor
-    qdd: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -113,18 +104,6 @@ def guidance_weights(card_defaults: dict, guidance: Guidance) -> GuidanceWeights
     overrides = {k: v for k, v in (("collision", guidance.collision), ("smoothness", guidance.smoothness),
                                    ("prior", guidance.prior), ("start_fraction", guidance.start_fraction)) if v is not None}
     return GuidanceWeights(**{**base.__dict__, **overrides})
-
-
-def sample_channels(model: LoadedModel, robot: Robot, start: np.ndarray, goal: np.ndarray, batch: int,
-                    checker_obstacles, weights: GuidanceWeights, steps: int, solver: Solver,
-                    generator: torch.Generator) -> Channels:
-    norm = model.normalisation
-    as_t = lambda v: torch.as_tensor(v, dtype=torch.float32, device=model.device)
-    start_n, goal_n = norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal))
-    x1, _ = sample_trajectories(model, start_n, goal_n, batch, checker_obstacles, robot.collision_radius,
-                                weights, steps, solver, generator)
-    q, qd, qdd = norm.decode(x1)
-    return Channels(q.float().cpu(), qd.float().cpu(), qdd.float().cpu())
 
 
 def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
@@ -313,9 +292,9 @@ def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
     deadline = started + request.timeout_s if request.timeout_s else None
 
     obstacles_t = ObstacleTensors.from_obstacles(obstacles, robot.dof)
-    channels = sample_channels(model, robot, start, goal, request.num_trajectories,
-                               ObstacleTensors.from_obstacles(obstacles, robot.dof, model.device),
-                               weights, steps, solver, generator)
+    channels = sample_flow(model, start, goal, request.num_trajectories,
+                           ObstacleTensors.from_obstacles(obstacles, robot.dof, model.device),
+                           robot.collision_radius, weights, steps, solver, generator).channels
     t_sampled = time.perf_counter()
     if deadline is not None and t_sampled > deadline:
         return _empty_result(PlanStatus.TIMED_OUT, model, started)

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 
 import numpy as np
+import torch
 
 from .scenes import Obstacle
 
@@ -73,6 +74,17 @@ class PlanRequest:
     seed: int | None = None
     return_mode: ReturnMode = ReturnMode.VALID
     timeout_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Channels:
+    """Sampled channels in physical phase units: Q, Q', Q'' each (N, H, d). What every
+    sampling stage (the field, the baselines) hands to the finish (fit -> polish -> time ->
+    verify -> rank)."""
+
+    q: torch.Tensor
+    qd: torch.Tensor
+    qdd: torch.Tensor
 
 
 @dataclass(frozen=True)

@@ -9,11 +9,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 import torch
 
 from .field.checkpoint import LoadedModel
 from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
-from .requests import Solver
+from .requests import Channels, Solver
 from .scenes import ObstacleTensors, signed_distance_with_gradient
 from .splines import smoothing_operators
 
@@ -23,13 +24,27 @@ Projection = Callable[[torch.Tensor, float], torch.Tensor]
 EVALUATIONS_PER_STEP = {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}
 
 
+@dataclass(frozen=True)
+class FlowTrace:
+    """The end of an integration, and (when asked for) the state after every step.
+
+    final (B, C, H) at t = 1; times (steps + 1,) and states, one (B, C, H) tensor per time
+    starting with the initial state at t = 0, or both empty."""
+
+    final: torch.Tensor
+    times: tuple[float, ...] = ()
+    states: tuple[torch.Tensor, ...] = ()
+
+
 def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
-              project: Projection | None = None) -> torch.Tensor:
+              project: Projection | None = None, keep_states: bool = False) -> FlowTrace:
     """Integrate dx/dt = field(x, t) from t = 0 to 1 in `steps` equal steps.
 
-    `project(x, t)` runs after every step (endpoint inpainting)."""
+    `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
+    (projected) state after every step, for the figures of the flow."""
     dt = 1.0 / steps
     x = x0
+    times, states = ([0.0], [x0]) if keep_states else ([], [])
     for i in range(steps):
         t = i * dt
         if solver is Solver.EULER:
@@ -47,7 +62,10 @@ def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
             raise ValueError(f"unknown solver {solver}")
         if project is not None:
             x = project(x, t + dt)
-    return x
+        if keep_states:
+            times.append(t + dt)
+            states.append(x)
+    return FlowTrace(x, tuple(times), tuple(states))
 
 
 @dataclass(frozen=True)
@@ -174,15 +192,32 @@ class PosteriorField:
         return grad
 
 
-def sample_trajectories(model: LoadedModel, start_n: torch.Tensor, goal_n: torch.Tensor, batch: int,
-                        obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights,
-                        steps: int, solver: Solver, generator: torch.Generator | None = None) -> tuple[torch.Tensor, int]:
-    """Draw `batch` normalised states X1 (B, 3d, H) from the posterior field; also return the
-    number of network evaluations."""
-    d = start_n.shape[0]
-    condition = Condition(start_n, goal_n, batch)
+@dataclass(frozen=True)
+class FlowSample:
+    """What the sampling stage hands on: the channels in physical phase units (float64, CPU),
+    the number of network evaluations, and the positions (B, H, d) after every step when
+    asked for (`positions_by_time`, t = 0 first)."""
+
+    channels: Channels
+    evaluations: int
+    positions_by_time: tuple[tuple[float, np.ndarray], ...] = ()
+
+
+def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int, obstacles: ObstacleTensors,
+                collision_radius: float, weights: GuidanceWeights, steps: int, solver: Solver,
+                generator: torch.Generator | None = None, keep_states: bool = False) -> FlowSample:
+    """The one FlowMP sampling path (service, benchmark, paper tables, figures): `batch`
+    trajectories from start to goal (physical units) through the posterior field, integrated
+    from noise with `solver` in `steps` steps. `obstacles` live on the model's device."""
+    norm = model.normalisation
+    as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
+    condition = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
+    d = condition.start.shape[0]
     noise = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
     field = PosteriorField(model, condition, obstacles, collision_radius, weights)
     project = inpaint_endpoints(noise, condition, field.path)
-    x1 = integrate(field, project(field.path.initial_state(noise), 0.0), steps, solver, project)
-    return x1[:, :3 * d], field.evaluations
+    trace = integrate(field, project(field.path.initial_state(noise), 0.0), steps, solver, project, keep_states)
+    q, qd, qdd = norm.decode(trace.final[:, :3 * d])
+    positions = tuple((t, norm.decode(x[:, :3 * d])[0].double().cpu().numpy())
+                      for t, x in zip(trace.times, trace.states))
+    return FlowSample(Channels(q.double().cpu(), qd.double().cpu(), qdd.double().cpu()), field.evaluations, positions)

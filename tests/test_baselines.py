@@ -13,7 +13,7 @@ from flowmp.models.baselines.stoch_gpmp import StochGPMP, gp_cost, gp_prior
 from flowmp.models.field.checkpoint import CheckpointError, LoadedModel, Normalisation, load_checkpoint, save_checkpoint
 from flowmp.models.field.network import NetworkConfig, TemporalUNet
 from flowmp.models.field.training import TrainConfig, prepare_data
-from flowmp.models.planner import Channels
+from flowmp.models.requests import Channels
 from flowmp.models.polish import collision_hinge
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import ObstacleTensors, Sphere, signed_distance

@@ -23,20 +23,20 @@ def test_linear_path_target_is_time_derivative_of_interpolant():
 def test_every_solver_follows_the_straight_flow_exactly(solver):
     # The conditional field of the linear path is constant along its straight line.
     noise, data = torch.randn(3, 6, 16, dtype=torch.float64), torch.randn(3, 6, 16, dtype=torch.float64)
-    x1 = integrate(lambda x, t: data - noise, noise, steps=7, solver=solver)
+    x1 = integrate(lambda x, t: data - noise, noise, steps=7, solver=solver).final
     assert torch.allclose(x1, data, atol=1e-12)
 
 
 def test_rk4_integrates_a_time_polynomial_field_exactly():
     # dx/dt = 1 + 2t + 3t^2 + 4t^3  =>  x(1) = x0 + 4; RK4 is exact for cubics in t.
     x0 = torch.zeros(2, 3, dtype=torch.float64)
-    x1 = integrate(lambda x, t: torch.full_like(x, 1 + 2 * t + 3 * t**2 + 4 * t**3), x0, steps=3, solver=Solver.RK4)
+    x1 = integrate(lambda x, t: torch.full_like(x, 1 + 2 * t + 3 * t**2 + 4 * t**3), x0, steps=3, solver=Solver.RK4).final
     assert torch.allclose(x1, x0 + 4.0, atol=1e-12)
 
 
 def test_rk4_is_fourth_order_on_a_linear_field():
     x0 = torch.ones(1, dtype=torch.float64)
-    errors = [abs(integrate(lambda x, t: -x, x0, n, Solver.RK4).item() - math.exp(-1)) for n in (4, 8)]
+    errors = [abs(integrate(lambda x, t: -x, x0, n, Solver.RK4).final.item() - math.exp(-1)) for n in (4, 8)]
     assert 12 < errors[0] / errors[1] < 20  # ~2^4
 
 
@@ -88,7 +88,7 @@ def test_integrating_the_conditional_field_of_each_path_reaches_the_data(name, s
     path = get_path(name)
     noise, data = torch.randn(3, 6, 16, dtype=torch.float64), torch.randn(3, 6, 16, dtype=torch.float64)
     target = path.target(noise, data, torch.zeros(3, dtype=torch.float64))
-    x1 = integrate(lambda x, t: path.state_derivative(x, target), path.initial_state(noise), 6, solver)
+    x1 = integrate(lambda x, t: path.state_derivative(x, target), path.initial_state(noise), 6, solver).final
     assert torch.allclose(x1[:, :6], data, atol=1e-10)
 
 
@@ -99,3 +99,33 @@ def test_endpoint_estimate_is_exact_along_the_path(name):
     t = 0.4
     x_t = path.interpolant(noise, data, torch.full((2,), t, dtype=torch.float64))
     assert torch.allclose(path.endpoint_estimate(x_t, path.target(noise, data, None), t), data, atol=1e-12)
+
+
+def test_integrate_keeps_every_state_when_asked():
+    x0 = torch.zeros(2, 3)
+    trace = integrate(lambda x, t: torch.ones_like(x), x0, 4, Solver.EULER, keep_states=True)
+    assert trace.times == (0.0, 0.25, 0.5, 0.75, 1.0)
+    assert [float(s[0, 0]) for s in trace.states] == pytest.approx([0.0, 0.25, 0.5, 0.75, 1.0])
+    assert trace.states[-1] is trace.final
+    assert integrate(lambda x, t: torch.ones_like(x), x0, 4, Solver.EULER).states == ()
+
+
+def test_the_one_sampling_path_keeps_positions_per_step_and_ends_at_its_channels(tiny_checkpoints):
+    from flowmp.models.field.checkpoint import load_checkpoint
+    from flowmp.models.sampler import GuidanceWeights, sample_flow
+    from flowmp.models.scenes import load_scene
+
+    model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
+    scene = load_scene("simple2d")
+    start, goal = torch.tensor([-0.8, -0.8]).numpy(), torch.tensor([0.8, 0.7]).numpy()
+    flow = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(), 3, Solver.MIDPOINT,
+                       torch.Generator().manual_seed(0), keep_states=True)
+    assert flow.evaluations == 3 * EVALUATIONS_PER_STEP[Solver.MIDPOINT]
+    assert [t for t, _ in flow.positions_by_time] == pytest.approx([0.0, 1 / 3, 2 / 3, 1.0])
+    first, last = flow.positions_by_time[0][1], flow.positions_by_time[-1][1]
+    assert first.shape == last.shape == (5, model.horizon, 2)
+    assert torch.allclose(torch.as_tensor(last), flow.channels.q, atol=1e-6)
+    assert not torch.allclose(torch.as_tensor(first), flow.channels.q, atol=1e-2)  # noise is not the answer
+    again = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(), 3, Solver.MIDPOINT,
+                        torch.Generator().manual_seed(0))
+    assert torch.equal(again.channels.q, flow.channels.q) and again.positions_by_time == ()

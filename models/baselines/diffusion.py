@@ -52,7 +52,7 @@ from ..field.checkpoint import CheckpointError, LoadedModel
 from ..field.network import TemporalUNet
 from ..field.path import PathSample
 from ..field.training import TrainConfig, TrainingData, TrainingOutcome, flow_matching_loss, train_field
-from ..planner import Channels
+from ..requests import Channels
 from ..robots import Robot
 from ..sampler import Condition, GuidanceWeights, PosteriorField
 from ..scenes import ObstacleTensors

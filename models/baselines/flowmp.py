@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from ..field.checkpoint import LoadedModel
-from ..planner import Channels, guidance_weights
-from ..requests import Guidance, Solver
-from ..sampler import EVALUATIONS_PER_STEP, GuidanceWeights, sample_trajectories
+from ..planner import guidance_weights
+from ..requests import Channels, Guidance, Solver
+from ..sampler import EVALUATIONS_PER_STEP, GuidanceWeights, sample_flow
 from ..scenes import ObstacleTensors
 from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
 
@@ -48,12 +47,8 @@ class FlowMPSampler(TrajectorySampler):
             raise UnsupportedQuery(f"model {model.id!r} is for {model.robot!r}, not {robot.name!r}")
         if query.horizon != model.horizon:
             raise UnsupportedQuery(f"model {model.id!r} has horizon {model.horizon}, query asks {query.horizon}")
-        norm = model.normalisation
-        as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
-        x1, _ = sample_trajectories(model, norm.normalise_positions(as_t(query.start)),
-                                    norm.normalise_positions(as_t(query.goal)), query.batch,
-                                    ObstacleTensors.from_obstacles(query.obstacles, robot.dof, model.device),
-                                    robot.collision_radius, self.weights, self.steps, self.solver,
-                                    torch.Generator().manual_seed(query.seed))
-        q, qd, qdd = norm.decode(x1)
-        return rest_to_rest(Channels(q.double().cpu(), qd.double().cpu(), qdd.double().cpu()), query.start, query.goal)
+        flow = sample_flow(model, query.start, query.goal, query.batch,
+                           ObstacleTensors.from_obstacles(query.obstacles, robot.dof, model.device),
+                           robot.collision_radius, self.weights, self.steps, self.solver,
+                           torch.Generator().manual_seed(query.seed))
+        return rest_to_rest(flow.channels, query.start, query.goal)

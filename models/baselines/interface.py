@@ -13,9 +13,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..planner import Channels, Verified, finish, fit_for_horizon, resolve_limits
+from ..planner import Verified, finish, fit_for_horizon, resolve_limits
 from ..polish import PolishConfig
-from ..requests import Limits
+from ..requests import Channels, Limits
 from ..robots import Robot
 from ..scenes import Obstacle, ObstacleTensors
 from ..verify import CollisionChecker

@@ -47,7 +47,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from ..planner import Channels
+from ..requests import Channels
 from ..polish import collision_hinge
 from ..scenes import ObstacleTensors
 from .interface import BaselineQuery, TrajectorySampler, rest_to_rest

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..planner import Channels
+from ..requests import Channels
 from ..splines import via_point_operators
 
 
