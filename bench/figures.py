@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flowmp.models.card import UNCALIBRATED
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.planner import plan
-from flowmp.models.requests import PlanRequest, ReturnMode, Solver
-from flowmp.models.sampler import GuidanceWeights, sample_flow
+from flowmp.models.requests import GuidanceWeights, PlanRequest, ReturnMode, Solver
+from flowmp.models.sampler import sample_flow
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, Scene, Sphere
 
@@ -31,11 +32,11 @@ def _draw_scene(ax, scene: Scene):
     ax.set_yticks([])
 
 
-def flow_snapshots(model: LoadedModel, scene: Scene, start, goal, batch: int = 25, steps: int = 30,
-                   solver: Solver = Solver.RK4, weights: GuidanceWeights = GuidanceWeights(), seed: int = 0,
-                   times=(0.0, 0.25, 0.5, 0.75, 1.0)) -> dict[float, np.ndarray]:
+def flow_snapshots(model: LoadedModel, scene: Scene, start, goal, batch: int = 25, steps: int = UNCALIBRATED.steps,
+                   solver: Solver = UNCALIBRATED.solver, weights: GuidanceWeights = UNCALIBRATED.guidance,
+                   seed: int = 0, times=(0.0, 0.25, 0.5, 0.75, 1.0)) -> dict[float, np.ndarray]:
     """Positions (B, H, 2) of the guided samples at the requested flow times (the nearest
-    step of the same sampler the service runs)."""
+    step of the same sampler the service runs), at the paper's setting unless told otherwise."""
     flow = sample_flow(model, np.asarray(start, dtype=float), np.asarray(goal, dtype=float), batch, scene.tensors(),
                        get_robot(model.robot).collision_radius, weights, steps, solver,
                        torch.Generator().manual_seed(seed), keep_states=True)

@@ -24,20 +24,23 @@ from tqdm import tqdm
 
 from flowmp.models.baselines.diffusion import DiffusionMode, DiffusionSampler
 from flowmp.models.baselines.flowmp import FlowMPSampler, recommended_weights
-from flowmp.models.baselines.interface import BaselineQuery, BentLines, TrajectorySampler, finish_channels, sample_checked
+from flowmp.models.baselines.interface import (BaselineQuery, BentLines, TrajectorySampler, finish_channels,
+                                               sample_checked, with_sampling)
 from flowmp.models.baselines.ompl_rrt import path_length as polyline_length
 from flowmp.models.baselines.ompl_rrt import plan_rrt_connect, resample_path
 from flowmp.models.baselines.stoch_gpmp import StochGPMP
+from flowmp.models.collision import CollisionChecker
 from flowmp.models.field.checkpoint import LoadedModel, load_checkpoint
 from flowmp.models.metrics import homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness, waypoint_variance
-from flowmp.models.planner import Verified, resolve_limits
+from flowmp.models.card import DDPM, FLOW_MATCHING, UNCALIBRATED
+from flowmp.models.planner import Verified
 from flowmp.models.queries import sample_queries
 from flowmp.models.registry import ModelRegistry
-from flowmp.models.requests import Limits, Solver
+from flowmp.models.requests import Limits, Solver, StageTimings
+from flowmp.models.resolve import resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.sampler import EVALUATIONS_PER_STEP
 from flowmp.models.scenes import load_scene
-from flowmp.models.verify import CollisionChecker
 
 # narrow_passage2d last: it holds the path and horizon studies, whose checkpoints are loaded
 # when its turn comes (study_checkpoints is read per scene)
@@ -86,12 +89,12 @@ class _Acc:
     variance: list = field(default_factory=list)
     classes: list = field(default_factory=list)
 
-    def add_verified(self, verified: Verified, timing: dict, centres: np.ndarray):
+    def add_verified(self, verified: Verified, timing: StageTimings, centres: np.ndarray):
         valid = [t for t in verified.trajectories if t.valid]
         self.success.append(bool(valid))
         self.fraction.append(len(valid) / len(verified.trajectories))
-        self.total_ms.append(timing["total"])
-        self.sampling_ms.append(timing["sampling"])
+        self.total_ms.append(timing.total)
+        self.sampling_ms.append(timing.sampling)
         chosen = valid or list(verified.trajectories)
         q = np.stack([t.q for t in chosen])
         qd = np.stack([t.qd for t in chosen])
@@ -136,13 +139,12 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
     """The methods for one scene at one horizon. FlowMP rows of every path use the default
     model's calibrated solver, steps and polish; "guided" is the card's collision weight, or
     the paper's 1.0 where calibration chose 0 (then the guided row shows what guidance does)."""
-    rec = default.recommended
-    polish = int(rec.get("polish_iterations", 30))
-    solver, steps = Solver(rec.get("solver", "rk4")), int(rec.get("steps", 30))
+    rec = default.card.recommended
+    polish, solver, steps = rec.polish_iterations, rec.solver, rec.steps
     weight = recommended_weights(default).collision or 1.0
     mine = [m for m in studies if m.robot == robot_name and m.scene == scene and m.horizon == horizon]
     out: list[Method] = []
-    flows = ([default] if default.horizon == horizon else []) + [m for m in mine if m.card.get("objective") == "flow_matching"]
+    flows = ([default] if default.horizon == horizon else []) + [m for m in mine if m.card.objective == FLOW_MATCHING]
     for model in flows:
         tag = f"FlowMP {model.path}, {training_steps(model)} steps" + (f", H={model.horizon}" if horizon != 64 else "")
         guided = FlowMPSampler(model, solver, steps, recommended_weights(default, weight), f"{tag} guided")
@@ -151,7 +153,7 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
         rec_mark = " [recommended]" if model is default else ""
         out += [Method(f"{tag} guided (lambda {weight:g})" + (rec_mark if card_guided else ""), guided, (polish, 0)),
                 Method(f"{tag} prior only" + ("" if card_guided else rec_mark), prior, (polish, 0))]
-    for model in (m for m in mine if m.card.get("objective") == "ddpm"):
+    for model in (m for m in mine if m.card.objective == DDPM):
         for mode, short in ((DiffusionMode.PRIOR, "DP"), (DiffusionMode.PRIOR_THEN_GUIDE, "DG"), (DiffusionMode.FULL, "full")):
             out.append(Method(f"MPD {short}, {training_steps(model)} steps" + (f", H={model.horizon}" if horizon != 64 else ""),
                               DiffusionSampler(model, mode), (polish, 0)))
@@ -159,13 +161,14 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
         out.append(Method("Stoch-GPMP 100 it", StochGPMP(iterations=100), (0,)))
         if not quick:
             out.append(Method("Stoch-GPMP 700 it", StochGPMP(iterations=700), (0,)))  # 9-64 s a query
-        out.append(Method("bent lines (control)", BentLines(bend=0.3), (max(30, polish),)))
+        # the control gets at least the paper's polish
+        out.append(Method("bent lines (control)", BentLines(bend=0.3), (max(UNCALIBRATED.polish_iterations, polish),)))
     return out
 
 
 def training_steps(model: LoadedModel) -> int:
-    training = model.card.get("training", {})
-    return int(training.get("config", {}).get("steps") or training.get("best_step") or 0)
+    training = model.card.training
+    return int(training.config.steps or training.best_step or 0)
 
 
 def warm_up(sampler: TrajectorySampler, query: BaselineQuery, polish: int) -> None:
@@ -194,8 +197,8 @@ def run_scene(robot_name: str, scene_name: str, default: LoadedModel, studies: l
             channels, sampling_ms = sample_checked(sampler, query)
             raw = integration_error(np.linspace(0.0, 1.0, 64), channels.q.numpy(), channels.qd.numpy()).mean(axis=0)
             for p, acc in accs.items():
-                verified, stage = finish_channels(channels, query, p, 64)
-                acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())}, centres)
+                verified, stages = finish_channels(channels, query, p, 64)
+                acc.add_verified(verified, with_sampling(stages, sampling_ms), centres)
                 acc.err_raw.append(raw)
         evaluations = getattr(sampler, "evaluations", 0)
         for p, acc in accs.items():
@@ -211,8 +214,8 @@ def measure_query(acc: "_Acc", sampler: TrajectorySampler, query: BaselineQuery,
                   centres: np.ndarray) -> None:
     """Sample, finish at `length` with `polish` iterations, and record the result in `acc`."""
     channels, sampling_ms = sample_checked(sampler, query)
-    verified, stage = finish_channels(channels, query, polish, length)
-    acc.add_verified(verified, {"sampling": sampling_ms, "total": sampling_ms + sum(stage.values())}, centres)
+    verified, stages = finish_channels(channels, query, polish, length)
+    acc.add_verified(verified, with_sampling(stages, sampling_ms), centres)
 
 
 def run_ompl_row(robot, scene_name, obstacles, queries, centres) -> TableRow:
@@ -250,14 +253,13 @@ def run_lengths(robot, scene_name, obstacles, queries, default: LoadedModel, stu
     """Feasibility and latency against L: FlowMP at its H = 64 with the final fit evaluated at
     L, and every model trained at horizon L (FlowMP and MPD) sampled at L."""
     rows = []
-    rec = default.recommended
-    polish = int(rec.get("polish_iterations", 30))
+    polish = default.card.recommended.polish_iterations
     fixed = [FlowMPSampler.recommended(default, label="FlowMP linear recommended (H=64, fit at L)")]
     # H = 64 study models with the training budget of the trained-at-L ones, so that horizon and
     # training length are told apart where the shipped model trained longer
     for model in studies:
         if (model.robot, model.scene, model.horizon, model.path) == (robot.name, scene_name, 64, "linear") and \
-                model.card.get("objective") == "flow_matching":
+                model.card.objective == FLOW_MATCHING:
             fixed.append(FlowMPSampler(model, fixed[0].solver, fixed[0].steps, fixed[0].weights,
                                        f"FlowMP linear, {training_steps(model)} steps (H=64, fit at L)"))
     # every query at every L back to back: the L / 64 latency ratio is then not at the mercy of
@@ -292,7 +294,7 @@ def run_nfe(robot_name: str, scene_name: str, model: LoadedModel, n: int, seed: 
     robot, scene = get_robot(robot_name), load_scene(scene_name)
     obstacles = tuple(scene.obstacles)
     queries = sample_queries(robot, obstacles, n, seed=seed)
-    polish = int(model.recommended.get("polish_iterations", 30))
+    polish = model.card.recommended.polish_iterations
     out = []
     for solver in (Solver.EULER, Solver.MIDPOINT, Solver.RK4):
         for nfe in budgets:
@@ -465,8 +467,8 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
              "classes (winding numbers around every obstacle centre). Stoch-GPMP 700 it (the paper's setting, "
              "tens of seconds a query) runs on every query but only in the full run.", "",
              "Study checkpoints (bench/checkpoints): " + (", ".join(
-                 f"{m.id} ({m.card.get('objective')}, path {m.path}, H={m.horizon}, "
-                 f"{m.card.get('training', {}).get('best_step')} steps)" for m in studies) or "none"), "",
+                 f"{m.id} ({m.card.objective}, path {m.path}, H={m.horizon}, "
+                 f"{m.card.training.best_step} steps)" for m in studies) or "none"), "",
              "| scene | method | queries | success | fraction valid | time ms (mean +- std) | NFE | path length | "
              "smoothness | mean sq. jerk | int. error raw (per axis) | int. error final | waypoint var. | homotopy classes |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -24,14 +24,15 @@ from tqdm import tqdm
 
 from flowmp.models.baselines.ompl_rrt import plan_rrt_connect, resample_path
 from flowmp.models.baselines.interface import BaselineQuery, BentLines, run_sampler
-from flowmp.models.planner import DynamicLimits, resolve_limits
+from flowmp.models.collision import CollisionChecker
+from flowmp.models.card import UNCALIBRATED
 from flowmp.models.queries import sample_queries
 from flowmp.models.registry import ModelRegistry
 from flowmp.models.requests import Limits
+from flowmp.models.resolve import DynamicLimits, resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene
 from flowmp.models.splines import minimum_duration, via_point_operators
-from flowmp.models.verify import CollisionChecker
 
 VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
             for extra in (False, True)] + [("point_mass_3d", "spheres3d", False), ("point_mass_3d", "spheres3d", True)]
@@ -128,7 +129,7 @@ def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) 
     for i, q in enumerate(queries):
         query = BaselineQuery(robot, q.start, q.goal, tuple(obstacles), batch=BATCH, horizon=64, seed=i)
         verified, timing = run_sampler(sampler, query, polish_iterations, LENGTH)
-        latencies.append(timing["total"])
+        latencies.append(timing.total)
         valid = [tr for tr in verified.trajectories if tr.valid]
         successes.append(bool(valid))
         fractions.append(len(valid) / BATCH)
@@ -212,13 +213,15 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             obstacles = scene.obstacles + tuple(extra_obstacles)
             qs = sample_queries(robot, obstacles, n, seed=seed + (1 if extra else 0))
             model = registry.select(robot_name, scene_name)
-            rec = model.recommended
-            label_rec = f"FlowMP {rec.get('solver')}-{rec.get('steps')} (recommended)"
+            rec = model.card.recommended
+            label_rec = f"FlowMP {rec.solver.value}-{rec.steps} (recommended)"
+            paper = {"solver": UNCALIBRATED.solver.value, "steps": UNCALIBRATED.steps}
             new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, {}, label_rec),
                    run_flowmp(client, robot, scene_name, extra_obstacles, qs[:paper_queries],
-                              {"solver": "rk4", "steps": 30}, "FlowMP rk4-30 (paper)"),
-                   *(run_control(robot, obstacles, qs, max(30, int(rec.get("polish_iterations", 30))), bend)
-                     for bend in (0.1, 0.3)),
+                              paper, f"FlowMP {paper['solver']}-{paper['steps']} (paper)"),
+                   # the control gets at least the paper's polish
+                   *(run_control(robot, obstacles, qs, max(UNCALIBRATED.polish_iterations, rec.polish_iterations),
+                                 bend) for bend in (0.1, 0.3)),
                    *run_ompl(robot, obstacles, qs)]
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)
@@ -277,17 +280,17 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
     lines += ["", "## Against the targets of the point-mass slice", "", *target_summary(rows)]
     lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
     for m in registry.models.values():
-        rec = m.recommended
-        lines.append(f"**{m.id}**: recommended {rec.get('solver')} x {rec.get('steps')} steps, polish "
-                     f"{rec.get('polish_iterations')} — {rec.get('chosen_by', '')}")
-        table = rec.get("solver_table")
+        rec = m.card.recommended
+        lines.append(f"**{m.id}**: recommended {rec.solver.value} x {rec.steps} steps, polish "
+                     f"{rec.polish_iterations} — {rec.chosen_by}")
+        table = rec.solver_table
         if table:
             lines += ["", "| solver | steps | network evaluations | success | fraction valid | p50 ms |", "|---|---|---|---|---|---|"]
             for t in sorted(table, key=lambda t: (t["evaluations"], t["solver"])):
                 lines.append(f"| {t['solver']} | {t['steps']} | {t['evaluations']} | {100 * t['success']:.0f}% | "
                              f"{t['fraction_valid']:.2f} | {t['latency_ms_p50']:.0f} |")
         for key, label in (("guidance_table", "collision"), ("polish_table", "polish_iterations")):
-            extra = rec.get(key)
+            extra = getattr(rec, key)
             if extra:
                 lines += ["", f"| {label} | success | fraction valid | p50 ms |", "|---|---|---|---|"]
                 lines += [f"| {t[label]} | {100 * t['success']:.0f}% | {t['fraction_valid']:.2f} | "

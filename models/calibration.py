@@ -3,7 +3,6 @@ measurement (DESIGN 2.4, 2.5, 3): the cheapest setting whose success on held-out
 within one point of 30 RK4 steps, compared at equal numbers of network evaluations."""
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -12,7 +11,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .field.checkpoint import load_checkpoint
+from .card import UNCALIBRATED, ModelCard, Recommendation, read_card, write_card
+from .field.checkpoint import load_weights
 from .planner import plan
 from .queries import sample_queries
 from .requests import Guidance, PlanRequest, Solver
@@ -24,23 +24,25 @@ from .scenes import load_scene, random_scene
 SOLVER_GRID = {Solver.EULER: (4, 8, 16), Solver.MIDPOINT: (2, 4, 8), Solver.RK4: (1, 2, 4)}
 POLISH_GRID = (0, 15, 30, 60)
 GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0.75 normalised units
-REFERENCE = (Solver.RK4, 30)
+# the paper's setting is the reference; the solver and guidance sweeps run with its polish
+REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
+SWEEP_POLISH = UNCALIBRATED.polish_iterations
 
 
-def calibration_requests(card: dict, queries: int, seed: int) -> list[PlanRequest]:
+def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanRequest]:
     """Held-out queries in the card's scene; for the scene-agnostic prior, each query in its
     own random obstacle field (passed as request obstacles)."""
-    robot = get_robot(card["robot"])
+    robot = get_robot(card.robot)
     rng = np.random.default_rng(seed)
     requests = []
-    if card.get("scene") in (None, "random"):
+    if card.scene in (None, "random"):
         for i in range(queries):
             scene = random_scene(robot.dof, rng)
             (query,) = sample_queries(robot, scene.obstacles, 1, seed=seed + i)
             requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
                                         obstacles=scene.obstacles))
     else:
-        scene = load_scene(card["scene"])
+        scene = load_scene(card.scene)
         for query in sample_queries(robot, scene.obstacles, queries, seed=seed):
             requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
                                         scene=scene.name))
@@ -71,19 +73,21 @@ def choose_polish(polish_rows: list[dict]) -> dict:
 
 def rechoose_polish(card_path: Path) -> dict:
     """Apply `choose_polish` to the polish table a card already holds (no new measurement)."""
-    card = json.loads(Path(card_path).read_text())
-    choice = choose_polish(card["recommended"]["polish_table"])
-    card["recommended"]["polish_iterations"] = choice["polish_iterations"]
-    if "0.05 of the best fraction valid" not in card["recommended"]["chosen_by"]:
-        card["recommended"]["chosen_by"] += " (polish re-chosen from the same table: also within 0.05 of the best fraction valid)"
-    Path(card_path).write_text(json.dumps(card, indent=1))
+    card = read_card(card_path)
+    rec = card.recommended
+    choice = choose_polish(list(rec.polish_table))
+    chosen_by = rec.chosen_by
+    if "0.05 of the best fraction valid" not in chosen_by:
+        chosen_by += " (polish re-chosen from the same table: also within 0.05 of the best fraction valid)"
+    write_card(card_path, replace(card, recommended=replace(rec, polish_iterations=choice["polish_iterations"],
+                                                            chosen_by=chosen_by)))
     return choice
 
 
 def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progress: bool = True) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    model = load_checkpoint(card_path)
-    card = json.loads(Path(card_path).read_text())
+    card = read_card(card_path)
+    model = load_weights(card, Path(card_path).parent)
     requests = calibration_requests(card, queries, seed)
     plan(model, requests[0])  # warm-up
     configs = [REFERENCE] + [(s, n) for s, steps in SOLVER_GRID.items() for n in steps]
@@ -91,7 +95,8 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     # Solvers are compared on the prior alone (collision guidance 0): guidance at an untuned
     # weight masked them (a prior that needed 4 Euler steps unguided needed 16 at weight 1).
     for solver, steps in tqdm(configs, desc=f"calibrate {model.id}", disable=not progress):
-        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30, guidance=Guidance(collision=0.0))
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=SWEEP_POLISH,
+                    guidance=Guidance(collision=0.0))
         rows.append({"solver": solver.value, "steps": steps, "evaluations": steps * EVALUATIONS_PER_STEP[solver], **r})
     reference = rows[0]
     eligible = [r for r in rows[1:] if r["success"] >= reference["success"] - 0.01] or rows[:1]
@@ -99,7 +104,7 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     solver, steps = Solver(chosen["solver"]), chosen["steps"]
     guidance_rows = []
     for weight in tqdm(GUIDANCE_GRID, desc="guidance", disable=not progress):
-        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=30,
+        r = measure(model, requests, solver=solver, steps=steps, polish_iterations=SWEEP_POLISH,
                     guidance=Guidance(collision=weight))
         guidance_rows.append({"collision": weight, **r})
     best_guidance = max(guidance_rows, key=lambda r: (r["success"], r["fraction_valid"]))
@@ -109,18 +114,18 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations, guidance=guidance)
         polish_rows.append({"polish_iterations": iterations, **r})
     polish_choice = choose_polish(polish_rows)
-    card["recommended"] = {
-        "solver": solver.value, "steps": steps, "polish_iterations": polish_choice["polish_iterations"],
-        "guidance": {"collision": best_guidance["collision"], "start_fraction": 0.25},
-        "chosen_by": (f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
-                      f"evaluations within 1 point of the success of 30 RK4 steps (both unguided, polish 30), then "
-                      f"the collision guidance "
-                      f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
-                      f"point of the best success and 0.05 of the best fraction valid"),
-        "solver_table": rows,
-        "guidance_table": guidance_rows,
-        "polish_table": polish_rows,
-    }
-    Path(card_path).write_text(json.dumps(card, indent=1))
-    return {k: v for k, v in card["recommended"].items() if k not in ("solver_table", "polish_table", "guidance_table")} | {
-        "reference_rk4_30": reference, "chosen_row": chosen, "polish_row": polish_choice}
+    recommended = Recommendation(
+        solver=solver, steps=steps, polish_iterations=polish_choice["polish_iterations"],
+        guidance=replace(card.recommended.guidance, collision=best_guidance["collision"]),  # as measured
+        chosen_by=(f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
+                   f"evaluations within 1 point of the success of {REFERENCE[1]} {REFERENCE[0].value.upper()} steps "
+                   f"(both unguided, polish {SWEEP_POLISH}), then the collision guidance "
+                   f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
+                   f"point of the best success and 0.05 of the best fraction valid"),
+        solver_table=tuple(rows), guidance_table=tuple(guidance_rows), polish_table=tuple(polish_rows))
+    write_card(card_path, replace(card, recommended=recommended))
+    return {"solver": solver.value, "steps": steps, "polish_iterations": recommended.polish_iterations,
+            "guidance": {"collision": recommended.guidance.collision,
+                         "start_fraction": recommended.guidance.start_fraction},
+            "chosen_by": recommended.chosen_by,
+            "reference_rk4_30": reference, "chosen_row": chosen, "polish_row": polish_choice}

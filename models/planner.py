@@ -1,44 +1,32 @@
-"""The planner pipeline, no HTTP: PlanRequest -> check endpoints -> sample -> fit -> polish ->
-time -> verify -> rank -> PlanResult. Each stage is a small function with typed hand-offs,
-so the baselines can enter the same pipeline after their own sampling stage."""
+"""The planner pipeline, no HTTP: ResolvedRequest -> check endpoints -> sample -> fit -> polish
+-> time -> verify -> rank -> PlanResult. Each stage is a small function with typed hand-offs,
+so the baselines can enter the same pipeline after their own sampling stage. The request is
+validated once, before it gets here (models.resolve): `plan_resolved` runs the pipeline on a
+ResolvedRequest, `plan(model, request)` resolves and then plans (for in-process callers)."""
 from __future__ import annotations
 
-import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
 import torch
 
+from .collision import CollisionChecker
 from .field.checkpoint import LoadedModel
+from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
-from .requests import (Channels, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+from .requests import (Channels, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, StageTimings,
                        TrajectoryResult)
-from .robots import Robot, get_robot
-from .sampler import GuidanceWeights, sample_flow
-from .scenes import Obstacle, ObstacleTensors, load_scene
+from .resolve import DynamicLimits, ResolvedRequest, resolve_request
+from .robots import Robot
+from .sampler import sample_flow
+from .scenes import ObstacleTensors
 from .splines import QuinticFit, minimum_duration
-from .verify import CollisionChecker, check_limits, positions_within_limits, verify_endpoints
+from .verify import positions_within_limits, trajectory_reports, verify_endpoints
 
 # Relative slack on the minimum duration, so the certificate survives float64 rounding.
 CERTIFICATE_TOLERANCE = 1e-9
-
-
-class PlanInputError(ValueError):
-    """A request that is well-formed but cannot be planned as asked (wrong dimension, ...)."""
-
-    def __init__(self, field: str, reason: str):
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
-
-
-@dataclass(frozen=True)
-class DynamicLimits:
-    velocity: np.ndarray
-    acceleration: np.ndarray
-    jerk: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -58,33 +46,6 @@ class Timed:
     certified: torch.Tensor
 
 
-def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
-    def one(explicit, default, scale, name):
-        if explicit is not None:
-            values = np.asarray(explicit, dtype=float)
-            if values.shape != (robot.dof,):
-                raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values, got {values.size}")
-            if not np.all(values > 0):
-                raise PlanInputError(f"limits.{name}", "must be > 0")
-            return values
-        return default * scale
-
-    return DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
-                         one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale, "max_acceleration"),
-                         one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
-
-
-def request_obstacles(request: PlanRequest, dim: int) -> tuple[Obstacle, ...]:
-    scene = load_scene(request.scene) if request.scene else None
-    if scene is not None and scene.dim != dim:
-        raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {request.robot} needs {dim}-D")
-    obstacles = tuple(scene.obstacles) if scene else ()
-    for i, o in enumerate(request.obstacles):
-        if len(o.center) != dim:
-            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {request.robot}")
-    return obstacles + tuple(request.obstacles)
-
-
 def endpoint_status(robot: Robot, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray) -> PlanStatus | None:
     """Start/goal out of limits or in collision, answered before any sampling."""
     if not robot.within_limits(start):
@@ -97,13 +58,6 @@ def endpoint_status(robot: Robot, checker: CollisionChecker, start: np.ndarray, 
     if hits[1]:
         return PlanStatus.GOAL_IN_COLLISION
     return None
-
-
-def guidance_weights(card_defaults: dict, guidance: Guidance) -> GuidanceWeights:
-    base = GuidanceWeights(**{k: v for k, v in card_defaults.items() if k in GuidanceWeights.__dataclass_fields__})
-    overrides = {k: v for k, v in (("collision", guidance.collision), ("smoothness", guidance.smoothness),
-                                   ("prior", guidance.prior), ("start_fraction", guidance.start_fraction)) if v is not None}
-    return GuidanceWeights(**{**base.__dict__, **overrides})
 
 
 def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
@@ -152,18 +106,18 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     T = timed.duration.double().numpy()
     dt = T / (q.shape[1] - 1)
     collision = checker.check(q)
-    in_bounds = positions_within_limits(robot, q)
+    workspace_ok = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)
     # Ruckig's per-segment check runs for the candidates only (the others are invalid anyway and
     # keep the waypoint-state verdict), and not for those the timing certified: their segments
-    # have the trajectory itself as a witness (verify.check_limits, segments_for / certified)
-    candidates = collision.collision_free & in_bounds & ends_ok
+    # have the trajectory itself as a witness (limits.check_limits, segments_for / certified)
+    candidates = collision.collision_free & workspace_ok & ends_ok
     certified = timed.certified.numpy()
     lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
                        segments_for=candidates, certified=certified)
+    limits_ok, ratio, failing = lim.within_limits.copy(), lim.limit_ratio.copy(), lim.failing_segment.copy()
     costs = trajectory_costs(timed)
-    within = lim.within_limits & in_bounds
-    valid = collision.collision_free & within & ends_ok
+    valid = candidates & limits_ok
     # Ruckig still checks every segment of the best certified trajectory, so what the service
     # ranks first is Ruckig-verified whatever the certificate says (one trajectory: ~1 ms at L = 256)
     while True:
@@ -175,14 +129,12 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
         if audit.within_limits[0]:
             break
         # the certificate was wrong here: Ruckig's verdict stands, and the next one is audited
-        valid[best] = within[best] = False
-        lim.limit_ratio[best] = audit.limit_ratio[0]
+        valid[best] = limits_ok[best] = False
+        ratio[best], failing[best] = audit.limit_ratio[0], audit.failing_segment[0]
+    reports = trajectory_reports(collision, LimitReport(limits_ok, ratio, failing), workspace_ok, ends_ok)
     t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
-    trajectories = tuple(
-        TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], bool(collision.collision_free[i]),
-                         float(collision.min_clearance[i]), bool(within[i]), float(lim.limit_ratio[i]),
-                         float(costs[i]), bool(valid[i]))
-        for i in range(q.shape[0]))
+    trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i])
+                         for i in range(q.shape[0]))
     order = np.lexsort((costs, ~valid))
     return Verified(trajectories, order)
 
@@ -199,10 +151,28 @@ def select_returned(verified: Verified, mode: ReturnMode) -> tuple[tuple[Traject
     return tuple(chosen), (0 if chosen and chosen[0].valid else None)
 
 
-def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: QuinticFit, obstacles_t,
-           limits: DynamicLimits, start: np.ndarray, goal: np.ndarray, length: int, polish_config: PolishConfig,
-           duration: float | None) -> tuple[Verified, dict[str, float]]:
-    """fit -> polish -> time -> verify -> rank, shared by the learned planner and the baselines."""
+@dataclass(frozen=True)
+class FinishInputs:
+    """What the finish needs besides the sampled channels: the query (robot, exact checker,
+    start and goal), the fit operator for the samples' horizon, the obstacles for the polish
+    (CPU float32), the dynamic limits, the requested length and duration, the polish."""
+
+    robot: Robot
+    checker: CollisionChecker
+    fit: QuinticFit
+    obstacles: ObstacleTensors
+    limits: DynamicLimits
+    start: np.ndarray
+    goal: np.ndarray
+    length: int
+    polish: PolishConfig
+    duration: float | None = None
+
+
+def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTimings]:
+    """fit -> polish -> time -> verify -> rank, shared by the learned planner and the baselines.
+    The timings hold polish and verification (sampling 0: the caller's), total their sum."""
+    robot, fit, start, goal = inputs.robot, inputs.fit, inputs.start, inputs.goal
     t0 = time.perf_counter()
     q = channels.q.double().clone()
     q[:, 0], q[:, -1] = torch.as_tensor(start), torch.as_tensor(goal)  # exact, not float32-rounded
@@ -211,17 +181,19 @@ def finish(robot: Robot, checker: CollisionChecker, channels: Channels, fit: Qui
     head, tail = control[:, :3], control[:, -3:]
     lower = torch.as_tensor(robot.lower, dtype=torch.float32)
     upper = torch.as_tensor(robot.upper, dtype=torch.float32)
-    control = polish(control.float(), fit, obstacles_t, robot.collision_radius, lower, upper, polish_config).double()
+    control = polish(control.float(), fit, inputs.obstacles, robot.collision_radius, lower, upper,
+                     inputs.polish).double()
     control[:, :3], control[:, -3:] = head, tail  # polish never moves these; keep their float64 values
     # A sample that left the workspace far behind (extreme guidance weights) or went non-finite
     # is pulled back to the straight line here: it is reported invalid-or-valid honestly by the
     # checks below instead of costing unbounded sub-steps or durations.
     control = sanitise(control, robot, start, goal)
     t1 = time.perf_counter()
-    timed = time_trajectories(fit, control, length, limits, duration)
-    verified = verify_and_rank(robot, checker, timed, limits, start, goal)
+    timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
+    verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal)
     t2 = time.perf_counter()
-    return verified, {"polish": (t1 - t0) * 1e3, "verification": (t2 - t1) * 1e3}
+    polish_ms, verification_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
+    return verified, StageTimings(polish=polish_ms, verification=verification_ms, total=polish_ms + verification_ms)
 
 
 def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.ndarray, slack: float = 1.0) -> torch.Tensor:
@@ -242,26 +214,15 @@ def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.nd
     return control
 
 
-def _empty_result(status: PlanStatus, model: LoadedModel, started: float) -> PlanResult:
+def _empty_result(status: PlanStatus, model: LoadedModel, started: float,
+                  stages: StageTimings = StageTimings()) -> PlanResult:
+    """No trajectories: an endpoint problem found before sampling, or the deadline passed."""
     total = (time.perf_counter() - started) * 1e3
-    return PlanResult(status, None, (), 0, 0, model_info(model), {"sampling": 0.0, "verification": 0.0, "total": total})
+    return PlanResult(status, None, (), 0, 0, model_info(model), replace(stages, total=total))
 
 
 def model_info(model: LoadedModel) -> ModelInfo:
     return ModelInfo(model.id, model.robot, model.scene, model.sha256)
-
-
-def validate_request(model: LoadedModel, request: PlanRequest) -> Robot:
-    robot = get_robot(request.robot)
-    if model.robot != robot.name:
-        raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
-    for name in ("start", "goal"):
-        values = getattr(request, name)
-        if len(values) != robot.dof:
-            raise PlanInputError(name, f"needs {robot.dof} values for robot {robot.name}, got {len(values)}")
-        if not np.all(np.isfinite(values)):
-            raise PlanInputError(name, "values must be finite")
-    return robot
 
 
 @lru_cache(maxsize=8)
@@ -270,42 +231,38 @@ def fit_for_horizon(horizon: int) -> QuinticFit:
     return QuinticFit.build(horizon)
 
 
-def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
+def plan_resolved(request: ResolvedRequest) -> PlanResult:
+    """Run the pipeline on a resolved request (models.resolve); nothing is validated again."""
     started = time.perf_counter()
-    robot = validate_request(model, request)
-    start = np.asarray(request.start, dtype=float)
-    goal = np.asarray(request.goal, dtype=float)
-    limits = resolve_limits(robot, request.limits)
-    obstacles = request_obstacles(request, robot.dof)
-    checker = CollisionChecker(robot, obstacles)
+    model, robot, start, goal = request.model, request.robot, request.start, request.goal
+    checker = CollisionChecker(robot, request.obstacles)
     status = endpoint_status(robot, checker, start, goal)
     if status is not None:
         return _empty_result(status, model, started)
 
-    rec = model.recommended
-    solver = request.solver or Solver(rec.get("solver", "rk4"))
-    steps = request.steps or int(rec.get("steps", 30))
-    polish_iterations = request.polish_iterations if request.polish_iterations is not None else int(rec.get("polish_iterations", 30))
-    weights = guidance_weights(rec.get("guidance", {}), request.guidance)
-    seed = request.seed if request.seed is not None else int.from_bytes(os.urandom(4), "little")
-    generator = torch.Generator().manual_seed(seed)
-    deadline = started + request.timeout_s if request.timeout_s else None
-
-    obstacles_t = ObstacleTensors.from_obstacles(obstacles, robot.dof)
+    generator = torch.Generator().manual_seed(request.seed)
+    t_sampling = time.perf_counter()
     channels = sample_flow(model, start, goal, request.num_trajectories,
-                           ObstacleTensors.from_obstacles(obstacles, robot.dof, model.device),
-                           robot.collision_radius, weights, steps, solver, generator).channels
-    t_sampled = time.perf_counter()
-    if deadline is not None and t_sampled > deadline:
-        return _empty_result(PlanStatus.TIMED_OUT, model, started)
-    verified, stage_ms = finish(robot, checker, channels, fit_for_horizon(model.horizon), obstacles_t, limits, start, goal,
-                                request.length, PolishConfig(iterations=polish_iterations), request.duration)
-    if deadline is not None and time.perf_counter() > deadline:
-        return _empty_result(PlanStatus.TIMED_OUT, model, started)
+                           ObstacleTensors.from_obstacles(request.obstacles, robot.dof, model.device),
+                           robot.collision_radius, request.guidance, request.steps, request.solver, generator).channels
+    sampled = StageTimings(sampling=(time.perf_counter() - t_sampling) * 1e3)
+    if request.deadline is not None and time.perf_counter() > request.deadline:
+        return _empty_result(PlanStatus.TIMED_OUT, model, started, sampled)
+    inputs = FinishInputs(robot, checker, fit_for_horizon(model.horizon),
+                          ObstacleTensors.from_obstacles(request.obstacles, robot.dof), request.limits, start, goal,
+                          request.length, PolishConfig(iterations=request.polish_iterations), request.duration)
+    verified, finished = finish(channels, inputs)
+    stages = replace(finished, sampling=sampled.sampling)
+    if request.deadline is not None and time.perf_counter() > request.deadline:
+        return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     returned, best = select_returned(verified, request.return_mode)
     num_valid = sum(t.valid for t in verified.trajectories)
-    total = (time.perf_counter() - started) * 1e3
-    timing = {"sampling": (t_sampled - started) * 1e3 + stage_ms["polish"], "verification": stage_ms["verification"],
-              "total": total}
+    timing = replace(stages, total=(time.perf_counter() - started) * 1e3)
     return PlanResult(PlanStatus.SUCCESS if num_valid else PlanStatus.NO_VALID_TRAJECTORY, best, returned,
                       len(verified.trajectories), num_valid, model_info(model), timing)
+
+
+def plan(model: LoadedModel, request: PlanRequest) -> PlanResult:
+    """For in-process callers: resolve the request against `model` (raising its typed input
+    errors, models.resolve), then plan it."""
+    return plan_resolved(resolve_request(request, model))

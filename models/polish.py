@@ -16,7 +16,7 @@ FIXED = 3  # control points at each end that pin position, velocity and accelera
 
 @dataclass(frozen=True)
 class PolishConfig:
-    iterations: int = 30
+    iterations: int  # a request's comes from the model card's recommendation (models.card)
     learning_rate: float = 0.01
     dense: int = 128
     margin: float = 0.02

@@ -3,14 +3,14 @@ request: an explicit model id, else the (robot, scene) checkpoint, else the robo
 scene-agnostic prior (scene "random")."""
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import torch
 
-from .field.checkpoint import CheckpointError, LoadedModel, load_checkpoint
+from .card import FLOW_MATCHING, CheckpointError, ModelCard, read_card
+from .field.checkpoint import LoadedModel, load_weights
 from .robots import get_robot
 from .scenes import load_scene
 
@@ -47,23 +47,19 @@ class ModelRegistry:
         directory = Path(directory) if directory is not None else shipped_checkpoint_dir()
         device = torch.device(device) if device is not None else default_device()
         models, errors = {}, []
-        for card in sorted(directory.glob("*.json")):
+        for path in sorted(directory.glob("*.json")):
             try:
-                objective = json.loads(card.read_text()).get("objective", "flow_matching")
-            except (OSError, ValueError):
-                objective = "flow_matching"  # unreadable: load_checkpoint reports it
-            if objective != "flow_matching":
-                continue
-            try:
-                model = load_checkpoint(card, device)
+                card = read_card(path)
+                if card.objective != FLOW_MATCHING:
+                    continue
+                model = load_weights(card, directory, device)
                 models[model.id] = model
             except CheckpointError as exc:
                 errors.append(str(exc))
         return ModelRegistry(models, device, tuple(errors))
 
-    def cards(self) -> list[dict]:
-        return [{k: v for k, v in m.card.items() if k not in ("training",)} | {"training": _training_summary(m.card)}
-                for m in self.models.values()]
+    def cards(self) -> list[ModelCard]:
+        return [m.card for m in self.models.values()]
 
     def select(self, robot: str, scene: str | None = None, model_id: str | None = None) -> LoadedModel:
         get_robot(robot)  # raises UnknownRobotError
@@ -81,12 +77,3 @@ class ModelRegistry:
         if candidates:
             return candidates[0]
         raise NoModelError(f"no checkpoint is loaded for robot {robot!r}")
-
-
-def _training_summary(card: dict) -> dict:
-    training = card.get("training", {})
-    return {k: training[k] for k in ("time_s", "best_step", "val_loss", "parameters", "train_size") if k in training}
-
-
-def read_card(path: Path) -> dict:
-    return json.loads(Path(path).read_text())

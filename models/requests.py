@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .scenes import Obstacle
+from .verify import Rejection, VerificationReport
 
 
 class PlanStatus(str, Enum):
@@ -41,6 +42,23 @@ class Guidance:
     smoothness: float | None = None
     prior: float | None = None
     start_fraction: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class GuidanceWeights:
+    """Resolved guidance weights (DESIGN 2.4); collision is a speed in normalised units per
+    unit of flow time. collision has no default: a request's comes from the model card's
+    recommendation (models.card.Recommendation.guidance), the one source of sampling
+    defaults. Guidance acts for flow time t >= start_fraction (DESIGN 2.4: 0.25); the other
+    terms are off (or neutral) unless a card or a request sets them."""
+
+    collision: float
+    start_fraction: float = 0.25
+    smoothness: float = 0.0
+    consistency: float = 0.0
+    prior: float = 1.0
+    clip: float = 1.0
+    margin: float = 0.03
 
 
 @dataclass(frozen=True)
@@ -89,19 +107,40 @@ class Channels:
 
 @dataclass(frozen=True)
 class TrajectoryResult:
-    """One timed trajectory. t (L,), q/qd/qdd (L, d) in physical units."""
+    """One timed trajectory and its verification report. t (L,), q/qd/qdd (L, d) in
+    physical units. The verdict's fields read through (valid, rejected_by, ...)."""
 
     duration: float
     t: np.ndarray
     q: np.ndarray
     qd: np.ndarray
     qdd: np.ndarray
-    collision_free: bool
-    min_clearance: float
-    within_limits: bool
-    limit_ratio: float
     cost: float
-    valid: bool
+    verification: VerificationReport
+
+    @property
+    def valid(self) -> bool:
+        return self.verification.valid
+
+    @property
+    def rejected_by(self) -> tuple[Rejection, ...]:
+        return self.verification.rejected_by
+
+    @property
+    def collision_free(self) -> bool:
+        return self.verification.collision_free
+
+    @property
+    def min_clearance(self) -> float:
+        return self.verification.min_clearance
+
+    @property
+    def within_limits(self) -> bool:
+        return self.verification.within_limits
+
+    @property
+    def limit_ratio(self) -> float:
+        return self.verification.limit_ratio
 
 
 @dataclass(frozen=True)
@@ -113,6 +152,19 @@ class ModelInfo:
 
 
 @dataclass(frozen=True)
+class StageTimings:
+    """Milliseconds per stage, the same stages for the planner and every baseline.
+    sampling: the sampler alone (the field's integration, a baseline's `sample`); polish: fit,
+    polish and sanitise; verification: timing, Coal, Ruckig and ranking; total: the wall time
+    of the whole request (at least the sum: it also holds checks and set-up)."""
+
+    sampling: float = 0.0
+    polish: float = 0.0
+    verification: float = 0.0
+    total: float = 0.0
+
+
+@dataclass(frozen=True)
 class PlanResult:
     status: PlanStatus
     best: int | None
@@ -120,4 +172,4 @@ class PlanResult:
     num_sampled: int
     num_valid: int
     model: ModelInfo
-    timing_ms: dict[str, float]
+    timing_ms: StageTimings

@@ -70,30 +70,3 @@ def get_robot(name: str) -> Robot:
         return _ROBOTS[name]
     except KeyError:
         raise UnknownRobotError(f"unknown robot {name!r}; known: {', '.join(robot_names())}") from None
-
-
-def normalise_positions(robot: Robot, q):
-    """Map positions from [lower, upper] to [-1, 1] (works for numpy arrays and torch tensors)."""
-    lower, upper = _like(robot.lower, q), _like(robot.upper, q)
-    return 2.0 * (q - lower) / (upper - lower) - 1.0
-
-
-def denormalise_positions(robot: Robot, x):
-    lower, upper = _like(robot.lower, x), _like(robot.upper, x)
-    return lower + (x + 1.0) * 0.5 * (upper - lower)
-
-
-def position_scale(robot: Robot) -> np.ndarray:
-    """d(q)/d(normalised q), per axis."""
-    return 0.5 * (robot.upper - robot.lower)
-
-
-def _like(values: np.ndarray, ref):
-    try:
-        import torch
-
-        if isinstance(ref, torch.Tensor):
-            return torch.as_tensor(values, dtype=ref.dtype, device=ref.device)
-    except ImportError:  # pragma: no cover - torch is a hard dependency of models
-        pass
-    return values

@@ -14,7 +14,7 @@ import torch
 
 from .field.checkpoint import LoadedModel
 from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
-from .requests import Channels, Solver
+from .requests import Channels, GuidanceWeights, Solver
 from .scenes import ObstacleTensors, signed_distance_with_gradient
 from .splines import smoothing_operators
 
@@ -37,16 +37,16 @@ class FlowTrace:
 
 
 def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
-              project: Projection | None = None, keep_states: bool = False) -> FlowTrace:
-    """Integrate dx/dt = field(x, t) from t = 0 to 1 in `steps` equal steps.
+              project: Projection | None = None, keep_states: bool = False, t_start: float = 0.0) -> FlowTrace:
+    """Integrate dx/dt = field(x, t) from t = t_start (default 0) to 1 in `steps` equal steps.
 
     `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
     (projected) state after every step, for the figures of the flow."""
-    dt = 1.0 / steps
+    dt = (1.0 - t_start) / steps
     x = x0
-    times, states = ([0.0], [x0]) if keep_states else ([], [])
+    times, states = ([t_start], [x0]) if keep_states else ([], [])
     for i in range(steps):
-        t = i * dt
+        t = t_start + i * dt
         if solver is Solver.EULER:
             x = x + dt * field(x, t)
         elif solver is Solver.MIDPOINT:
@@ -79,19 +79,6 @@ class Condition:
     @property
     def tensor(self) -> torch.Tensor:
         return torch.cat([self.start, self.goal]).expand(self.batch, -1)
-
-
-@dataclass(frozen=True)
-class GuidanceWeights:
-    """lambda values; collision is a speed in normalised units per unit of flow time."""
-
-    collision: float = 1.0
-    smoothness: float = 0.0
-    consistency: float = 0.0
-    prior: float = 1.0
-    start_fraction: float = 0.25
-    clip: float = 1.0
-    margin: float = 0.03
 
 
 def inpaint_endpoints(x0: torch.Tensor, condition: Condition, path: ProbabilityPath | None = None) -> Projection:
@@ -205,10 +192,16 @@ class FlowSample:
 
 def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int, obstacles: ObstacleTensors,
                 collision_radius: float, weights: GuidanceWeights, steps: int, solver: Solver,
-                generator: torch.Generator | None = None, keep_states: bool = False) -> FlowSample:
+                generator: torch.Generator | None = None, keep_states: bool = False,
+                refine: Channels | None = None, t_start: float = 0.0) -> FlowSample:
     """The one FlowMP sampling path (service, benchmark, paper tables, figures): `batch`
     trajectories from start to goal (physical units) through the posterior field, integrated
-    from noise with `solver` in `steps` steps. `obstacles` live on the model's device."""
+    from noise with `solver` in `steps` steps. `obstacles` live on the model's device.
+
+    `refine` (channels of `batch` trajectories, e.g. the fallback planner's paths) starts the
+    flow at time `t_start` from the path's interpolant between fresh noise and those channels
+    instead of from pure noise at t = 0: the field then redraws them as it would its own
+    samples, keeping their route (the larger t_start, the closer)."""
     norm = model.normalisation
     as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
     condition = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
@@ -216,7 +209,14 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     noise = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
     field = PosteriorField(model, condition, obstacles, collision_radius, weights)
     project = inpaint_endpoints(noise, condition, field.path)
-    trace = integrate(field, project(field.path.initial_state(noise), 0.0), steps, solver, project, keep_states)
+    if refine is None:
+        t_start = 0.0
+        x0 = field.path.initial_state(noise)
+    else:
+        data = norm.encode(*(torch.as_tensor(c, dtype=torch.float32, device=model.device)
+                             for c in (refine.q, refine.qd, refine.qdd)))
+        x0 = field.path.interpolant(noise, data, torch.full((batch,), float(t_start), device=model.device))
+    trace = integrate(field, project(x0, t_start), steps, solver, project, keep_states, t_start)
     q, qd, qdd = norm.decode(trace.final[:, :3 * d])
     positions = tuple((t, norm.decode(x[:, :3 * d])[0].double().cpu().numpy())
                       for t, x in zip(trace.times, trace.states))

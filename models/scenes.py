@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from importlib import resources
+from importlib.resources.abc import Traversable
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -105,16 +107,29 @@ def scene_from_dict(d: dict) -> Scene:
     )
 
 
-def scene_names() -> list[str]:
+@lru_cache(maxsize=1)
+def _shipped_scene_files() -> dict[str, Traversable]:
+    """name -> file of every shipped scene, listed once (package data does not change)."""
     folder = resources.files("flowmp.models") / "data" / "scenes"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
+    return {p.name[:-5]: p for p in folder.iterdir() if p.name.endswith(".json")}
+
+
+def scene_names() -> list[str]:
+    return sorted(_shipped_scene_files())
 
 
 def load_scene(name: str) -> Scene:
-    path = resources.files("flowmp.models") / "data" / "scenes" / f"{name}.json"
-    if not path.is_file():
+    """A shipped scene by name. The name is looked up among `scene_names()`, never joined into
+    a path ("./dense2d", "../x" and "dense2d.json" are unknown names); each scene is read
+    once and the immutable Scene shared."""
+    if not isinstance(name, str) or name not in _shipped_scene_files():
         raise UnknownSceneError(f"unknown scene {name!r}; known: {', '.join(scene_names())}")
-    return scene_from_dict(json.loads(path.read_text()))
+    return _read_scene(name)
+
+
+@lru_cache(maxsize=None)
+def _read_scene(name: str) -> Scene:
+    return scene_from_dict(json.loads(_shipped_scene_files()[name].read_text()))
 
 
 def empty_scene(dim: int) -> Scene:

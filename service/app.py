@@ -28,7 +28,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from flowmp.models.planner import PlanInputError
+from flowmp.models.resolve import PlanInputError
 from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError

@@ -55,6 +55,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     import torch
 
+    from flowmp.models.card import FLOW_MATCHING, UNCALIBRATED, DatasetRecord, ModelCard, training_from_metrics
     from flowmp.models.experts import ExpertSet
     from flowmp.models.field.checkpoint import file_sha256, save_checkpoint
     from flowmp.models.field.path import get_path
@@ -70,7 +71,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
                          base_channels=args.base_channels, validate_every=args.validate_every, output=args.output)
     prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, config)
-    objective_fields = {"path": args.path, "objective": "flow_matching"}
+    objective_fields = {"path": args.path, "objective": FLOW_MATCHING}
     if args.objective == "ddpm":
         from flowmp.models.baselines.diffusion import DDPMSchedule, ddpm_card_fields, train_ddpm
 
@@ -83,20 +84,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
                               progress=not args.quiet)
     scene = meta.get("scene")
     model_id = args.id or f"{robot.name}-{scene}"
-    card = {
-        "robot": robot.name,
-        "scene": scene,
-        **objective_fields,
-        "normalisation": outcome.normalisation.to_dict(),
-        "dataset": {"file": Path(args.dataset).name, "sha256": file_sha256(Path(args.dataset)),
-                    **{k: meta.get(k) for k in ("trajectories", "contexts", "contexts_solved", "per_context", "seed",
-                                                "command", "code_version", "n_via")}},
-        "training": outcome.metrics | {"command": "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])},
-        "recommended": {"solver": "rk4", "steps": 30, "polish_iterations": 30,
-                        "guidance": {"collision": 1.0, "start_fraction": 0.25},
-                        "chosen_by": "default (not yet calibrated)"},
-    }
-    path = save_checkpoint(Path(args.out), model_id, outcome.network, card)
+    command = "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    card = ModelCard(
+        id=model_id, robot=robot.name, scene=scene, **objective_fields,
+        normalisation=outcome.normalisation, network=outcome.network.config,
+        dataset=DatasetRecord.from_metadata(Path(args.dataset).name, file_sha256(Path(args.dataset)), meta),
+        training=training_from_metrics(outcome.metrics, command),
+        recommended=UNCALIBRATED,  # until `flowmp calibrate` measures this model
+    )
+    path = save_checkpoint(Path(args.out), outcome.network, card)
     print(f"wrote {path}: best step {outcome.metrics['best_step']}, val loss {outcome.metrics['val_loss']}, "
           f"{outcome.metrics['time_s']} s")
     return 0

@@ -3,8 +3,9 @@ the core records of `models.requests` and back.
 
 Validation here is complete for everything that does not need a robot: types (strict: no
 "1.0" strings for numbers, no booleans for integers), finite numbers, ranges, list lengths,
-unknown fields (rejected). What needs the robot or the scene (dimensions) is checked by
-`check_against_robot` before the request is queued, and again by the planner.
+unknown fields (rejected). What needs the robot, the scene or the model (dimensions, limits,
+the card's defaults) is checked once, by `models.resolve.resolve_request`, before the request
+is queued.
 """
 from __future__ import annotations
 
@@ -14,11 +15,10 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from flowmp.models.planner import PlanInputError
+from flowmp.models.card import ModelCard, card_to_json
 from flowmp.models.requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
-                             TrajectoryResult)
-from flowmp.models.robots import Robot
-from flowmp.models.scenes import Box, Obstacle, Scene, Sphere
+                                    StageTimings, TrajectoryResult)
+from flowmp.models.scenes import Box, Obstacle, Sphere
 
 MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
 MAX_OBSTACLES = 512
@@ -128,6 +128,9 @@ class _Out(BaseModel):
     model_config = ConfigDict(frozen=True)
 
 
+RejectionOut = Literal["collision", "limits", "workspace", "endpoints"]  # models.verify.Rejection, in its order
+
+
 class TrajectoryOut(_Out):
     duration: float
     t: list[float] = Field(description="[L] seconds, 0 .. duration")
@@ -136,7 +139,8 @@ class TrajectoryOut(_Out):
     qdd: list[list[float]] = Field(description="[L][d] accelerations")
     collision_free: bool
     min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
-    within_limits: bool = Field(description="velocity / acceleration / jerk within limits. For collision-free "
+    within_limits: bool = Field(description="velocity / acceleration / jerk within limits and every waypoint "
+                                            "inside the position bounds. For collision-free "
                                             "trajectories: the continuous trajectory proven within the limits by "
                                             "the timing's spline bounds (the one ranked first also passes Ruckig "
                                             "on every segment), otherwise every segment checked by Ruckig; "
@@ -144,6 +148,11 @@ class TrajectoryOut(_Out):
     limit_ratio: float | None = Field(description="worst used fraction of a limit; null where Ruckig failed (+inf)")
     cost: float | None
     valid: bool
+    rejected_by: list[RejectionOut] = Field(
+        description="why the trajectory is not valid, in this order: 'collision' (Coal found a collision), "
+                    "'limits' (a velocity / acceleration / jerk limit), 'workspace' (a waypoint outside the "
+                    "robot's position bounds), 'endpoints' (the ends are not start / goal); empty when valid. "
+                    "On a trajectory rejected for another reason, 'limits' comes from its waypoint states only")
 
 
 class ModelInfoOut(_Out):
@@ -154,9 +163,12 @@ class ModelInfoOut(_Out):
 
 
 class TimingOut(_Out):
-    sampling: float
-    verification: float
-    total: float
+    """Milliseconds per stage (models.requests.StageTimings)."""
+
+    sampling: float = Field(description="the motion field's integration alone")
+    polish: float = Field(description="fit and polish of the samples")
+    verification: float = Field(description="timing, Coal collision check, Ruckig limits, ranking")
+    total: float = Field(description="the whole request in the planner, set-up and checks included")
 
 
 PlanStatusOut = Literal["SUCCESS", "NO_VALID_TRAJECTORY", "START_IN_COLLISION", "GOAL_IN_COLLISION",
@@ -184,7 +196,8 @@ class HealthResponse(_Out):
 
 
 class ModelCardOut(BaseModel):
-    """A checkpoint's card without its training history (extra card keys pass through)."""
+    """A checkpoint's card (models.card.ModelCard) with a training summary instead of the
+    training history; the card's other keys pass through as they are written."""
 
     model_config = ConfigDict(extra="allow")
 
@@ -192,6 +205,8 @@ class ModelCardOut(BaseModel):
     robot: str
     scene: str | None = None
     sha256: str
+    recommended: dict[str, Any] = Field(description="the sampler settings a request gets when it names none")
+    training: dict[str, Any] = Field(description="time_s, best_step, val_loss, parameters, train_size")
 
 
 class ModelsResponse(_Out):
@@ -247,30 +262,6 @@ def to_plan_request(body: PlanRequestIn) -> PlanRequest:
     )
 
 
-def workspace_dim(robot: Robot) -> int:
-    """Dimension of obstacle coordinates: configuration space for point robots, 3-D otherwise."""
-    return robot.dof if robot.is_point else 3
-
-
-def check_against_robot(request: PlanRequest, robot: Robot, scene: Scene | None) -> None:
-    """Dimension checks that need the robot, answered before the request is queued."""
-    for name in ("start", "goal"):
-        n = len(getattr(request, name))
-        if n != robot.dof:
-            raise PlanInputError(name, f"needs {robot.dof} values for robot {robot.name}, got {n}")
-    dim = workspace_dim(robot)
-    if scene is not None and scene.dim != dim:
-        raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {robot.name} needs a {dim}-D scene")
-    for i, o in enumerate(request.obstacles):
-        if len(o.center) != dim:
-            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {robot.name}, "
-                                                            f"got {len(o.center)}")
-    for name in ("max_velocity", "max_acceleration", "max_jerk"):
-        values = getattr(request.limits, name)
-        if values is not None and len(values) != robot.dof:
-            raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values for robot {robot.name}, got {len(values)}")
-
-
 def _finite_or_none(x: float) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
@@ -288,15 +279,28 @@ def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
         duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
         collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
         within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
-        cost=_finite_or_none(t.cost), valid=bool(t.valid))
+        cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by])
 
 
 def model_info_out(info: ModelInfo) -> ModelInfoOut:
     return ModelInfoOut(id=info.id, robot=info.robot, scene=info.scene, sha256=info.sha256)
 
 
+_TRAINING_SUMMARY = ("time_s", "best_step", "val_loss", "parameters", "train_size")
+
+
+def model_card_out(card: ModelCard) -> ModelCardOut:
+    body = card_to_json(card)
+    body["training"] = {k: body["training"][k] for k in _TRAINING_SUMMARY}
+    return ModelCardOut.model_validate(body)
+
+
+def timing_out(timing: StageTimings) -> TimingOut:
+    return TimingOut(sampling=timing.sampling, polish=timing.polish, verification=timing.verification,
+                     total=timing.total)
+
+
 def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
-    timing = result.timing_ms
     return PlanResponse(
         status=result.status.value,
         best=result.best,
@@ -304,17 +308,14 @@ def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
         num_sampled=result.num_sampled,
         num_valid=result.num_valid,
         model=model_info_out(result.model),
-        timing_ms=TimingOut(sampling=float(timing.get("sampling", 0.0)),
-                            verification=float(timing.get("verification", 0.0)),
-                            total=float(timing.get("total", 0.0))),
+        timing_ms=timing_out(result.timing_ms),
         request_id=request_id,
     )
 
 
 def timed_out_result(info: ModelInfo, elapsed_ms: float) -> PlanResult:
     """The answer when the service's own deadline (timeout_s) passes before the planner returns."""
-    return PlanResult(PlanStatus.TIMED_OUT, None, (), 0, 0, info,
-                      {"sampling": 0.0, "verification": 0.0, "total": elapsed_ms})
+    return PlanResult(PlanStatus.TIMED_OUT, None, (), 0, 0, info, StageTimings(total=elapsed_ms))
 
 
 def error_body(items: list[dict[str, Any]], request_id: str | None) -> dict:

@@ -26,9 +26,12 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT / "clients") not in sys.path:  # the client distribution, when not pip-installed
     sys.path.append(str(ROOT / "clients"))
 
+from flowmp.models.card import (UNCALIBRATED, DatasetRecord, ModelCard, Recommendation,  # noqa: E402
+                                training_from_metrics)
 from flowmp.models.field.checkpoint import Normalisation, save_checkpoint  # noqa: E402
 from flowmp.models.field.network import NetworkConfig, TemporalUNet  # noqa: E402
 from flowmp.models.registry import shipped_checkpoint_dir  # noqa: E402
+from flowmp.models.requests import GuidanceWeights, Solver  # noqa: E402
 from flowmp.service.app import create_app  # noqa: E402
 from flowmp.service.settings import Settings  # noqa: E402
 
@@ -36,21 +39,38 @@ TINY_MODEL_ID = "tiny_point_mass_2d_simple2d"
 STARTUP_TIMEOUT_S = 60.0
 
 
+# what a test network's card says about data and training it never had
+NO_DATASET = DatasetRecord(file="none.npz", sha256="0" * 64, trajectories=None, contexts=None, contexts_solved=None,
+                           per_context=None, seed=None, command=None, code_version=None, n_via=None)
+NO_TRAINING = {"parameters": 0, "train_size": 0, "val_size": 0, "time_s": 0.0, "best_step": 0,
+               "val_loss": {"position": 1.0, "velocity": 1.0, "acceleration": 1.0}, "final_train_loss": 1.0,
+               "config": {}, "history": [{"step": i, "train": 1.0} for i in range(50)]}
+
+
+def tiny_card(network_config: NetworkConfig, model_id: str = "tiny", normalisation: Normalisation | None = None,
+              metrics: dict | None = None, **fields) -> ModelCard:
+    """A complete card for a test network: `fields` override robot, scene, path, objective,
+    recommended, ...; `metrics` are a trainer's (TrainingOutcome.metrics)."""
+    ones = np.ones(network_config.dof)
+    defaults = dict(robot="point_mass_2d", scene=None, path="linear", objective="flow_matching",
+                    normalisation=normalisation or Normalisation(-ones, ones.copy(), ones.copy(), ones.copy()),
+                    dataset=NO_DATASET, training=training_from_metrics(metrics or NO_TRAINING),
+                    recommended=UNCALIBRATED)
+    return ModelCard(id=model_id, network=network_config, **{**defaults, **fields})
+
+
+
 def write_tiny_checkpoint(directory: Path, model_id: str = TINY_MODEL_ID, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     network = TemporalUNet(NetworkConfig(dof=2, base_channels=8, channel_mults=(1, 2)))
     ones = np.ones(2)
-    card = {
-        "robot": "point_mass_2d",
-        "scene": "simple2d",
-        "path": "linear",
-        "normalisation": Normalisation(lower=-ones, upper=ones.copy(), velocity_scale=ones.copy(),
-                                       acceleration_scale=ones * 5).to_dict(),
-        "recommended": {"solver": "euler", "steps": 4, "polish_iterations": 30, "guidance": {"collision": 1.0}},
-        "training": {"time_s": 0.0, "best_step": 0, "val_loss": [1.0, 1.0, 1.0], "parameters": 0,
-                     "train_size": 0, "history": [{"step": i, "loss": 1.0} for i in range(50)]},
-    }
-    return save_checkpoint(directory, model_id, network, card)
+    card = tiny_card(network.config, model_id, scene="simple2d",
+                     normalisation=Normalisation(lower=-ones, upper=ones.copy(), velocity_scale=ones.copy(),
+                                                 acceleration_scale=ones * 5),
+                     recommended=Recommendation(solver=Solver.EULER, steps=4, polish_iterations=30,
+                                                guidance=GuidanceWeights(collision=1.0),
+                                                chosen_by="a test checkpoint"))
+    return save_checkpoint(directory, network, card)
 
 
 @pytest.fixture(scope="session")

@@ -2,6 +2,8 @@
 bent-lines control, and run_sampler through the common fit -> polish -> verify stage."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -13,10 +15,11 @@ from flowmp.models.baselines.stoch_gpmp import StochGPMP, gp_cost, gp_prior
 from flowmp.models.field.checkpoint import CheckpointError, LoadedModel, Normalisation, load_checkpoint, save_checkpoint
 from flowmp.models.field.network import NetworkConfig, TemporalUNet
 from flowmp.models.field.training import TrainConfig, prepare_data
-from flowmp.models.requests import Channels
+from flowmp.models.requests import Channels, StageTimings
 from flowmp.models.polish import collision_hinge
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import ObstacleTensors, Sphere, signed_distance
+from tests.conftest import tiny_card
 from tests.test_training import tiny_expert_arrays
 
 ROBOT = get_robot("point_mass_2d")
@@ -63,8 +66,9 @@ def test_bent_lines_run_end_to_end_through_the_shared_stage():
     verified, timings = run_sampler(sampler, q, polish_iterations=5, length=40)
     assert len(verified.trajectories) == 5 and sorted(verified.order.tolist()) == list(range(5))
     assert all(t.q.shape == (40, 2) for t in verified.trajectories)
-    assert set(timings) == {"sampling", "polish", "verification", "total"}
-    assert timings["total"] >= timings["sampling"] >= 0
+    assert isinstance(timings, StageTimings)
+    assert timings.sampling >= 0 and timings.polish > 0 and timings.verification > 0
+    assert timings.total == pytest.approx(timings.sampling + timings.polish + timings.verification)
 
 
 def test_run_sampler_refuses_channels_of_the_wrong_shape():
@@ -158,9 +162,8 @@ class _ExactEpsilon(torch.nn.Module):
         return (x - abar.sqrt() * self.target) / (1 - abar).sqrt()
 
 
-def _ddpm_card(normalisation: Normalisation, schedule: DDPMSchedule, **extra) -> dict:
-    return {"robot": ROBOT.name, "scene": None, "normalisation": normalisation.to_dict(), **ddpm_card_fields(schedule),
-            **extra}
+def _ddpm_card(network: NetworkConfig, normalisation: Normalisation, schedule: DDPMSchedule, **extra):
+    return tiny_card(network, "tiny_ddpm", normalisation, **ddpm_card_fields(schedule), **extra)
 
 
 def test_reverse_process_with_the_exact_epsilon_returns_the_data_point():
@@ -173,8 +176,8 @@ def test_reverse_process_with_the_exact_epsilon_returns_the_data_point():
     target = torch.cat([line + 0.2 * torch.sin(np.pi * s), 0.5 * torch.sin(np.pi * s).expand(2, h),
                         0.3 * torch.sin(2 * np.pi * s).expand(2, h)])[None]  # (1, 6, H), rest to rest
     target[0, 2:, [0, -1]] = 0.0
-    card = _ddpm_card(norm, schedule, network={"horizon": h})
-    model = LoadedModel("exact", card, _ExactEpsilon(target, schedule), norm, "0" * 64, torch.device("cpu"))
+    card = _ddpm_card(NetworkConfig(dof=2, horizon=h), norm, schedule)
+    model = LoadedModel(card, _ExactEpsilon(target, schedule), torch.device("cpu"))
     q = query(batch=3, horizon=h, obstacles=())
     channels = DiffusionSampler(model, DiffusionMode.PRIOR).sample(q)
     expected = norm.decode(target)
@@ -199,8 +202,8 @@ def tiny_ddpm(tmp_path_factory):
     with torch.no_grad():
         after = ddpm_loss(outcome.network, data.val_x, data.val_c, schedule, torch.Generator().manual_seed(3))
     directory = tmp_path_factory.mktemp("ddpm")
-    card = save_checkpoint(directory, "tiny_ddpm", outcome.network,
-                           _ddpm_card(outcome.normalisation, schedule, training=outcome.metrics))
+    card = save_checkpoint(directory, outcome.network,
+                           _ddpm_card(outcome.network.config, outcome.normalisation, schedule, metrics=outcome.metrics))
     return load_checkpoint(card), before, after, outcome
 
 
@@ -233,8 +236,8 @@ def test_guidance_after_the_prior_lowers_the_collision_hinge(tiny_ddpm):
 
 def test_diffusion_sampler_refuses_flow_checkpoints_and_wrong_horizons(tiny_ddpm, tmp_path):
     model = tiny_ddpm[0]
-    flow = LoadedModel("flow", dict(model.card, objective="flow_matching"), model.network, model.normalisation,
-                       model.sha256, model.device)
+    flow = LoadedModel(replace(model.card, objective="flow_matching", path="linear", diffusion=None), model.network,
+                       model.device)
     with pytest.raises(CheckpointError, match="ddpm"):
         DiffusionSampler(flow)
     with pytest.raises(UnsupportedQuery, match="horizon"):
@@ -253,9 +256,8 @@ def test_flowmp_sampler_returns_rest_to_rest_channels_for_each_path(tmp_path, pa
     config = TrainConfig(steps=2, batch_size=8, validate_every=1, base_channels=8, validation_fraction=0.0)
     data = prepare_data(ROBOT, q, qd, qdd, ctx, config)
     outcome = train_field(ROBOT, data, get_path(path_name), config, horizon=32, progress=False)
-    card = save_checkpoint(tmp_path, "m", outcome.network, {"robot": ROBOT.name, "scene": None, "path": path_name,
-                                                            "objective": "flow_matching",
-                                                            "normalisation": outcome.normalisation.to_dict()})
+    card = save_checkpoint(tmp_path, outcome.network, tiny_card(outcome.network.config, "m", outcome.normalisation,
+                                                                outcome.metrics, path=path_name))
     model = load_checkpoint(card)
     for weight in (0.0, 1.0):
         sampler = FlowMPSampler(model, Solver.RK4, 2, recommended_weights(model, weight))

@@ -15,7 +15,8 @@ import pytest
 import flowmp_client
 from flowmp_client import (APIError, AsyncFlowMPClient, Box, FlowMPClient, FlowMPError, FlowMPTimeout,
                            NotFoundError, PayloadTooLargeError, PlanResult, PlanStatus, ProtocolError, RejectedError,
-                           ServerError, ServiceUnavailableError, Sphere, TransportError, build_plan_body)
+                           Rejection, ServerError, ServiceUnavailableError, Sphere, Trajectory, TransportError,
+                           build_plan_body)
 from flowmp.service.app import create_app
 
 from .conftest import ROOT, TINY_MODEL_ID, tiny_settings
@@ -33,7 +34,7 @@ def client(base_url):
 def test_public_names():
     assert set(flowmp_client.__all__) == {
         "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
-        "Sphere", "Box", "PlanResult", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+        "Sphere", "Box", "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
         "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
         "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
     for name in flowmp_client.__all__:
@@ -69,6 +70,14 @@ def test_plan_returns_typed_result(client):
     assert result.model.id == TINY_MODEL_ID and result.timing_ms.total > 0 and result.request_id
 
 
+def test_timing_has_polish_and_reads_old_servers(client):
+    timing = client.plan(**PLAN).timing_ms
+    assert timing.polish is not None and timing.polish > 0
+    assert timing.sampling + timing.polish + timing.verification <= timing.total
+    old = flowmp_client.Timing.model_validate({"sampling": 3.0, "verification": 1.0, "total": 5.0})
+    assert old.polish is None and old.sampling == 3.0
+
+
 def test_obstacle_helpers_and_return_modes(client):
     obstacles = [Sphere((0.0, 0.0), 0.1), Box(np.array([0.5, -0.2]), (0.1, 0.1)),
                  {"type": "sphere", "center": [-0.2, 0.6], "radius": 0.05}]
@@ -78,6 +87,35 @@ def test_obstacle_helpers_and_return_modes(client):
     assert len(best.trajectories) == min(1, best.num_valid)
     if best.best is not None:
         assert best.best == everything.trajectories[0]
+
+
+def test_rejected_by_comes_through_with_return_all(client):
+    """return="all" brings the rejected trajectories with their reasons, in the fixed order:
+    at a fixed duration a velocity limit no path keeps rejects every one for "limits", after
+    "collision" where it collides too; valid trajectories say nothing."""
+    everything = client.plan(**PLAN, return_="all", duration=10.0, limits={"max_velocity": [0.01, 0.01]},
+                             obstacles=[Sphere((0.0, 0.0), 0.3)], polish_iterations=0)
+    assert everything.status is PlanStatus.NO_VALID_TRAJECTORY and len(everything.trajectories) == 8
+    order = list(Rejection)
+    for t in everything.trajectories:
+        assert isinstance(t.rejected_by, tuple) and all(isinstance(r, Rejection) for r in t.rejected_by)
+        assert list(t.rejected_by) == sorted(set(t.rejected_by), key=order.index)
+        assert Rejection.LIMITS in t.rejected_by and not t.within_limits and not t.valid
+        assert (Rejection.COLLISION in t.rejected_by) == (not t.collision_free)
+    assert any(Rejection.COLLISION in t.rejected_by for t in everything.trajectories)
+    valid = client.plan(**PLAN, return_="all")
+    assert any(t.valid for t in valid.trajectories)
+    for t in valid.trajectories:
+        assert (t.rejected_by == ()) == t.valid
+
+
+def test_trajectory_from_a_server_without_rejected_by():
+    wire = {"duration": 1.0, "t": [0.0, 1.0], "q": [[0.0], [1.0]], "qd": [[0.0], [0.0]], "qdd": [[0.0], [0.0]],
+            "collision_free": True, "min_clearance": None, "within_limits": True, "limit_ratio": 0.5, "cost": 1.0,
+            "valid": True}
+    assert Trajectory.model_validate(wire).rejected_by == ()
+    rejected = Trajectory.model_validate({**wire, "valid": False, "rejected_by": ["collision", "endpoints"]})
+    assert rejected.rejected_by == (Rejection.COLLISION, Rejection.ENDPOINTS)
 
 
 def test_unbounded_scalars_come_back_as_inf(client):

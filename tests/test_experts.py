@@ -9,10 +9,13 @@ import pytest
 import torch
 
 from flowmp.models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt_connect, resample_path
-from flowmp.models.experts import ExpertSet, _Field, generate_dataset, summary
+from flowmp.models.collision import CollisionChecker
+from flowmp.models.experts import ContextResult, ExpertSet, default_config, generate_dataset, solve_context, summary
+from flowmp.models.experts.cost import CappedField
+from flowmp.models.experts.rrt_seeds import array_from_bytes, array_to_bytes, plan_rrt_isolated
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene, random_scene, signed_distance
-from flowmp.models.verify import CollisionChecker, positions_within_limits
+from flowmp.models.verify import positions_within_limits
 
 ROBOT_2D = get_robot("point_mass_2d")
 
@@ -60,10 +63,87 @@ def test_same_seed_same_arrays(simple_set):
 
 
 def test_result_does_not_depend_on_workers(simple_set):
-    """Per-context seeds: a 2-process pool (spawned workers) reproduces the in-process run."""
+    """Per-context seeds: 2 forked workers reproduce the in-process run."""
     pooled = generate_dataset(ROBOT_2D, "simple2d", contexts=3, per_context=4, seed=7, workers=2, progress=False)
     for name in ("q", "qd", "qdd", "context"):
         np.testing.assert_array_equal(getattr(pooled, name), getattr(simple_set, name))
+
+
+def test_worker_errors_are_raised_with_their_traceback():
+    """restarts=0 fails inside solve_context (nothing to stack): the parent raises it and
+    leaves no worker behind."""
+    import multiprocessing as mp
+
+    with pytest.raises(RuntimeError, match="need at least one array"):
+        generate_dataset(ROBOT_2D, "simple2d", contexts=3, per_context=2, seed=1, workers=2, progress=False,
+                         config=default_config("simple2d", restarts=0))
+    assert not mp.active_children()
+
+
+def test_context_result_bytes_are_pickle_free_and_exact():
+    """What a worker sends back: np.savez bytes that load without pickle into an equal result."""
+    import io
+
+    scene = random_scene(2, np.random.default_rng(4))
+    solved = solve_context(ROBOT_2D, None, 0, 3, 2, 16, default_config("random"))
+    unsolved = ContextResult(5, np.full(2, np.nan, np.float32), np.full(2, np.nan, np.float32),
+                             *(np.zeros((0, 16, 2), np.float32),) * 3, 0, None, 0, 0, float("inf"), (), 0.1, 0.2,
+                             tuple(o.to_dict() for o in scene.obstacles))
+    for result in (solved, unsolved):
+        data = result.to_bytes()
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            assert {"q", "qd", "qdd", "start", "goal", "scalars"} == set(z.files)
+        back = ContextResult.from_bytes(data)
+        for name in ("start", "goal", "q", "qd", "qdd"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(result, name))
+            assert getattr(back, name).dtype == getattr(result, name).dtype
+        for name in ("index", "optima", "solved_by", "copies_tried", "copies_kept", "min_clearance",
+                     "optimum_clearance", "seconds", "cpu_seconds", "obstacles"):
+            assert getattr(back, name) == getattr(result, name), name
+    assert solved.copies_kept > 0 and len(solved.obstacles) >= 4
+
+
+def test_rrt_child_sends_npy_bytes_not_pickle():
+    path = np.random.default_rng(0).normal(size=(7, 2))
+    data = array_to_bytes(path)
+    assert data.startswith(b"\x93NUMPY")
+    back = array_from_bytes(data)
+    assert back.dtype == np.float64 and np.array_equal(back, path)
+    with pytest.raises(ValueError):
+        array_to_bytes(np.array([None, 1], dtype=object))  # object arrays would need pickle
+
+
+def test_isolated_rrt_is_reproducible_from_its_seed():
+    """Each seeded call plans in a fresh forked child, so the same seed gives the same path
+    however often this process asks, and this process never draws OMPL random numbers."""
+    from flowmp.models.baselines import ompl_rrt
+
+    scene = load_scene("maze2d")
+    start, goal = np.array([-0.875, -0.875]), np.array([0.875, 0.875])
+    started = ompl_rrt.rng_started()
+    paths = [plan_rrt_isolated(ROBOT_2D, scene.obstacles, start, goal, 2.0, 12, 0.005) for _ in range(2)]
+    assert paths[0] is not None and paths[0].dtype == np.float64 and paths[0].shape[1] == 2
+    np.testing.assert_array_equal(paths[0], paths[1])
+    other = plan_rrt_isolated(ROBOT_2D, scene.obstacles, start, goal, 2.0, 13, 0.005)
+    assert other is not None and not (other.shape == paths[0].shape and np.array_equal(other, paths[0]))
+    np.testing.assert_array_equal(paths[0][0], start)
+    np.testing.assert_array_equal(paths[0][-1], goal)
+    assert ompl_rrt.rng_started() == started
+    inside_wall = np.array([-0.75, -0.875])
+    assert plan_rrt_isolated(ROBOT_2D, scene.obstacles, inside_wall, goal, 0.2, 12, 0.005) is None
+
+
+def test_the_experts_package_imports_no_pickle():
+    import ast
+    from pathlib import Path
+
+    import flowmp.models.experts as experts
+
+    for source in Path(experts.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(source.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in {"pickle", "cPickle", "dill", "cloudpickle"} for n in names), source
 
 
 def _fd_mismatch(q: np.ndarray, qd: np.ndarray) -> float:
@@ -106,6 +186,10 @@ def test_save_load_roundtrip(simple_set, tmp_path):
 def test_random_scene_contexts_keep_their_obstacles():
     es = generate_dataset(ROBOT_2D, "random", contexts=2, per_context=2, seed=3, workers=1, progress=False)
     fields = es.metadata["context_obstacles"]
+    # a context's obstacles come back from a worker process unchanged
+    pooled = generate_dataset(ROBOT_2D, "random", contexts=2, per_context=2, seed=3, workers=2, progress=False)
+    assert pooled.metadata["context_obstacles"] == fields
+    np.testing.assert_array_equal(pooled.q, es.q)
     assert set(fields) == {"0", "1"} and all(len(f) >= 4 for f in fields.values())
     # each context's field is reproducible from (seed, index) and its trajectories avoid it
     for c in np.unique(es.context):
@@ -120,7 +204,7 @@ def test_capped_field_is_the_analytic_distance():
     rng = np.random.default_rng(0)
     for scene in (load_scene("maze2d"), load_scene("dense2d"), load_scene("spheres3d"), random_scene(3, rng)):
         robot = get_robot(f"point_mass_{scene.dim}d")
-        field = _Field(scene.obstacles, scene.dim, cap=0.06, lower=robot.lower, upper=robot.upper)
+        field = CappedField(scene.obstacles, scene.dim, cap=0.06, lower=robot.lower, upper=robot.upper)
         p = torch.as_tensor(rng.uniform(-1.5, 1.5, size=(4000, scene.dim)), dtype=torch.float32)
         ref = signed_distance(p, scene.tensors()).clamp(max=0.06)
         assert torch.allclose(field(p), ref, atol=1e-6)

@@ -5,14 +5,16 @@ import pytest
 import torch
 
 from flowmp.models.baselines.straight_lines import bent_lines
+from flowmp.models.collision import CollisionChecker
 from flowmp.models.field.checkpoint import load_checkpoint
-from flowmp.models.planner import PlanInputError, finish, plan, resolve_limits, sanitise
+from flowmp.models.planner import FinishInputs, finish, plan, sanitise
 from flowmp.models.polish import PolishConfig
 from flowmp.models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
+from flowmp.models.resolve import PlanInputError, resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
 from flowmp.models.splines import QuinticFit
-from flowmp.models.verify import CollisionChecker
+from flowmp.models.verify import Rejection
 
 from .conftest import write_tiny_checkpoint
 
@@ -87,8 +89,8 @@ def test_control_lines_go_through_the_same_stages_and_polish_helps():
     counts = []
     for iterations in (0, 60):
         lines = bent_lines(start, goal, 16, generator=np.random.default_rng(0))
-        verified, _ = finish(robot, checker, lines, fit, obstacles, limits, start, goal, 64,
-                             PolishConfig(iterations=iterations), None)
+        verified, _ = finish(lines, FinishInputs(robot, checker, fit, obstacles, limits, start, goal, 64,
+                                                 PolishConfig(iterations=iterations)))
         counts.append(sum(t.valid for t in verified.trajectories))
         for t in verified.trajectories:
             if t.valid:  # the verdict agrees with the analytic distance on the returned waypoints
@@ -200,3 +202,44 @@ def test_ruckig_audits_the_best_trajectory_even_when_certified():
                              control[0, -1].numpy())
     assert not ranked.trajectories[ranked.order[0]].valid  # every audit failed, so none is ranked valid
     assert not any(t.valid for t in ranked.trajectories)
+
+
+
+def test_trajectories_say_why_they_were_rejected():
+    """One verification report per trajectory: rejected_by names the failed checks in the
+    fixed order (collision, limits, workspace, endpoints) and is empty exactly when valid."""
+    from flowmp.models.planner import DynamicLimits, time_trajectories, verify_and_rank
+    from tests.test_splines import _via_point_controls
+
+    robot = get_robot("point_mass_2d")
+    fit, control = _via_point_controls(n=8, seed=4)
+    start, goal = control[0, 0].numpy(), control[0, -1].numpy()
+    limits = DynamicLimits(robot.max_velocity, robot.max_acceleration, robot.max_jerk)
+    checker = CollisionChecker(robot, (Sphere((0.0, 0.1), 0.2),))  # in the way of some paths
+    default = verify_and_rank(robot, checker, time_trajectories(fit, control, 64, limits, None), limits, start, goal)
+    reasons = [t.rejected_by for t in default.trajectories]
+    assert reasons.count(()) >= 2 and reasons.count((Rejection.COLLISION,)) >= 2
+    for t in default.trajectories:
+        assert t.rejected_by == (() if t.valid else (Rejection.COLLISION,))
+        assert t.collision_free == t.valid == t.verification.valid
+    # a velocity limit no path keeps at the requested duration: every trajectory says "limits",
+    # after "collision" where it collides too (the paths are the same, only slower)
+    slow = DynamicLimits(np.full(2, 0.05), robot.max_acceleration, robot.max_jerk)
+    slowed = verify_and_rank(robot, checker, time_trajectories(fit, control, 64, slow, 12.0), slow, start, goal)
+    for fast, t in zip(default.trajectories, slowed.trajectories):
+        assert t.rejected_by == fast.rejected_by + (Rejection.LIMITS,)
+        assert not t.valid and not t.within_limits and t.limit_ratio > 1
+        assert t.verification.failing_segment is not None
+
+    # workspace and endpoints, in free space: one path pushed above the upper bound, then a
+    # goal the trajectories do not end at
+    control = control[:3].clone()
+    control[1, 3:-3, 1] += 1.5  # interior control points only: the ends stay
+    timed = time_trajectories(fit, control, 64, limits, None)
+    free = CollisionChecker(robot, ())
+    verified = verify_and_rank(robot, free, timed, limits, start, goal)
+    assert [t.rejected_by for t in verified.trajectories] == [(), (Rejection.WORKSPACE,), ()]
+    assert not verified.trajectories[1].within_limits  # the wire's within_limits includes the bounds
+    moved = verify_and_rank(robot, free, timed, limits, start, goal + 1e-3)
+    assert [t.rejected_by for t in moved.trajectories] == [
+        (Rejection.ENDPOINTS,), (Rejection.WORKSPACE, Rejection.ENDPOINTS), (Rejection.ENDPOINTS,)]

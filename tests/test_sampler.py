@@ -118,14 +118,38 @@ def test_the_one_sampling_path_keeps_positions_per_step_and_ends_at_its_channels
     model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
     scene = load_scene("simple2d")
     start, goal = torch.tensor([-0.8, -0.8]).numpy(), torch.tensor([0.8, 0.7]).numpy()
-    flow = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(), 3, Solver.MIDPOINT,
-                       torch.Generator().manual_seed(0), keep_states=True)
+    flow = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(collision=1.0), 3,
+                       Solver.MIDPOINT, torch.Generator().manual_seed(0), keep_states=True)
     assert flow.evaluations == 3 * EVALUATIONS_PER_STEP[Solver.MIDPOINT]
     assert [t for t, _ in flow.positions_by_time] == pytest.approx([0.0, 1 / 3, 2 / 3, 1.0])
     first, last = flow.positions_by_time[0][1], flow.positions_by_time[-1][1]
     assert first.shape == last.shape == (5, model.horizon, 2)
     assert torch.allclose(torch.as_tensor(last), flow.channels.q, atol=1e-6)
     assert not torch.allclose(torch.as_tensor(first), flow.channels.q, atol=1e-2)  # noise is not the answer
-    again = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(), 3, Solver.MIDPOINT,
-                        torch.Generator().manual_seed(0))
+    again = sample_flow(model, start, goal, 5, scene.tensors(), 0.01, GuidanceWeights(collision=1.0), 3,
+                        Solver.MIDPOINT, torch.Generator().manual_seed(0))
     assert torch.equal(again.channels.q, flow.channels.q) and again.positions_by_time == ()
+
+
+def test_refining_a_given_path_from_a_late_flow_time_keeps_its_route(tiny_checkpoints):
+    from flowmp.models.field.checkpoint import load_checkpoint
+    from flowmp.models.requests import Channels
+    from flowmp.models.sampler import GuidanceWeights, sample_flow
+    from flowmp.models.scenes import empty_scene
+
+    model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
+    s = torch.linspace(0, 1, model.horizon, dtype=torch.float64)[None, :, None]
+    start, goal = torch.tensor([-0.8, -0.8], dtype=torch.float64), torch.tensor([0.8, 0.7], dtype=torch.float64)
+    bend = torch.tensor([0.5, -0.5], dtype=torch.float64) * torch.sin(torch.pi * s)  # a detour off the line
+    path = Channels((start + s * (goal - start) + bend).expand(4, -1, -1).clone(),
+                    torch.zeros(4, model.horizon, 2, dtype=torch.float64),
+                    torch.zeros(4, model.horizon, 2, dtype=torch.float64))
+    no_guidance = GuidanceWeights(collision=0.0)
+    late = sample_flow(model, start.numpy(), goal.numpy(), 4, empty_scene(2).tensors(), 0.01, no_guidance, 2,
+                       Solver.EULER, torch.Generator().manual_seed(0), refine=path, t_start=0.98)
+    early = sample_flow(model, start.numpy(), goal.numpy(), 4, empty_scene(2).tensors(), 0.01, no_guidance, 2,
+                        Solver.EULER, torch.Generator().manual_seed(0), refine=path, t_start=0.0)
+    late_error = (late.channels.q - path.q).norm(dim=-1).max()
+    early_error = (early.channels.q - path.q).norm(dim=-1).max()
+    assert late_error < 0.15 < early_error
+    assert torch.allclose(late.channels.q[:, 0], start.float().double(), atol=1e-6)

@@ -125,6 +125,16 @@ def test_request_obstacles_are_avoided_too(base_url):
         assert_sound(traj, START, GOAL, scene_tensors(extra=[extra]))
 
 
+def test_timing_reports_each_stage_once(http):
+    timing = post(http, {**BODY, "polish_iterations": 20}).json()["timing_ms"]
+    assert set(timing) == {"sampling", "polish", "verification", "total"}
+    assert timing["sampling"] > 0 and timing["polish"] > 0 and timing["verification"] > 0
+    assert timing["sampling"] + timing["polish"] + timing["verification"] <= timing["total"]
+    metrics = http.get("/metrics").text
+    for stage in ("sampling", "polish", "verification", "total"):
+        assert f'flowmp_plan_stage_milliseconds_total{{stage="{stage}"}}' in metrics
+
+
 def test_same_request_and_seed_same_answer(http):
     first, second = post(http, BODY).json(), post(http, BODY).json()
     for answer in (first, second):
@@ -140,6 +150,35 @@ def test_return_all_and_best(http):
     best = post(http, {**BODY, "return": "best"}).json()
     assert len(best["trajectories"]) == 1 and best["best"] == 0
     assert best["trajectories"][0] == everything["trajectories"][0]
+
+
+def test_rejected_by_on_every_trajectory(http):
+    """The wire's rejected_by: a list on every trajectory, empty exactly when valid, drawn from
+    the four reasons in their fixed order; a fixed duration at a tiny velocity limit makes
+    every trajectory say "limits"."""
+    order = ["collision", "limits", "workspace", "endpoints"]
+    for body, all_rejected in (({**BODY, "return": "all"}, False),
+                               ({**BODY, "return": "all", "duration": 10.0, "limits": {"max_velocity": [0.01, 0.01]}},
+                                True)):
+        answer = post(http, body).json()
+        assert len(answer["trajectories"]) == answer["num_sampled"] == 8
+        for t in answer["trajectories"]:
+            reasons = t["rejected_by"]
+            assert isinstance(reasons, list) and (reasons == []) == t["valid"]
+            assert reasons == sorted(set(reasons), key=order.index)
+            assert ("collision" in reasons) == (not t["collision_free"])
+        if all_rejected:
+            assert answer["num_valid"] == 0 and all("limits" in t["rejected_by"] for t in answer["trajectories"])
+        else:
+            assert answer["num_valid"] >= 1
+
+
+def test_wire_rejections_match_the_core():
+    from typing import get_args
+
+    from flowmp.models.verify import Rejection
+    from flowmp.service.schemas import RejectionOut
+    assert list(get_args(RejectionOut)) == [r.value for r in Rejection]
 
 
 @pytest.mark.parametrize("change, status", [
@@ -194,6 +233,10 @@ BAD_INPUTS = [  # (body change, status, field the answer must name)
     ({"start": "0,0"}, 422, "start"),
     ({"robot": "unicycle"}, 404, "robot"),
     ({"scene": "atlantis"}, 404, "scene"),
+    ({"scene": "./simple2d"}, 404, "scene"),  # scene names are names, never file paths
+    ({"scene": "../x"}, 404, "scene"),
+    ({"scene": "/etc/passwd"}, 404, "scene"),
+    ({"scene": "simple2d.json"}, 404, "scene"),
     ({"model": "no_such_model"}, 404, "model"),
     ({"robot": "point_mass_3d", "scene": None, "start": [0, 0, 0], "goal": [0.5, 0.5, 0.5]}, 404, "robot"),
     ({"scene": "spheres3d"}, 422, "scene"),

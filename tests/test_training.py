@@ -1,5 +1,6 @@
 """Training lowers the flow-matching loss; checkpoints round-trip through safetensors + card."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ from flowmp.models.field.path import get_path
 from flowmp.models.field.training import TrainConfig, flow_matching_loss, prepare_data, train_field
 from flowmp.models.robots import get_robot
 from flowmp.models.splines import via_point_operators
+
+from .conftest import tiny_card
 
 
 def tiny_expert_arrays(n_contexts=24, per_context=4, horizon=32, seed=0):
@@ -49,10 +52,12 @@ def test_short_training_run_lowers_the_loss(tmp_path):
     assert after < 0.7 * before
     assert set(outcome.metrics["val_loss"]) == {"position", "velocity", "acceleration"}
 
-    card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
-                                {"robot": robot.name, "scene": None, "path": "linear",
-                                 "normalisation": outcome.normalisation.to_dict(), "training": outcome.metrics})
+    card = tiny_card(outcome.network.config, "tiny", outcome.normalisation, outcome.metrics)
+    card_path = save_checkpoint(tmp_path, outcome.network, card)
     loaded = load_checkpoint(card_path)
+    # card -> JSON -> card is the same card, with the weights' name and sha256 added
+    assert loaded.card == replace(card, weights="tiny.safetensors", sha256=loaded.sha256)
+    assert loaded.card.training.val_loss.position == outcome.metrics["val_loss"]["position"]
     x = data.val_x[:4]
     tt = torch.full((4,), 0.5)
     with torch.no_grad():
@@ -110,9 +115,9 @@ def test_higher_order_path_trains_saves_and_plans(tmp_path, path_name):
     history = outcome.metrics["history"]
     assert sum(history[-1]["val"].values()) < sum(history[0]["val"].values())
     assert outcome.network.config.extra_input_channels == path.extra_channels(2) > 0
-    card_path = save_checkpoint(tmp_path, "tiny", outcome.network,
-                                {"robot": robot.name, "scene": None, "path": path_name,
-                                 "normalisation": outcome.normalisation.to_dict(), "training": outcome.metrics})
+    card_path = save_checkpoint(tmp_path, outcome.network,
+                                tiny_card(outcome.network.config, "tiny", outcome.normalisation, outcome.metrics,
+                                          path=path_name))
     model = load_checkpoint(card_path)
     assert model.path == path_name
     result = plan(model, PlanRequest(robot=robot.name, start=(-0.5, -0.5), goal=(0.5, 0.4), num_trajectories=4,
@@ -132,9 +137,12 @@ def test_registry_skips_cards_of_other_objectives(tmp_path):
     config = TrainConfig(steps=2, batch_size=8, validate_every=1, base_channels=8, validation_fraction=0.0)
     data = prepare_data(robot, q, qd, qdd, ctx, config)
     outcome = train_field(robot, data, get_path("linear"), config, horizon=32, progress=False)
-    card = {"robot": robot.name, "scene": None, "normalisation": outcome.normalisation.to_dict()}
-    save_checkpoint(tmp_path, "flow", outcome.network, card | {"objective": "flow_matching", "path": "linear"})
-    save_checkpoint(tmp_path, "diffusion", outcome.network, card | {"objective": "ddpm", "path": "ddpm"})
+    from flowmp.models.baselines.diffusion import DDPMSchedule, ddpm_card_fields
+
+    config = outcome.network.config
+    save_checkpoint(tmp_path, outcome.network, tiny_card(config, "flow", outcome.normalisation, outcome.metrics))
+    save_checkpoint(tmp_path, outcome.network, tiny_card(config, "diffusion", outcome.normalisation, outcome.metrics,
+                                                         **ddpm_card_fields(DDPMSchedule())))
     registry = ModelRegistry.from_directory(tmp_path, "cpu")
     assert set(registry.models) == {"flow"} and not registry.errors
 
@@ -147,7 +155,7 @@ def test_cli_train_writes_a_card_for_each_objective_and_path(tmp_path, extra, ob
     q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=8, per_context=2)
     dataset = tmp_path / "tiny.npz"
     ExpertSet(q, qd, qdd, q[:, 0].copy(), q[:, -1].copy(), ctx,
-              {"robot": "point_mass_2d", "scene": "simple2d", "horizon": 32}).save(dataset)
+              {"robot": "point_mass_2d", "scene": "simple2d", "horizon": 32, "counts": {"trajectories": 16}}).save(dataset)
     objective_args = ["--objective", "ddpm"] if objective == "ddpm" else []
     assert main(["train", "--dataset", str(dataset), "--out", str(tmp_path), "--id", "m", "--steps", "3",
                  "--batch-size", "8", "--base-channels", "8", "--validate-every", "3", "--quiet",
@@ -156,3 +164,9 @@ def test_cli_train_writes_a_card_for_each_objective_and_path(tmp_path, extra, ob
     assert card["objective"] == objective and card["path"] == path_name
     model = load_checkpoint(tmp_path / "m.json")
     assert model.network.config.extra_input_channels == (4 if path_name == "cubic" else 0)
+    from flowmp.models.card import UNCALIBRATED
+
+    assert model.card.recommended == UNCALIBRATED  # until calibrated: the paper's setting
+    assert model.card.dataset.file == "tiny.npz" and model.card.dataset.trajectories == 16
+    assert model.card.training.command.startswith("flowmp ") and model.card.training.config.steps == 3
+    assert (model.card.diffusion is not None) == (objective == "ddpm")

@@ -1,6 +1,10 @@
-"""Verification: torch signed distance vs Coal, the Coal collision checker, Ruckig limit
-checks, endpoints and the combined report. Real Coal and Ruckig, no mocks."""
+"""Verification: torch signed distance vs Coal, the Coal collision checker (also shared by
+threads), Ruckig limit checks, workspace and endpoint checks and the per-trajectory report.
+Real Coal and Ruckig, no mocks."""
 from __future__ import annotations
+
+import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import coal
 import numpy as np
@@ -8,11 +12,13 @@ import pytest
 import ruckig
 import torch
 
+from flowmp.models.collision import CollisionChecker, CollisionReport, coal_geometry
+from flowmp.models.limits import LimitReport, _ruckig_duration, check_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, Sphere, load_scene, signed_distance
 from flowmp.models.splines import QuinticFit, minimum_duration, via_point_operators
-from flowmp.models.verify import (CollisionChecker, CollisionReport, LimitReport, Verdict, _ruckig_duration,
-                           check_limits, coal_geometry, combine, positions_within_limits, verify_endpoints)
+from flowmp.models.verify import (Rejection, VerificationReport, positions_within_limits, trajectory_reports,
+                                  verify_endpoints)
 
 ROBOT2 = get_robot("point_mass_2d")
 ROBOT3 = get_robot("point_mass_3d")
@@ -211,6 +217,48 @@ def test_check_non_finite_path_is_not_free():
     assert rep.first_collision[1] == 3
 
 
+def _short_paths(rng, n, length, dim, reach=0.3, wiggle=0.05):
+    """Bent lines of at most `reach` per axis: in maze2d some are free, most not."""
+    s = np.linspace(0, 1, length)[None, :, None]
+    a = rng.uniform(-0.9, 0.9, (n, 1, dim))
+    b = a + rng.uniform(-reach, reach, (n, 1, dim))
+    return a + s * (b - a) + rng.normal(0, wiggle, (n, 1, dim)) * np.sin(np.pi * s)
+
+
+def test_one_checker_shared_by_threads_matches_serial_checks():
+    """One checker, eight threads: every check / points_in_collision equals its serial
+    answer, because each call moves its own CollisionScratch. A 1 us switch interval makes
+    the threads interleave inside the Coal loops (a shared moving object would be moved by
+    one thread between another's setTranslation and its collide)."""
+    scene = load_scene("maze2d")
+    checker = CollisionChecker(ROBOT2, scene.obstacles)
+    rng = np.random.default_rng(6)
+    batches = [_short_paths(rng, 12, 48, 2) for _ in range(8)]
+    serial = [checker.check(q) for q in batches]
+    serial_hits = [checker.points_in_collision(q.reshape(-1, 2)) for q in batches]
+    # the comparison can fail: both verdicts occur, in different batches at different points
+    assert all(0 < r.collision_free.sum() < 12 for r in serial)
+    assert all(0 < h.sum() < h.size for h in serial_hits)
+    assert len({r.first_collision.tobytes() for r in serial}) == len(serial)
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        with ThreadPoolExecutor(max_workers=8) as pool:
+            jobs = [(k, pool.submit(checker.check, batches[k]), pool.submit(checker.points_in_collision,
+                                                                            batches[k].reshape(-1, 2)))
+                    for _ in range(4) for k in range(len(batches))]
+            results = [(k, report.result(), hits.result()) for k, report, hits in jobs]
+    finally:
+        sys.setswitchinterval(interval)
+    assert len(results) == 4 * len(batches)
+    for k, report, hits in results:
+        np.testing.assert_array_equal(report.collision_free, serial[k].collision_free)
+        np.testing.assert_array_equal(report.first_collision, serial[k].first_collision)
+        np.testing.assert_array_equal(report.min_clearance, serial[k].min_clearance)
+        np.testing.assert_array_equal(hits, serial_hits[k])
+
+
 # ---------------------------------------------------------------------------------------
 # 4. Ruckig limit checks
 # ---------------------------------------------------------------------------------------
@@ -242,8 +290,8 @@ def test_ruckig_accepts_timed_spline_and_rejects_sped_up():
     q, qd, qdd, dt, start, goal = _timed_splines()
     report = check_limits(q, qd, qdd, dt, V, A, J)
     assert isinstance(report, LimitReport)
-    assert report.within_limits.all(), (report.failing_segment, report.verdict)
-    assert np.all(report.failing_segment == -1) and all(v is Verdict.OK for v in report.verdict)
+    assert report.within_limits.all(), report.failing_segment
+    assert np.all(report.failing_segment == -1)
     assert np.all(report.limit_ratio <= 1.0) and np.all(report.limit_ratio > 0.5)
     assert verify_endpoints(q, start, goal).all()
 
@@ -252,7 +300,6 @@ def test_ruckig_accepts_timed_spline_and_rejects_sped_up():
     assert not report.within_limits.any()
     assert np.all(report.failing_segment >= 0) and np.all(report.failing_segment < q.shape[1] - 1)
     assert np.all(report.limit_ratio > 1.0)
-    assert all(v in (Verdict.VELOCITY_LIMIT, Verdict.ACCELERATION_LIMIT, Verdict.JERK_LIMIT) for v in report.verdict)
 
 
 def test_ruckig_catches_jerk_between_waypoints():
@@ -263,8 +310,7 @@ def test_ruckig_catches_jerk_between_waypoints():
     q, qd, qdd, dt, _, _ = _timed_splines(n=8, v=big, a=big, j=J, speedup=1.2)
     assert np.all(np.abs(qd) <= big) and np.all(np.abs(qdd) <= big)
     report = check_limits(q, qd, qdd, dt, big, big, J)
-    assert not report.within_limits.any()
-    assert all(v is Verdict.JERK_LIMIT for v in report.verdict)
+    assert not report.within_limits.any() and np.all(report.failing_segment >= 0)
     assert np.all(report.limit_ratio > 1.0) and np.all(np.isfinite(report.limit_ratio))
 
 
@@ -288,15 +334,14 @@ def test_waypoint_state_out_of_limits():
     report = check_limits(q, qd, qdd, dt, V, A, J)
     np.testing.assert_array_equal(report.within_limits, [False, False, False])
     np.testing.assert_array_equal(report.failing_segment, [9, 0, 19])
-    assert report.verdict == (Verdict.VELOCITY_LIMIT, Verdict.ACCELERATION_LIMIT, Verdict.VELOCITY_LIMIT)
     assert report.limit_ratio[0] == pytest.approx(1.5) and report.limit_ratio[1] >= 1.25
     assert report.limit_ratio[2] == np.inf
-    # position bounds, when given
+    # a non-finite position fails its waypoint too (position bounds are the workspace check)
     q, qd, qdd, dt, _, _ = _timed_splines(n=2)
-    q[0, 30, 0] = 1.2
-    rep = check_limits(q, qd, qdd, dt, V, A, J, lower=-np.ones(2), upper=np.ones(2))
+    q[0, 30, 0] = np.inf
+    rep = check_limits(q, qd, qdd, dt, V, A, J)
     np.testing.assert_array_equal(rep.failing_segment, [29, -1])
-    assert rep.verdict == (Verdict.POSITION_LIMIT, Verdict.OK)
+    np.testing.assert_array_equal(rep.within_limits, [False, True])
 
 
 def test_ruckig_adapter_handles_exceptions_and_errors():
@@ -323,13 +368,13 @@ def test_rest_segments_and_per_trajectory_dt():
     q[1, 3] = 0.9
     rep = check_limits(q, zeros, zeros, 0.05, V, A, J)
     np.testing.assert_array_equal(rep.failing_segment, [-1, 2])
-    assert rep.verdict[1] is Verdict.VELOCITY_LIMIT and rep.limit_ratio[1] > 1
+    assert rep.limit_ratio[1] > 1
     with pytest.raises(ValueError):
         check_limits(q, zeros, zeros, np.array([0.1, 0.0]), V, A, J)
 
 
 # ---------------------------------------------------------------------------------------
-# 5. endpoints, position limits, combined report
+# 5. endpoints, workspace, the per-trajectory report
 # ---------------------------------------------------------------------------------------
 
 def test_verify_endpoints():
@@ -344,41 +389,49 @@ def test_verify_endpoints():
     np.testing.assert_array_equal(verify_endpoints(q, starts, goal), [True, True, False, True])
 
 
-def test_positions_within_limits_and_combine():
-    q = np.stack([_line((-0.9, 0.0), (0.9, 0.0), 8)] * 5)
+def test_positions_within_limits_and_trajectory_reports():
+    q = np.stack([_line((-0.9, 0.0), (0.9, 0.0), 8)] * 6)
     q[1, 3, 1] = 1.0 + 1e-6
-    np.testing.assert_array_equal(positions_within_limits(ROBOT2, q), [True, False, True, True, True])
-    collision = CollisionReport(np.array([True, True, False, True, True]), np.array([0.1, 0.1, -0.02, 0.1, 0.1]),
-                                np.array([-1, -1, 4, -1, -1]))
-    limits = LimitReport(np.array([True, True, True, False, True]), np.array([0.9, 0.9, 0.9, 1.3, 0.9]),
-                         np.array([-1, -1, -1, 6, -1]),
-                         (Verdict.OK, Verdict.OK, Verdict.OK, Verdict.JERK_LIMIT, Verdict.OK))
-    endpoints = np.array([True, True, True, True, False])
-    reports = combine(collision, limits, endpoints, positions_ok=positions_within_limits(ROBOT2, q))
-    assert [r.verdict for r in reports] == [Verdict.OK, Verdict.POSITION_LIMIT, Verdict.COLLISION,
-                                           Verdict.JERK_LIMIT, Verdict.ENDPOINT]
-    assert [r.valid for r in reports] == [True, False, False, False, False]
+    q[5, 2, 0] = -1.5
+    workspace = positions_within_limits(ROBOT2, q)
+    np.testing.assert_array_equal(workspace, [True, False, True, True, True, False])
+    collision = CollisionReport(np.array([True, True, False, True, True, False]),
+                                np.array([0.1, 0.1, -0.02, 0.1, 0.1, -0.3]), np.array([-1, -1, 4, -1, -1, 1]))
+    limits = LimitReport(np.array([True, True, True, False, True, False]), np.array([0.9, 0.9, 0.9, 1.3, 0.9, 2.0]),
+                         np.array([-1, -1, -1, 6, -1, 0]))
+    endpoints = np.array([True, True, True, True, False, False])
+    reports = trajectory_reports(collision, limits, workspace, endpoints)
+    assert all(isinstance(r, VerificationReport) for r in reports) and len(reports) == 6
+    assert [r.rejected_by for r in reports] == [
+        (), (Rejection.WORKSPACE,), (Rejection.COLLISION,), (Rejection.LIMITS,), (Rejection.ENDPOINTS,),
+        (Rejection.COLLISION, Rejection.LIMITS, Rejection.WORKSPACE, Rejection.ENDPOINTS)]  # the fixed order
+    assert [r.valid for r in reports] == [True, False, False, False, False, False]
+    assert [r.value for r in reports[5].rejected_by] == ["collision", "limits", "workspace", "endpoints"]
     assert reports[2].first_collision == 4 and reports[0].first_collision is None
     assert reports[3].failing_segment == 6 and reports[3].limit_ratio == pytest.approx(1.3)
-    assert not reports[1].within_limits and reports[0].within_limits
+    assert reports[0].failing_segment is None
+    # within_limits (the wire's) is the dynamic limits and the position bounds together
+    assert [r.within_limits for r in reports] == [True, False, True, False, True, False]
     assert isinstance(reports[0].min_clearance, float) and isinstance(reports[0].collision_free, bool)
-    assert combine(collision, limits, endpoints)[1].verdict is Verdict.OK
-    # a POSITION_LIMIT verdict from check_limits(lower=, upper=) ranks before the collision
-    limits_pos = LimitReport(np.array([False] * 5), np.full(5, 0.5), np.zeros(5, dtype=int),
-                             (Verdict.POSITION_LIMIT,) * 5)
-    reports = combine(collision, limits_pos, np.ones(5, dtype=bool))
-    assert all(r.verdict is Verdict.POSITION_LIMIT and not r.within_limits for r in reports)
+    with pytest.raises(ValueError):
+        trajectory_reports(collision, limits, workspace[:5], endpoints)
 
 
 def test_end_to_end_in_dense2d():
     scene = load_scene("dense2d")
     checker = CollisionChecker(ROBOT2, scene.obstacles)
     q, qd, qdd, dt, start, goal = _timed_splines(n=10)
-    reports = combine(checker.check(q), check_limits(q, qd, qdd, dt, V, A, J), verify_endpoints(q, start, goal),
-                      positions_within_limits(ROBOT2, q))
-    for r in reports:
+    limits = check_limits(q, qd, qdd, dt, V, A, J)
+    workspace, ends = positions_within_limits(ROBOT2, q), verify_endpoints(q, start, goal)
+    reports = trajectory_reports(checker.check(q), limits, workspace, ends)
+    free = trajectory_reports(CollisionChecker(ROBOT2, ()).check(q), limits, workspace, ends)
+    assert len(reports) == len(free) == 10
+    # timed within the limits, exact ends: only the obstacles and the workspace reject
+    assert {r.rejected_by for r in reports} == {(Rejection.COLLISION,), (Rejection.COLLISION, Rejection.WORKSPACE)}
+    assert [r.rejected_by for r in free] == [(Rejection.WORKSPACE,) if not ok else () for ok in workspace]
+    assert 0 < sum(r.valid for r in free) < 10
+    for r in reports + free:
         assert r.valid == (r.collision_free and r.within_limits and r.endpoints_ok)
-        assert r.verdict in (Verdict.OK, Verdict.COLLISION, Verdict.POSITION_LIMIT)
 
 
 @pytest.mark.parametrize("length", [64, 256])
@@ -394,7 +447,7 @@ def test_certified_trajectories_pass_ruckig_on_every_segment(length):
     assert timed.certified.all()
     args = [t.numpy() for t in (timed.q, timed.qd, timed.qdd)] + [(timed.duration / (length - 1)).numpy()]
     full = check_limits(*args, V, A, J)
-    assert full.within_limits.all(), (full.failing_segment, full.verdict)
+    assert full.within_limits.all(), full.failing_segment
 
     fast = time_trajectories(fit, control, length, limits, float(timed.duration.min()) * 0.8)
     assert not fast.certified.any()

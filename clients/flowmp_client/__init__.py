@@ -21,13 +21,14 @@ from ._protocol import DEFAULT_BASE_URL, build_plan_body  # noqa: E402
 from .client import AsyncFlowMPClient, FlowMPClient  # noqa: E402
 from .errors import (APIError, FlowMPError, FlowMPTimeout, NotFoundError, PayloadTooLargeError,  # noqa: E402
                      ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError)
-from .records import Box, Health, ModelCard, ModelInfo, PlanResult, PlanStatus, Sphere, Timing, Trajectory  # noqa: E402
+from .records import (Box, Health, ModelCard, ModelInfo, PlanResult, PlanStatus, Rejection, Sphere,  # noqa: E402
+                      Timing, Trajectory)
 
 __all__ = [
     "__version__", "DEFAULT_BASE_URL",
     "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
     "Sphere", "Box",
-    "PlanResult", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+    "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
     "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
     "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
 ]

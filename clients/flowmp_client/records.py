@@ -3,6 +3,7 @@
 Trajectory arrays are numpy: `t` (L,), `q`, `qd`, `qdd` (L, d), float64, in seconds and the
 robot's units. Scalars the service cannot write as JSON numbers come back as null and are
 restored: min_clearance +inf (no obstacles), limit_ratio +inf (Ruckig failed), cost +inf.
+`rejected_by` says why a trajectory is not valid (empty from servers that predate it).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import Annotated, Any, Sequence
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
-__all__ = ["Sphere", "Box", "PlanStatus", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+__all__ = ["Sphere", "Box", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,15 @@ class PlanStatus(str, Enum):
     TIMED_OUT = "TIMED_OUT"
 
 
+class Rejection(str, Enum):
+    """A check a trajectory failed; `Trajectory.rejected_by` lists them in this order."""
+
+    COLLISION = "collision"   # in collision with an obstacle
+    LIMITS = "limits"         # over a velocity / acceleration / jerk limit
+    WORKSPACE = "workspace"   # a waypoint outside the robot's position bounds
+    ENDPOINTS = "endpoints"   # the ends are not the requested start / goal
+
+
 def _array(value: Any) -> np.ndarray:
     return np.array(value, dtype=np.float64)  # JSON null (non-finite on the server) -> nan
 
@@ -78,6 +88,7 @@ class Trajectory(_Record):
     limit_ratio: Unbounded
     cost: Unbounded
     valid: bool
+    rejected_by: tuple[Rejection, ...] = ()
 
     @property
     def dof(self) -> int:
@@ -103,9 +114,12 @@ class ModelInfo(_Record):
 
 
 class Timing(_Record):
-    """Milliseconds spent by the service."""
+    """Milliseconds spent by the service: sampling is the motion field's integration alone,
+    polish the fit and polish of its samples (None from servers that predate it, which
+    counted it in sampling), verification the timing and checks, total the whole plan."""
 
     sampling: float
+    polish: float | None = None
     verification: float
     total: float
 

@@ -48,7 +48,8 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from ..field.checkpoint import CheckpointError, LoadedModel
+from ..card import DDPM, CheckpointError
+from ..field.checkpoint import LoadedModel
 from ..field.network import TemporalUNet
 from ..field.path import PathSample
 from ..field.training import TrainConfig, TrainingData, TrainingOutcome, flow_matching_loss, train_field
@@ -56,54 +57,13 @@ from ..requests import Channels
 from ..robots import Robot
 from ..sampler import Condition, GuidanceWeights, PosteriorField
 from ..scenes import ObstacleTensors
+from .ddpm_schedule import DDPMSchedule
 from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
 
 __all__ = ["DDPMSchedule", "DDPMPath", "ddpm_loss", "train_ddpm", "ddpm_card_fields", "DiffusionMode",
            "DiffusionSampler", "OBJECTIVE"]
 
-OBJECTIVE = "ddpm"
-
-
-@dataclass(frozen=True)
-class DDPMSchedule:
-    """Exponential beta schedule (MPD) with its DDPM coefficients, float64, each (steps,)."""
-
-    steps: int = 25
-    beta_start: float = 1e-4
-    beta_end: float = 1.0
-    beta_max: float = 0.999
-
-    def betas(self) -> torch.Tensor:
-        b = torch.exp(torch.linspace(math.log(self.beta_start), math.log(self.beta_end), self.steps,
-                                     dtype=torch.float64))
-        return b.clamp(max=self.beta_max)
-
-    def alphas_cumprod(self) -> torch.Tensor:
-        return torch.cumprod(1.0 - self.betas(), dim=0)
-
-    def coefficients(self) -> dict[str, torch.Tensor]:
-        """x0 from eps, the posterior q(x_{k-1} | x_k, x0) mean coefficients and log variance."""
-        betas = self.betas()
-        abar = torch.cumprod(1.0 - betas, dim=0)
-        abar_prev = torch.cat([abar.new_ones(1), abar[:-1]])
-        variance = betas * (1.0 - abar_prev) / (1.0 - abar)
-        return {
-            "sqrt_recip_abar": abar.rsqrt(),
-            "sqrt_recipm1_abar": (1.0 / abar - 1.0).sqrt(),
-            "mean_x0": betas * abar_prev.sqrt() / (1.0 - abar),
-            "mean_xk": (1.0 - abar_prev) * (1.0 - betas).sqrt() / (1.0 - abar),
-            "log_variance": variance.clamp(min=1e-20).log(),
-        }
-
-    def to_dict(self) -> dict:
-        return {"schedule": "exponential", "steps": self.steps, "beta_start": self.beta_start,
-                "beta_end": self.beta_end, "beta_max": self.beta_max}
-
-    @staticmethod
-    def from_dict(d: dict) -> "DDPMSchedule":
-        if d.get("schedule", "exponential") != "exponential":
-            raise ValueError(f"unknown beta schedule {d.get('schedule')!r}")
-        return DDPMSchedule(int(d["steps"]), float(d["beta_start"]), float(d["beta_end"]), float(d["beta_max"]))
+OBJECTIVE = DDPM
 
 
 def _hard_condition(x: torch.Tensor, ends: torch.Tensor) -> torch.Tensor:
@@ -149,8 +109,8 @@ def ddpm_loss(network: TemporalUNet, x1: torch.Tensor, cond: torch.Tensor, sched
 
 
 def ddpm_card_fields(schedule: DDPMSchedule) -> dict:
-    """What a DDPM checkpoint's card must say besides the usual fields."""
-    return {"objective": OBJECTIVE, "path": OBJECTIVE, "diffusion": schedule.to_dict()}
+    """What a DDPM checkpoint's card (models.card.ModelCard) says besides the usual fields."""
+    return {"objective": OBJECTIVE, "path": OBJECTIVE, "diffusion": schedule}
 
 
 def train_ddpm(robot: Robot, data: TrainingData, config: TrainConfig, horizon: int, progress: bool = True,
@@ -159,7 +119,8 @@ def train_ddpm(robot: Robot, data: TrainingData, config: TrainConfig, horizon: i
     clipping, per-channel validation on held-out contexts, best EMA weights all shared)."""
     schedule = schedule or DDPMSchedule()
     outcome = train_field(robot, data, DDPMPath(schedule), config, horizon, progress)
-    return replace(outcome, metrics={**outcome.metrics, **ddpm_card_fields(schedule)})
+    return replace(outcome, metrics={**outcome.metrics, "objective": OBJECTIVE, "path": OBJECTIVE,
+                                     "diffusion": schedule.to_dict()})
 
 
 class DiffusionMode(str, Enum):
@@ -178,6 +139,7 @@ class DiffusionSampler(TrajectorySampler):
 
     model: LoadedModel
     mode: DiffusionMode = DiffusionMode.PRIOR
+    # MPD's own cost weights (its guided fraction is guide_fraction: only cost_gradient is used)
     guidance: GuidanceWeights = GuidanceWeights(collision=1.0, smoothness=0.1)
     guide_step: float = 0.02
     guide_steps: int = 5
@@ -187,7 +149,7 @@ class DiffusionSampler(TrajectorySampler):
     derivative_clip: float = 5.0
 
     def __post_init__(self):
-        objective = self.model.card.get("objective")
+        objective = self.model.card.objective
         if objective != OBJECTIVE:
             raise CheckpointError(f"model {self.model.id!r} has objective {objective!r}; DiffusionSampler needs "
                                   f"{OBJECTIVE!r}")
@@ -199,7 +161,7 @@ class DiffusionSampler(TrajectorySampler):
 
     @property
     def schedule(self) -> DDPMSchedule:
-        return DDPMSchedule.from_dict(self.model.card.get("diffusion", DDPMSchedule().to_dict()))
+        return self.model.card.diffusion  # a ddpm card always has it (models.card.ModelCard)
 
     def sample(self, query: BaselineQuery) -> Channels:
         model = self.model

@@ -2,36 +2,42 @@
 weight 0, unguided) posterior field of a flow-matching checkpoint, any path and solver."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 
 from ..field.checkpoint import LoadedModel
-from ..planner import guidance_weights
-from ..requests import Channels, Guidance, Solver
-from ..sampler import EVALUATIONS_PER_STEP, GuidanceWeights, sample_flow
+from ..requests import Channels, Guidance, GuidanceWeights, Solver
+from ..resolve import guidance_weights
+from ..sampler import EVALUATIONS_PER_STEP, sample_flow
 from ..scenes import ObstacleTensors
 from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
 
 
 def recommended_weights(model: LoadedModel, collision: float | None = None) -> GuidanceWeights:
     """The card's calibrated guidance, optionally with another collision weight (0: prior only)."""
-    return guidance_weights(model.recommended.get("guidance", {}), Guidance(collision=collision))
+    return guidance_weights(model.card.recommended.guidance, Guidance(collision=collision))
 
 
 @dataclass(frozen=True)
 class FlowMPSampler(TrajectorySampler):
+    """solver, steps and weights left None are the card's recommendation."""
+
     model: LoadedModel
-    solver: Solver = Solver.RK4
-    steps: int = 30
-    weights: GuidanceWeights = field(default_factory=GuidanceWeights)
+    solver: Solver | None = None
+    steps: int | None = None
+    weights: GuidanceWeights | None = None
     label: str = ""
+
+    def __post_init__(self):
+        rec = self.model.card.recommended
+        for name, default in (("solver", rec.solver), ("steps", rec.steps), ("weights", rec.guidance)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, default)
 
     @staticmethod
     def recommended(model: LoadedModel, guided: bool = True, label: str = "") -> "FlowMPSampler":
-        rec = model.recommended
-        return FlowMPSampler(model, Solver(rec.get("solver", "rk4")), int(rec.get("steps", 30)),
-                             recommended_weights(model, None if guided else 0.0), label)
+        return FlowMPSampler(model, weights=recommended_weights(model, None if guided else 0.0), label=label)
 
     @property
     def name(self) -> str:

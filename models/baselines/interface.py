@@ -8,21 +8,22 @@ rest to rest: Q[:, 0] = start, Q[:, -1] = goal, Q' and Q'' zero at both ends.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from ..planner import Verified, finish, fit_for_horizon, resolve_limits
+from ..collision import CollisionChecker
+from ..planner import FinishInputs, Verified, finish, fit_for_horizon
 from ..polish import PolishConfig
-from ..requests import Channels, Limits
+from ..requests import Channels, Limits, StageTimings
+from ..resolve import resolve_limits
 from ..robots import Robot
 from ..scenes import Obstacle, ObstacleTensors
-from ..verify import CollisionChecker
 from .straight_lines import bent_lines
 
 __all__ = ["BaselineQuery", "TrajectorySampler", "UnsupportedQuery", "BentLines", "run_sampler", "fit_for_horizon",
-           "rest_to_rest", "sample_checked", "finish_channels"]
+           "rest_to_rest", "sample_checked", "finish_channels", "with_sampling"]
 
 
 class UnsupportedQuery(ValueError):
@@ -89,21 +90,28 @@ def sample_checked(sampler: TrajectorySampler, query: BaselineQuery) -> tuple[Ch
 
 
 def finish_channels(channels: Channels, query: BaselineQuery, polish_iterations: int, length: int,
-                    duration: float | None = None) -> tuple[Verified, dict[str, float]]:
-    """fit -> polish -> time -> verify -> rank with the robot's default limits (ms timings)."""
+                    duration: float | None = None) -> tuple[Verified, StageTimings]:
+    """fit -> polish -> time -> verify -> rank with the robot's default limits (ms timings:
+    polish and verification; total their sum)."""
     robot = query.robot
-    start, goal = np.asarray(query.start, dtype=float), np.asarray(query.goal, dtype=float)
-    checker = CollisionChecker(robot, query.obstacles)
-    obstacles_t = ObstacleTensors.from_obstacles(query.obstacles, robot.dof)
-    limits = resolve_limits(robot, Limits())
-    return finish(robot, checker, channels, fit_for_horizon(query.horizon), obstacles_t, limits,
-                  start, goal, length, PolishConfig(iterations=polish_iterations), duration)
+    inputs = FinishInputs(robot=robot, checker=CollisionChecker(robot, query.obstacles),
+                          fit=fit_for_horizon(query.horizon),
+                          obstacles=ObstacleTensors.from_obstacles(query.obstacles, robot.dof),
+                          limits=resolve_limits(robot, Limits()),
+                          start=np.asarray(query.start, dtype=float), goal=np.asarray(query.goal, dtype=float),
+                          length=length, polish=PolishConfig(iterations=polish_iterations), duration=duration)
+    return finish(channels, inputs)
+
+
+def with_sampling(stages: StageTimings, sampling_ms: float) -> StageTimings:
+    """A finish's timings with the sampler's time added (sampling, and to the total)."""
+    return replace(stages, sampling=sampling_ms, total=stages.total + sampling_ms)
 
 
 def run_sampler(sampler: TrajectorySampler, query: BaselineQuery, polish_iterations: int, length: int,
-                duration: float | None = None) -> tuple[Verified, dict[str, float]]:
+                duration: float | None = None) -> tuple[Verified, StageTimings]:
     """Time `sampler.sample(query)`, then fit -> polish -> time -> verify -> rank with the
     robot's default limits. Timings in ms: sampling, polish, verification, total."""
     channels, sampling_ms = sample_checked(sampler, query)
-    verified, stage_ms = finish_channels(channels, query, polish_iterations, length, duration)
-    return verified, {"sampling": sampling_ms, **stage_ms, "total": sampling_ms + sum(stage_ms.values())}
+    verified, stages = finish_channels(channels, query, polish_iterations, length, duration)
+    return verified, with_sampling(stages, sampling_ms)

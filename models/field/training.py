@@ -12,7 +12,7 @@ import torch
 from tqdm import tqdm
 
 from ..robots import Robot
-from .checkpoint import Normalisation
+from .normalisation import Normalisation
 from .network import NetworkConfig, TemporalUNet, parameter_count
 from .path import ProbabilityPath
 

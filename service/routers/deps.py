@@ -12,9 +12,10 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from flowmp.models.field.checkpoint import LoadedModel
-from flowmp.models.planner import plan
+from flowmp.models.planner import plan, plan_resolved
 from flowmp.models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
 from flowmp.models.requests import PlanRequest, PlanResult
+from flowmp.models.resolve import ResolvedRequest
 from flowmp.models.robots import get_robot
 
 from ..settings import Settings
@@ -99,13 +100,13 @@ class ServiceState:
         self.loading = False
         log.info("ready on %s with models: %s", registry.device, ", ".join(sorted(registry.models)) or "none")
 
-    async def run_plan(self, model: LoadedModel, request: PlanRequest, timeout_s: float | None) -> PlanResult:
+    async def run_plan(self, request: ResolvedRequest, timeout_s: float | None) -> PlanResult:
         """The planner on the bounded pool; raises asyncio.TimeoutError after `timeout_s` (the
         worker finishes its plan in the background and the answer is dropped)."""
         if self.executor is None:
             raise ServiceNotReady("the planner pool is not running")
         loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(self.executor, plan, model, request)
+        future = loop.run_in_executor(self.executor, plan_resolved, request)
         self.metrics.plans_in_flight(+1)
         try:
             if timeout_s is None:

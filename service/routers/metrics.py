@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import threading
 from collections import defaultdict
+from dataclasses import fields
+
+from flowmp.models.requests import StageTimings
 
 BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 KNOWN_PATHS = frozenset({"/plan", "/health", "/models", "/metrics", "/docs", "/redoc", "/openapi.json"})
@@ -42,11 +45,11 @@ class Metrics:
             self._latency_sum[path] += seconds
             self._latency_count[path] += 1
 
-    def observe_plan(self, status: str, timing_ms: dict[str, float]) -> None:
+    def observe_plan(self, status: str, timing_ms: StageTimings) -> None:
         with self._lock:
             self._plans[status] += 1
-            for stage in ("sampling", "verification", "total"):
-                self._plan_ms_sum[stage] += float(timing_ms.get(stage, 0.0))
+            for stage in fields(StageTimings):
+                self._plan_ms_sum[stage.name] += getattr(timing_ms, stage.name)
 
     def plans_in_flight(self, delta: int) -> None:
         with self._lock:

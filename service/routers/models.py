@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from ..schemas import ErrorResponse, ModelCardOut, ModelsResponse
+from ..schemas import ErrorResponse, ModelsResponse, model_card_out
 from .deps import State
 
 router = APIRouter(tags=["models"])
@@ -13,4 +13,4 @@ router = APIRouter(tags=["models"])
             responses={503: {"model": ErrorResponse, "description": "models still loading"}})
 async def list_models(state: State) -> ModelsResponse:
     registry = state.require_registry()
-    return ModelsResponse(models=[ModelCardOut.model_validate(card) for card in registry.cards()])
+    return ModelsResponse(models=[model_card_out(card) for card in registry.cards()])

@@ -1,4 +1,5 @@
-"""POST /plan: validate, pick the model, run the planner on the bounded pool, map the result.
+"""POST /plan: pick the model, resolve the request against it (the one validation, answering
+422 / 404 before anything is queued), run the planner on the bounded pool, map the result.
 Every failure is a typed exception that the app's handlers turn into its 4xx/503 answer."""
 from __future__ import annotations
 
@@ -9,13 +10,13 @@ import time
 import torch
 from fastapi import APIRouter, Response
 
-from flowmp.models.planner import PlanInputError, model_info
+from flowmp.models.planner import model_info
 from flowmp.models.registry import NoModelError, UnknownModelError
-from flowmp.models.robots import UnknownRobotError, get_robot
-from flowmp.models.scenes import SceneFormatError, UnknownSceneError, load_scene
+from flowmp.models.resolve import PlanInputError, resolve_request
+from flowmp.models.robots import UnknownRobotError
+from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
-from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, check_against_robot, plan_response,
-                       timed_out_result, to_plan_request)
+from ..schemas import ErrorResponse, PlanRequestIn, PlanResponse, plan_response, timed_out_result, to_plan_request
 from .deps import PlanFailed, RequestId, State
 
 log = logging.getLogger("flowmp.service")
@@ -34,12 +35,10 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     registry = state.require_registry()
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)  # 404s
-    if model.robot != request.robot:
-        raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {request.robot!r}")
-    check_against_robot(request, get_robot(request.robot), load_scene(request.scene) if request.scene else None)
+    resolved = resolve_request(request, model)  # 422s / 404s
     started = time.perf_counter()
     try:
-        result = await state.run_plan(model, request, body.timeout_s)
+        result = await state.run_plan(resolved, body.timeout_s)
     except asyncio.TimeoutError:
         result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
     except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError):

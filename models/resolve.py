@@ -1,0 +1,139 @@
+"""Validate a plan request once and resolve it: robot, scene and obstacles, start and goal,
+limits, and every option the request leaves open taken from the model card's
+recommendation. The planner trusts the ResolvedRequest and checks nothing again.
+
+The wire schema (service.schemas) has already checked what needs no robot (types, ranges,
+finite numbers); what needs the robot, the scene or the model is checked here, for HTTP and
+in-process callers alike. Errors are typed: PlanInputError (field, reason) -> 422,
+UnknownRobotError / UnknownSceneError -> 404.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .field.checkpoint import LoadedModel
+from .requests import Guidance, GuidanceWeights, Limits, PlanRequest, ReturnMode, Solver
+from .robots import Robot, get_robot
+from .scenes import Box, Obstacle, load_scene
+
+
+class PlanInputError(ValueError):
+    """A request that is well-formed but cannot be planned as asked (wrong dimension, ...)."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class DynamicLimits:
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+
+@dataclass(frozen=True)
+class ResolvedRequest:
+    """A plan request checked against its robot, scene and model, every default filled in.
+
+    start, goal: (dof,) float64, finite. obstacles: the scene's, then the request's, each with
+    `workspace_dim(robot)` coordinates. deadline: on the time.perf_counter() clock, or None."""
+
+    model: LoadedModel
+    robot: Robot
+    start: np.ndarray
+    goal: np.ndarray
+    obstacles: tuple[Obstacle, ...]
+    num_trajectories: int
+    length: int
+    solver: Solver
+    steps: int
+    polish_iterations: int
+    guidance: GuidanceWeights
+    limits: DynamicLimits
+    duration: float | None
+    seed: int
+    return_mode: ReturnMode
+    deadline: float | None
+
+
+def workspace_dim(robot: Robot) -> int:
+    """Dimension of obstacle coordinates: configuration space for point robots, 3-D otherwise."""
+    return robot.dof if robot.is_point else 3
+
+
+def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
+    def one(explicit, default, scale, name):
+        if explicit is not None:
+            values = np.asarray(explicit, dtype=float)
+            if values.shape != (robot.dof,):
+                raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values for robot {robot.name}, "
+                                                       f"got {values.size}")
+            if not np.all(values > 0):
+                raise PlanInputError(f"limits.{name}", "must be > 0")
+            return values
+        return default * scale
+
+    return DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
+                         one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale, "max_acceleration"),
+                         one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+
+
+def guidance_weights(recommended: GuidanceWeights, guidance: Guidance) -> GuidanceWeights:
+    """The card's recommended weights with the request's overrides (None keeps the card's)."""
+    overrides = {k: v for k, v in (("collision", guidance.collision), ("smoothness", guidance.smoothness),
+                                   ("prior", guidance.prior), ("start_fraction", guidance.start_fraction)) if v is not None}
+    return replace(recommended, **overrides)
+
+
+def _configuration(values, name: str, robot: Robot) -> np.ndarray:
+    if len(values) != robot.dof:
+        raise PlanInputError(name, f"needs {robot.dof} values for robot {robot.name}, got {len(values)}")
+    array = np.asarray(values, dtype=float)
+    if not np.all(np.isfinite(array)):
+        raise PlanInputError(name, "values must be finite")
+    return array
+
+
+def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
+    dim = workspace_dim(robot)
+    scene = load_scene(request.scene) if request.scene is not None else None  # a name, never a path
+    if scene is not None and scene.dim != dim:
+        raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {robot.name} needs a {dim}-D "
+                                      "scene")
+    for i, o in enumerate(request.obstacles):
+        if len(o.center) != dim:
+            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {robot.name}, "
+                                                            f"got {len(o.center)}")
+        if isinstance(o, Box) and len(o.size) != dim:
+            raise PlanInputError(f"obstacles[{i}].size", f"needs {dim} edge lengths, got {len(o.size)}")
+    return (tuple(scene.obstacles) if scene else ()) + tuple(request.obstacles)
+
+
+def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
+    """The one place a plan request is validated; options it leaves open come from the card."""
+    robot = get_robot(request.robot)
+    if model.robot != robot.name:
+        raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
+    start = _configuration(request.start, "start", robot)
+    goal = _configuration(request.goal, "goal", robot)
+    obstacles = _obstacles(request, robot)
+    limits = resolve_limits(robot, request.limits)
+    recommended = model.card.recommended
+    seed = request.seed if request.seed is not None else int.from_bytes(os.urandom(4), "little")
+    return ResolvedRequest(
+        model=model, robot=robot, start=start, goal=goal, obstacles=obstacles,
+        num_trajectories=request.num_trajectories, length=request.length,
+        solver=request.solver if request.solver is not None else recommended.solver,
+        steps=request.steps if request.steps is not None else recommended.steps,
+        polish_iterations=(request.polish_iterations if request.polish_iterations is not None
+                           else recommended.polish_iterations),
+        guidance=guidance_weights(recommended.guidance, request.guidance),
+        limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
+        # resolved when the request arrives, so time spent queued counts against it too
+        deadline=time.perf_counter() + request.timeout_s if request.timeout_s else None)

@@ -1,0 +1,126 @@
+"""Validate once (models.resolve): a plan request is checked against its robot, scene and model
+in one place, every open option comes from the card, scene names are never file paths, and
+the planner runs the resolved request as it is."""
+from __future__ import annotations
+
+import builtins
+import io
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from flowmp.models import scenes
+from flowmp.models.field.checkpoint import load_checkpoint
+from flowmp.models.planner import plan_resolved
+from flowmp.models.requests import Guidance, Limits, PlanRequest, PlanStatus, Solver, StageTimings
+from flowmp.models.resolve import PlanInputError, resolve_request
+from flowmp.models.robots import UnknownRobotError
+from flowmp.models.scenes import Box, Sphere, UnknownSceneError, load_scene, scene_names
+
+from .conftest import write_tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    return load_checkpoint(write_tiny_checkpoint(tmp_path_factory.mktemp("resolve")))
+
+
+def request(**kw) -> PlanRequest:
+    base = dict(robot="point_mass_2d", start=(-0.8, -0.8), goal=(0.8, 0.75), scene="simple2d", num_trajectories=4,
+                seed=3)
+    return PlanRequest(**{**base, **kw})
+
+
+def test_open_options_come_from_the_card(tiny_model):
+    rec = tiny_model.card.recommended
+    resolved = resolve_request(request(), tiny_model)
+    chosen = (resolved.solver, resolved.steps, resolved.polish_iterations)
+    assert chosen == (rec.solver, rec.steps, rec.polish_iterations) == (Solver.EULER, 4, 30)
+    assert resolved.guidance == rec.guidance and resolved.seed == 3 and resolved.deadline is None
+    asked = resolve_request(request(solver=Solver.RK4, steps=7, polish_iterations=0, guidance=Guidance(collision=0.2),
+                                    seed=None, timeout_s=5.0), tiny_model)
+    assert (asked.solver, asked.steps, asked.polish_iterations) == (Solver.RK4, 7, 0)
+    assert asked.guidance == replace(rec.guidance, collision=0.2)
+    assert isinstance(asked.seed, int) and asked.deadline is not None
+
+
+def test_scene_and_request_obstacles_are_resolved_together(tiny_model):
+    extra = Sphere((0.0, 0.0), 0.1)
+    resolved = resolve_request(request(obstacles=(extra,)), tiny_model)
+    assert resolved.obstacles == load_scene("simple2d").obstacles + (extra,)
+    assert resolved.start.dtype == np.float64 and resolved.start.tolist() == [-0.8, -0.8]
+    limits = resolve_request(request(limits=Limits(velocity_scale=0.5)), tiny_model).limits
+    assert np.array_equal(limits.velocity, 0.5 * resolved.robot.max_velocity)
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"start": (0.0, 0.0, 0.0)}, "start"),
+    ({"goal": (0.5,)}, "goal"),
+    ({"start": (math.nan, 0.0)}, "start"),
+    ({"goal": (0.0, math.inf)}, "goal"),
+    ({"scene": "spheres3d"}, "scene"),
+    ({"obstacles": (Sphere((0.0, 0.0, 0.0), 0.1),)}, "obstacles[0].center"),
+    ({"obstacles": (Sphere((0.5, 0.5), 0.1), Box((0.0, 0.0), (0.1,)))}, "obstacles[1].size"),
+    ({"limits": Limits(max_velocity=(1.0, 1.0, 1.0))}, "limits.max_velocity"),
+    ({"limits": Limits(max_jerk=(1.0, -1.0))}, "limits.max_jerk"),
+    ({"robot": "point_mass_3d", "scene": None, "start": (0.0,) * 3, "goal": (0.5,) * 3}, "model"),
+])
+def test_input_errors_name_the_field(tiny_model, change, field):
+    with pytest.raises(PlanInputError) as err:
+        resolve_request(request(**change), tiny_model)
+    assert err.value.field == field and err.value.reason
+
+
+def test_unknown_robot_and_scene_are_lookup_errors(tiny_model):
+    with pytest.raises(UnknownRobotError):
+        resolve_request(request(robot="unicycle"), tiny_model)
+    with pytest.raises(UnknownSceneError):
+        resolve_request(request(scene="atlantis"), tiny_model)
+
+
+@pytest.mark.parametrize("name", ["./dense2d", "../x", "/etc/passwd", "dense2d.json", "data/scenes/dense2d", ""])
+def test_scene_names_are_names_never_paths(monkeypatch, tiny_model, name):
+    scene_names()  # the shipped names are listed once, up front
+
+    def no_files(*args, **kwargs):
+        raise AssertionError("the file system was touched")
+
+    monkeypatch.setattr(builtins, "open", no_files)
+    monkeypatch.setattr(io, "open", no_files)  # pathlib reads through io.open
+    monkeypatch.setattr(scenes.resources, "files", no_files)
+    with pytest.raises(UnknownSceneError):
+        load_scene(name)
+    with pytest.raises(UnknownSceneError):
+        resolve_request(request(scene=name), tiny_model)
+    # the guard is real: reading a scene that is not cached yet does reach it
+    monkeypatch.setattr(scenes, "_read_scene", scenes._read_scene.__wrapped__)
+    with pytest.raises(AssertionError, match="file system"):
+        load_scene("maze2d")
+
+
+def test_a_scene_is_read_once(monkeypatch, tiny_model):
+    reads = []
+    parse = scenes.scene_from_dict
+    monkeypatch.setattr(scenes, "scene_from_dict", lambda d: reads.append(d["name"]) or parse(d))
+    scenes._read_scene.cache_clear()
+    try:
+        for _ in range(3):
+            plan_resolved(resolve_request(request(scene="dense2d", steps=1, polish_iterations=0), tiny_model))
+    finally:
+        scenes._read_scene.cache_clear()
+    assert reads == ["dense2d"]
+
+
+def test_the_planner_runs_the_resolved_request_as_it_is(tiny_model):
+    resolved = resolve_request(request(steps=2, polish_iterations=5), tiny_model)
+    # an option changed after resolution is used, not checked or re-derived from the request
+    result = plan_resolved(replace(resolved, num_trajectories=3, length=20))
+    assert result.num_sampled == 3 and all(t.q.shape == (20, 2) for t in result.trajectories)
+    timing = result.timing_ms
+    assert isinstance(timing, StageTimings)
+    assert timing.sampling > 0 and timing.polish > 0 and timing.verification > 0
+    assert timing.sampling + timing.polish + timing.verification <= timing.total
+    blocked = plan_resolved(replace(resolved, obstacles=(Sphere((-0.8, -0.8), 0.05),)))
+    assert blocked.status is PlanStatus.START_IN_COLLISION and blocked.timing_ms.sampling == 0.0
