@@ -1,0 +1,50 @@
+"""The numbered examples run as a user would run them (shipped checkpoints, CPU), and the
+example request files are accepted by `flowmp plan`."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flowmp.models.registry import shipped_checkpoint_dir
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+SCRIPTS = sorted(EXAMPLES.glob("[0-9][0-9]_*.py"))
+
+pytestmark = pytest.mark.skipif(not any(shipped_checkpoint_dir().glob("*.json")), reason="no shipped checkpoint")
+
+
+def run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FLOWMP_")} | {"OMP_NUM_THREADS": "1"}
+    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_examples_are_numbered_and_there_are_some():
+    assert [p.name[:2] for p in SCRIPTS] == [f"{i:02d}" for i in range(1, len(SCRIPTS) + 1)]
+    assert len(SCRIPTS) >= 2
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=[p.stem for p in SCRIPTS])
+def test_example_runs(script: Path, tmp_path):
+    done = run([sys.executable, str(script)], cwd=tmp_path)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    out = done.stdout
+    if script.name.startswith("01_"):
+        assert re.search(r"SUCCESS: \d+/25 valid", out) and "best:" in out and "t =" in out
+    elif script.name.startswith("02_"):
+        assert re.search(r"SUCCESS with point_mass_2d-dense2d: \d+/16 valid", out)
+        assert len(re.findall(r"^\s+#\s*\d+ ", out, flags=re.M)) == 16
+    elif script.name.startswith("03_"):
+        assert "FlowMP (recommended)" in out and "bent_lines" in out and "OMPL RRT-Connect" in out
+
+
+@pytest.mark.parametrize("request_file", sorted((EXAMPLES / "requests").glob("*.json")), ids=lambda p: p.stem)
+def test_example_requests_plan_locally(request_file: Path, tmp_path):
+    flowmp = Path(sys.executable).with_name("flowmp")
+    done = run([str(flowmp), "plan", str(request_file)], cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert '"status": "SUCCESS"' in done.stdout
