@@ -8,7 +8,6 @@ Writes bench/RESULTS.md, bench/results.csv and bench/success_latency.png.
 from __future__ import annotations
 
 import csv
-import json
 import os
 import platform
 import socket

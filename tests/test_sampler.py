@@ -1,10 +1,10 @@
-"""Solvers and the path interface (DESIGN 2.3, 2.4)."""
+"""Solvers and the path interface (ARCHITECTURE.md §3, §4)."""
 import math
 
 import pytest
 import torch
 
-from flowmp.models.field.path import LinearPath, get_path
+from flowmp.models.field.path import get_path
 from flowmp.models.requests import Solver
 from flowmp.models.sampler import EVALUATIONS_PER_STEP, integrate
 

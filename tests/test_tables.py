@@ -28,7 +28,7 @@ def test_tables_run_end_to_end_on_a_tiny_case(tmp_path):
     for png in ("tables_success_time.png", "latency_vs_length.png", "nfe.png"):
         assert (tmp_path / png).stat().st_size > 1000
     # a later run over other scenes keeps these rows (read back from the CSV files)
-    from flowmp.bench.paper_tables import previous_rows
+    from flowmp.bench.tables_report import previous_rows
 
     kept, kept_lengths, kept_nfe = previous_rows(tmp_path, {"simple2d"})
     assert [r.method for r in kept] == [r["method"] for r in rows]
