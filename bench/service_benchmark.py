@@ -52,6 +52,7 @@ class Row:
     p95_ms: float
     mean_jerk: float
     note: str = ""
+    fallback_share: float = float("nan")  # answers in which the fallback stage ran (FlowMP + fallback rows)
 
 
 def _free_port() -> int:
@@ -98,15 +99,17 @@ def rms_jerk(t: np.ndarray, qdd: np.ndarray) -> float:
     return float(np.sqrt((jerk**2).sum(axis=1).mean()))
 
 
-def _summary(robot, scene, extra, method, successes, fractions, latencies, jerks, note="") -> Row:
+def _summary(robot, scene, extra, method, successes, fractions, latencies, jerks, note="",
+             fallback_runs: list[bool] | None = None) -> Row:
     lat = np.asarray(latencies)
     return Row(robot, scene, extra, method, len(successes), float(np.mean(successes)), float(np.mean(fractions)),
                float(np.percentile(lat, 50)), float(np.percentile(lat, 95)),
-               float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"), note)
+               float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"), note,
+               float(np.mean(fallback_runs)) if fallback_runs else float("nan"))
 
 
 def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, label: str) -> Row:
-    successes, fractions, latencies, jerks = [], [], [], []
+    successes, fractions, latencies, jerks, fallback_runs = [], [], [], [], []
     for i, q in enumerate(tqdm(queries, desc=f"{scene}{'+extra' if extra_obstacles else ''} {label}", leave=False)):
         t = time.perf_counter()
         result = client.plan(robot=robot.name, start=q.start.tolist(), goal=q.goal.tolist(), scene=scene,
@@ -114,11 +117,14 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
                              length=LENGTH, seed=i, return_mode="best", **options)
         latencies.append((time.perf_counter() - t) * 1e3)
         successes.append(result.num_valid > 0)
-        fractions.append(result.num_valid / max(result.num_sampled, 1))
+        # fraction valid of the field's batch: the fallback's extra trajectories are not counted
+        fractions.append(min(result.num_valid, BATCH) / BATCH)
+        fallback_runs.append(result.timing_ms.fallback > 0)
         best = result.best
         jerks.append(rms_jerk(np.asarray(best.t), np.asarray(best.qdd)) if best is not None else np.nan)
     return _summary(robot.name, scene, bool(extra_obstacles), label, successes, fractions, latencies, jerks,
-                    note="through HTTP, client wall time")
+                    note="through HTTP, client wall time",
+                    fallback_runs=fallback_runs if options.get("fallback") != "never" else None)
 
 
 def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) -> Row:
@@ -215,9 +221,12 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             rec = model.card.recommended
             label_rec = f"FlowMP {rec.solver.value}-{rec.steps} (recommended)"
             paper = {"solver": UNCALIBRATED.solver.value, "steps": UNCALIBRATED.steps}
-            new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, {}, label_rec),
+            alone = {"fallback": "never"}  # the learned field alone, as the tables before the fallback stage
+            new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, alone, label_rec),
+                   run_flowmp(client, robot, scene_name, extra_obstacles, qs, {"fallback": "auto"},
+                              f"FlowMP {rec.solver.value}-{rec.steps} + fallback"),
                    run_flowmp(client, robot, scene_name, extra_obstacles, qs[:paper_queries],
-                              paper, f"FlowMP {paper['solver']}-{paper['steps']} (paper)"),
+                              paper | alone, f"FlowMP {paper['solver']}-{paper['steps']} (paper)"),
                    # the control gets at least the paper's polish
                    *(run_control(robot, obstacles, qs, max(UNCALIBRATED.polish_iterations, rec.polish_iterations),
                                  bend) for bend in (0.1, 0.3)),
@@ -242,7 +251,8 @@ def _merge_previous(out_dir: Path, rows: list[Row]) -> list[Row]:
     with open(path) as f:
         for d in csv.DictReader(f):
             row = Row(d["robot"], d["scene"], d["extra"] == "True", d["method"], int(d["queries"]), float(d["success"]),
-                      float(d["fraction_valid"]), float(d["p50_ms"]), float(d["p95_ms"]), float(d["mean_jerk"]), d["note"])
+                      float(d["fraction_valid"]), float(d["p50_ms"]), float(d["p95_ms"]), float(d["mean_jerk"]), d["note"],
+                      float(d.get("fallback_share") or "nan"))
             if (row.scene, row.extra) not in measured:
                 previous.append(row)
     order = {v: i for i, v in enumerate(dict.fromkeys((r, s, e) for r, s, e in VARIANTS))}
@@ -270,12 +280,18 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
              "through the HTTP service (latency = client wall time per request); the control and OMPL run "
              "in-process. Success = at least one valid trajectory (Coal collision-free, within limits: "
              "certified by the timing's spline bounds or by Ruckig per segment, exact endpoints); fraction "
-             "valid = valid / 25; jerk = RMS jerk of the best trajectory (m/s^3).", "",
-             "| scene | extra obstacles | method | success | mean fraction valid | p50 ms | p95 ms | RMS jerk |",
-             "|---|---|---|---|---|---|---|---|"]
+             "valid = valid / 25; jerk = RMS jerk of the best trajectory (m/s^3). FlowMP rows are the learned "
+             "field alone (`fallback: never`) except `+ fallback` (`fallback: auto`, the service default: "
+             "RRT-Connect paths through the same finish when the field gives no valid trajectory); its "
+             "fraction valid counts the field's batch only, and `fallback ran` is the share of answers in "
+             "which the fallback stage ran.", "",
+             "| scene | extra obstacles | method | success | mean fraction valid | fallback ran | p50 ms | p95 ms | "
+             "RMS jerk |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
+        share = "" if np.isnan(r.fallback_share) else f"{100 * r.fallback_share:.0f}%"
         lines.append(f"| {r.scene} | {'yes' if r.extra else 'no'} | {r.method} | {100 * r.success:.0f}% | "
-                     f"{r.fraction_valid:.2f} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} |")
+                     f"{r.fraction_valid:.2f} | {share} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} |")
     lines += ["", "## Against the targets of the point-mass slice", "", *target_summary(rows)]
     lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
     for m in registry.models.values():

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flowmp.models.metrics import homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness, waypoint_variance
-from flowmp.models.planner import Verified
+from flowmp.models.finish import Verified
 from flowmp.models.requests import StageTimings
 
 TABLE_PARTS = ("main", "lengths", "nfe")

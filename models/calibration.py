@@ -1,5 +1,5 @@
 """Choose a checkpoint's recommended solver, step count and polish iterations by
-measurement (DESIGN 2.4, 2.5, 3): the cheapest setting whose success on held-out queries is
+measurement (ARCHITECTURE.md §4, §5, §7): the cheapest setting whose success on held-out queries is
 within one point of 30 RK4 steps, compared at equal numbers of network evaluations."""
 from __future__ import annotations
 

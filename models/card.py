@@ -1,4 +1,4 @@
-"""The model card: the JSON beside a checkpoint's weights (DESIGN 2.6) as one typed record.
+"""The model card: the JSON beside a checkpoint's weights (ARCHITECTURE.md §6) as one typed record.
 
 It is read and written here only (`read_card` / `write_card`, `card_from_json` /
 `card_to_json`): checkpoints, the registry, calibration and `flowmp train` all go through it.
@@ -90,7 +90,7 @@ class TrainingRecord:
 
 @dataclass(frozen=True, kw_only=True)
 class Recommendation:
-    """The sampler settings a request gets when it names none (DESIGN 2.4, 2.5), and the
+    """The sampler settings a request gets when it names none (ARCHITECTURE.md §4, §5), and the
     measurements behind them (models.calibration; one opaque dict per row, empty until
     calibrated)."""
 
@@ -109,7 +109,7 @@ class Recommendation:
                              f"{self.polish_iterations}")
 
 
-# The paper's setting (DESIGN 2.4: RK4, 30 steps, lambda 1; polish about 30): what
+# The paper's setting (ARCHITECTURE.md §4: RK4, 30 steps, lambda 1; polish about 30): what
 # `flowmp train` writes, and the reference that `flowmp calibrate` measures against.
 UNCALIBRATED = Recommendation(solver=Solver.RK4, steps=30, polish_iterations=30,
                               guidance=GuidanceWeights(collision=1.0), chosen_by="default (not yet calibrated)")

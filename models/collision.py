@@ -1,4 +1,4 @@
-"""Coal collision checking of position paths (DESIGN 2.5, step 4), split the way Pinocchio
+"""Coal collision checking of position paths (ARCHITECTURE.md §5, step 4), split the way Pinocchio
 splits Model and Data:
 
 - `CollisionChecker` is immutable, built once per (robot, obstacle set): the obstacles' Coal

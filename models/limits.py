@@ -1,9 +1,9 @@
-"""Ruckig limit checking of timed trajectories (DESIGN 2.5, step 3).
+"""Ruckig limit checking of timed trajectories (ARCHITECTURE.md §5, step 3).
 
 Waypoint states must be within the velocity / acceleration limits, and every segment
 k -> k+1 must be reachable by Ruckig's time-optimal jerk-limited motion within the
 trajectory's time step dt. Trajectories the timing proved within the limits at every instant
-(planner.Timed.certified) skip the per-segment Ruckig step, as points far from every obstacle
+(finish.Timed.certified) skip the per-segment Ruckig step, as points far from every obstacle
 skip Coal: the trajectory between two waypoints is itself such a motion.
 
 Every call builds its own Ruckig instance and buffers, so concurrent calls are independent.
@@ -92,7 +92,7 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
     others get the step-1 verdict and the vectorised ratio only.
 
     `certified` (N,) bool marks trajectories proven within the limits at every instant
-    (planner.Timed.certified). Step 2 is skipped for them, the way the analytic clearance
+    (finish.Timed.certified). Step 2 is skipped for them, the way the analytic clearance
     prefilters Coal: between waypoints k and k+1 the trajectory itself is a motion within the
     limits lasting exactly dt, so Ruckig (complete for this problem) finds one too. What is
     not certified still goes through Ruckig segment by segment; tests/test_verify.py holds

@@ -34,6 +34,21 @@ class ReturnMode(str, Enum):
     BEST = "best"
 
 
+class FallbackMode(str, Enum):
+    """auto: the fallback stage runs when the field gives fewer than min_valid valid
+    trajectories and the deadline allows; never: the field alone."""
+
+    AUTO = "auto"
+    NEVER = "never"
+
+
+class Source(str, Enum):
+    """Which stage produced a trajectory."""
+
+    FIELD = "field"
+    FALLBACK = "fallback"
+
+
 @dataclass(frozen=True)
 class Guidance:
     """Guidance weights; None means the model card's default."""
@@ -46,10 +61,10 @@ class Guidance:
 
 @dataclass(frozen=True, kw_only=True)
 class GuidanceWeights:
-    """Resolved guidance weights (DESIGN 2.4); collision is a speed in normalised units per
+    """Resolved guidance weights (ARCHITECTURE.md §4); collision is a speed in normalised units per
     unit of flow time. collision has no default: a request's comes from the model card's
     recommendation (models.card.Recommendation.guidance), the one source of sampling
-    defaults. Guidance acts for flow time t >= start_fraction (DESIGN 2.4: 0.25); the other
+    defaults. Guidance acts for flow time t >= start_fraction (ARCHITECTURE.md §4: 0.25); the other
     terms are off (or neutral) unless a card or a request sets them."""
 
     collision: float
@@ -92,6 +107,8 @@ class PlanRequest:
     seed: int | None = None
     return_mode: ReturnMode = ReturnMode.VALID
     timeout_s: float | None = None
+    min_valid: int = 1
+    fallback: FallbackMode = FallbackMode.AUTO
 
 
 @dataclass(frozen=True)
@@ -117,6 +134,7 @@ class TrajectoryResult:
     qdd: np.ndarray
     cost: float
     verification: VerificationReport
+    source: Source = Source.FIELD
 
     @property
     def valid(self) -> bool:
@@ -155,12 +173,15 @@ class ModelInfo:
 class StageTimings:
     """Milliseconds per stage, the same stages for the planner and every baseline.
     sampling: the sampler alone (the field's integration, a baseline's `sample`); polish: fit,
-    polish and sanitise; verification: timing, Coal, Ruckig and ranking; total: the wall time
-    of the whole request (at least the sum: it also holds checks and set-up)."""
+    polish and sanitise; verification: timing, Coal, Ruckig and ranking; fallback: the whole
+    fallback stage (RRT-Connect, its field redraws and their finish; 0 when it did not run);
+    total: the wall time of the whole request (at least the sum: it also holds checks and
+    set-up)."""
 
     sampling: float = 0.0
     polish: float = 0.0
     verification: float = 0.0
+    fallback: float = 0.0
     total: float = 0.0
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .field.checkpoint import LoadedModel
-from .requests import Guidance, GuidanceWeights, Limits, PlanRequest, ReturnMode, Solver
+from .requests import FallbackMode, Guidance, GuidanceWeights, Limits, PlanRequest, ReturnMode, Solver
 from .robots import Robot, get_robot
 from .scenes import Box, Obstacle, load_scene
 
@@ -60,6 +60,8 @@ class ResolvedRequest:
     seed: int
     return_mode: ReturnMode
     deadline: float | None
+    min_valid: int = 1
+    fallback: FallbackMode = FallbackMode.AUTO
 
 
 def workspace_dim(robot: Robot) -> int:
@@ -136,4 +138,5 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         guidance=guidance_weights(recommended.guidance, request.guidance),
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
-        deadline=time.perf_counter() + request.timeout_s if request.timeout_s else None)
+        deadline=time.perf_counter() + request.timeout_s if request.timeout_s else None,
+        min_valid=request.min_valid, fallback=request.fallback)

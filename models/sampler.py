@@ -1,4 +1,4 @@
-"""Guided sampling (DESIGN 2.4): ODE solvers over a field callable, the posterior field that
+"""Guided sampling (ARCHITECTURE.md §4): ODE solvers over a field callable, the posterior field that
 adds cost guidance to the learned prior, and endpoint inpainting.
 
 The solvers know only `field(x, t) -> dx/dt`; guidance wraps the prior field into the

@@ -1,5 +1,5 @@
-"""Quintic B-splines: the final-trajectory fit (DESIGN 2.1), the expert via-point spline
-(DESIGN 2.2) and time scaling within velocity/acceleration/jerk limits (DESIGN 2.5).
+"""Quintic B-splines: the final-trajectory fit (ARCHITECTURE.md §1), the expert via-point spline
+(ARCHITECTURE.md §2) and time scaling within velocity/acceleration/jerk limits (ARCHITECTURE.md §5).
 
 Both splines are linear in their data for fixed knots, so each is built once as a constant
 matrix and applied to a whole batch with one matrix product.

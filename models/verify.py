@@ -1,4 +1,4 @@
-"""One verification report per trajectory (DESIGN 2.5, step 5): the batched Coal collision
+"""One verification report per trajectory (ARCHITECTURE.md §5, step 5): the batched Coal collision
 report (`models.collision`) and Ruckig limit report (`models.limits`) together with the
 workspace (position bounds) and endpoint checks, and the reasons a trajectory is rejected.
 

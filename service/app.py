@@ -5,7 +5,7 @@ exception handlers that give every error the same JSON shape:
 
     {"detail": [{"field": "start", "reason": "...", ...}], "request_id": "..."}
 
-Status codes (DESIGN 3): malformed input 422, unknown robot / scene / model 404, oversized
+Status codes (ARCHITECTURE.md §7): malformed input 422, unknown robot / scene / model 404, oversized
 body 413, not ready 503. Nothing answers 500: an unexpected exception is logged with its
 traceback and answered 422 (the planner failed on this input) or 503 (anything else).
 """

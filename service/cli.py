@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="models/checkpoints")
     p.add_argument("--id", default=None)
     p.add_argument("--path", default="linear", choices=("linear", "quadratic", "cubic"),
-                   help="probability path of the position channel (DESIGN 2.3)")
+                   help="probability path of the position channel (ARCHITECTURE.md §3)")
     p.add_argument("--horizon", type=int, default=None,
                    help="train at this many waypoints (the dataset's splines resampled exactly; default: as stored)")
     p.add_argument("--objective", default="flow_matching", choices=("flow_matching", "ddpm"),

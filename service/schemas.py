@@ -1,4 +1,4 @@
-"""Wire schemas of the HTTP contract (DESIGN 3) and the one place where they are mapped onto
+"""Wire schemas of the HTTP contract (ARCHITECTURE.md §7) and the one place where they are mapped onto
 the core records of `models.requests` and back.
 
 Validation here is complete for everything that does not need a robot: types (strict: no
@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from flowmp.models.card import ModelCard, card_to_json
-from flowmp.models.requests import (Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+from flowmp.models.requests import (FallbackMode, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
                                     StageTimings, TrajectoryResult)
 from flowmp.models.scenes import Box, Obstacle, Sphere
 
@@ -26,7 +26,7 @@ MAX_COORDINATE = 1e6      # |obstacle coordinates| and sizes (m); beyond this fl
 MAX_DURATION_S = 1e5
 MAX_TIMEOUT_S = 3600.0
 MAX_SEED = 2**64 - 1      # torch.Generator.manual_seed takes unsigned 64-bit seeds
-MAX_GUIDANCE = 100.0      # lambda is a speed per unit flow time: 1 is good, 5 already harmful (DESIGN 2.4); from
+MAX_GUIDANCE = 100.0      # lambda is a speed per unit flow time: 1 is good, 5 already harmful (ARCHITECTURE.md §4); from
                           # ~1e3 on, samples leave the workspace by orders of magnitude and verification breaks down
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -91,7 +91,7 @@ class LimitsIn(_Wire):
 
 
 class PlanRequestIn(_Wire):
-    """Body of POST /plan (DESIGN 3)."""
+    """Body of POST /plan (ARCHITECTURE.md §7)."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         "robot": "point_mass_2d", "scene": "simple2d", "start": [-0.9, -0.9], "goal": [0.9, 0.9],
@@ -120,6 +120,12 @@ class PlanRequestIn(_Wire):
         None, description="same request + seed = same answer on the same device")
     return_mode: Literal["valid", "all", "best"] = Field("valid", alias="return")
     timeout_s: Annotated[float, Field(allow_inf_nan=False, gt=0, le=MAX_TIMEOUT_S)] | None = None
+    min_valid: Annotated[int, Field(ge=0, le=256)] = Field(
+        1, description="fewer valid trajectories from the field than this -> the fallback stage runs (0: never needed)")
+    fallback: Literal["auto", "never"] = Field(
+        "auto", description="auto: a sampling-based planner (RRT-Connect) supplies paths through the same finish "
+                            "when the field gives fewer than min_valid valid trajectories and the deadline allows; "
+                            "never: the field alone")
 
 
 # --- response ----------------------------------------------------------------------------
@@ -153,6 +159,9 @@ class TrajectoryOut(_Out):
                     "'limits' (a velocity / acceleration / jerk limit), 'workspace' (a waypoint outside the "
                     "robot's position bounds), 'endpoints' (the ends are not start / goal); empty when valid. "
                     "On a trajectory rejected for another reason, 'limits' comes from its waypoint states only")
+    source: Literal["field", "fallback"] = Field(
+        description="the stage that produced it: the motion field, or the fallback planner's path (possibly "
+                    "redrawn by the field)")
 
 
 class ModelInfoOut(_Out):
@@ -168,6 +177,8 @@ class TimingOut(_Out):
     sampling: float = Field(description="the motion field's integration alone")
     polish: float = Field(description="fit and polish of the samples")
     verification: float = Field(description="timing, Coal collision check, Ruckig limits, ranking")
+    fallback: float = Field(0.0, description="the fallback stage (RRT-Connect, field redraws and their finish); "
+                                             "0 when it did not run")
     total: float = Field(description="the whole request in the planner, set-up and checks included")
 
 
@@ -259,6 +270,8 @@ def to_plan_request(body: PlanRequestIn) -> PlanRequest:
         seed=body.seed,
         return_mode=ReturnMode(body.return_mode),
         timeout_s=body.timeout_s,
+        min_valid=body.min_valid,
+        fallback=FallbackMode(body.fallback),
     )
 
 
@@ -279,7 +292,8 @@ def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
         duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
         collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
         within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
-        cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by])
+        cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by],
+        source=t.source.value)
 
 
 def model_info_out(info: ModelInfo) -> ModelInfoOut:
@@ -297,7 +311,7 @@ def model_card_out(card: ModelCard) -> ModelCardOut:
 
 def timing_out(timing: StageTimings) -> TimingOut:
     return TimingOut(sampling=timing.sampling, polish=timing.polish, verification=timing.verification,
-                     total=timing.total)
+                     fallback=timing.fallback, total=timing.total)
 
 
 def plan_response(result: PlanResult, request_id: str) -> PlanResponse:

@@ -94,7 +94,7 @@ def test_rejected_by_comes_through_with_return_all(client):
     at a fixed duration a velocity limit no path keeps rejects every one for "limits", after
     "collision" where it collides too; valid trajectories say nothing."""
     everything = client.plan(**PLAN, return_="all", duration=10.0, limits={"max_velocity": [0.01, 0.01]},
-                             obstacles=[Sphere((0.0, 0.0), 0.3)], polish_iterations=0)
+                             obstacles=[Sphere((0.0, 0.0), 0.3)], polish_iterations=0, fallback="never")
     assert everything.status is PlanStatus.NO_VALID_TRAJECTORY and len(everything.trajectories) == 8
     order = list(Rejection)
     for t in everything.trajectories:

@@ -1,4 +1,4 @@
-"""Expert data (DESIGN 2.2) and the OMPL RRT-Connect baseline: real CMA-ES, OMPL and Coal at
+"""Expert data (ARCHITECTURE.md §2) and the OMPL RRT-Connect baseline: real CMA-ES, OMPL and Coal at
 tiny sizes."""
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from flowmp.models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.experts import ContextResult, ExpertSet, default_config, generate_dataset, solve_context, summary
 from flowmp.models.experts.cost import CappedField
-from flowmp.models.experts.rrt_seeds import array_from_bytes, array_to_bytes, plan_rrt_isolated
+from flowmp.models.baselines.ompl_forked import array_from_bytes, array_to_bytes, plan_rrt_isolated
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene, random_scene, signed_distance
 from flowmp.models.verify import positions_within_limits

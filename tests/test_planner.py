@@ -7,7 +7,8 @@ import torch
 from flowmp.models.baselines.straight_lines import bent_lines
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.field.checkpoint import load_checkpoint
-from flowmp.models.planner import FinishInputs, finish, plan, sanitise
+from flowmp.models.finish import FinishInputs, finish, sanitise
+from flowmp.models.planner import plan
 from flowmp.models.polish import PolishConfig
 from flowmp.models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
 from flowmp.models.resolve import PlanInputError, resolve_limits
@@ -184,7 +185,8 @@ def test_ruckig_audits_the_best_trajectory_even_when_certified():
     """A wrong certificate cannot put a trajectory Ruckig rejects first: verify_and_rank runs
     Ruckig over every segment of the best certified one and falls back to the next."""
     import dataclasses
-    from flowmp.models.planner import DynamicLimits, time_trajectories, verify_and_rank
+    from flowmp.models.finish import time_trajectories, verify_and_rank
+    from flowmp.models.resolve import DynamicLimits
     from tests.test_splines import _via_point_controls
     robot = get_robot("point_mass_2d")
     fit, control = _via_point_controls(n=6, seed=3)
@@ -208,7 +210,8 @@ def test_ruckig_audits_the_best_trajectory_even_when_certified():
 def test_trajectories_say_why_they_were_rejected():
     """One verification report per trajectory: rejected_by names the failed checks in the
     fixed order (collision, limits, workspace, endpoints) and is empty exactly when valid."""
-    from flowmp.models.planner import DynamicLimits, time_trajectories, verify_and_rank
+    from flowmp.models.finish import time_trajectories, verify_and_rank
+    from flowmp.models.resolve import DynamicLimits
     from tests.test_splines import _via_point_controls
 
     robot = get_robot("point_mass_2d")

@@ -14,7 +14,7 @@ import pytest
 from flowmp.models import scenes
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan_resolved
-from flowmp.models.requests import Guidance, Limits, PlanRequest, PlanStatus, Solver, StageTimings
+from flowmp.models.requests import FallbackMode, Guidance, Limits, PlanRequest, PlanStatus, Solver, StageTimings
 from flowmp.models.resolve import PlanInputError, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import Box, Sphere, UnknownSceneError, load_scene, scene_names
@@ -116,7 +116,7 @@ def test_a_scene_is_read_once(monkeypatch, tiny_model):
 def test_the_planner_runs_the_resolved_request_as_it_is(tiny_model):
     resolved = resolve_request(request(steps=2, polish_iterations=5), tiny_model)
     # an option changed after resolution is used, not checked or re-derived from the request
-    result = plan_resolved(replace(resolved, num_trajectories=3, length=20))
+    result = plan_resolved(replace(resolved, num_trajectories=3, length=20, fallback=FallbackMode.NEVER))
     assert result.num_sampled == 3 and all(t.q.shape == (20, 2) for t in result.trajectories)
     timing = result.timing_ms
     assert isinstance(timing, StageTimings)

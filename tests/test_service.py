@@ -1,4 +1,4 @@
-"""The HTTP service against a real uvicorn server (conftest): the contract of DESIGN 3, every
+"""The HTTP service against a real uvicorn server (conftest): the contract of ARCHITECTURE.md §7, every
 returned trajectory re-checked here, errors with field and reason, no 5xx for any input."""
 from __future__ import annotations
 
@@ -82,7 +82,8 @@ def test_docs_and_openapi(http):
     assert {"/plan", "/health", "/models", "/metrics"} <= set(spec["paths"])
     props = spec["components"]["schemas"]["PlanRequestIn"]["properties"]
     assert {"robot", "start", "goal", "scene", "model", "obstacles", "num_trajectories", "length", "steps", "solver",
-            "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s"} == set(props)
+            "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s",
+            "min_valid", "fallback"} == set(props)
 
 
 def test_metrics(http):
@@ -127,7 +128,7 @@ def test_request_obstacles_are_avoided_too(base_url):
 
 def test_timing_reports_each_stage_once(http):
     timing = post(http, {**BODY, "polish_iterations": 20}).json()["timing_ms"]
-    assert set(timing) == {"sampling", "polish", "verification", "total"}
+    assert set(timing) == {"sampling", "polish", "verification", "fallback", "total"}
     assert timing["sampling"] > 0 and timing["polish"] > 0 and timing["verification"] > 0
     assert timing["sampling"] + timing["polish"] + timing["verification"] <= timing["total"]
     metrics = http.get("/metrics").text
@@ -157,9 +158,9 @@ def test_rejected_by_on_every_trajectory(http):
     the four reasons in their fixed order; a fixed duration at a tiny velocity limit makes
     every trajectory say "limits"."""
     order = ["collision", "limits", "workspace", "endpoints"]
-    for body, all_rejected in (({**BODY, "return": "all"}, False),
-                               ({**BODY, "return": "all", "duration": 10.0, "limits": {"max_velocity": [0.01, 0.01]}},
-                                True)):
+    field_alone = {**BODY, "return": "all", "fallback": "never"}  # the fallback would add its own trajectories
+    for body, all_rejected in ((field_alone, False),
+                               ({**field_alone, "duration": 10.0, "limits": {"max_velocity": [0.01, 0.01]}}, True)):
         answer = post(http, body).json()
         assert len(answer["trajectories"]) == answer["num_sampled"] == 8
         for t in answer["trajectories"]:

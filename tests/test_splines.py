@@ -1,4 +1,4 @@
-"""The final-trajectory fit and time scaling (DESIGN 2.1, 2.5)."""
+"""The final-trajectory fit and time scaling (ARCHITECTURE.md §1, §5)."""
 import numpy as np
 import pytest
 import torch

@@ -436,10 +436,11 @@ def test_end_to_end_in_dense2d():
 
 @pytest.mark.parametrize("length", [64, 256])
 def test_certified_trajectories_pass_ruckig_on_every_segment(length):
-    """The certificate the timing issues (planner.Timed.certified) is held to Ruckig: every
+    """The certificate the timing issues (finish.Timed.certified) is held to Ruckig: every
     certified trajectory passes the full per-segment check; a too-short requested duration
     is not certified and Ruckig still catches it when given the certificate."""
-    from flowmp.models.planner import DynamicLimits, time_trajectories
+    from flowmp.models.finish import time_trajectories
+    from flowmp.models.resolve import DynamicLimits
     from tests.test_splines import _via_point_controls
     fit, control = _via_point_controls(n=25, seed=length)
     limits = DynamicLimits(np.asarray(V), np.asarray(A), np.asarray(J))

@@ -49,13 +49,14 @@ class FlowMPClient:
              guidance: Mapping[str, float] | None = None, limits: Mapping[str, Any] | None = None,
              polish_iterations: int | None = None, duration: float | None = None, seed: int | None = None,
              return_mode: str | None = None, return_: str | None = None,
-             timeout_s: float | None = None) -> PlanResult:
-        """POST /plan. Options left None take the service's defaults (DESIGN 3)."""
+             timeout_s: float | None = None, min_valid: int | None = None,
+             fallback: str | None = None) -> PlanResult:
+        """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
         body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
                                num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
                                guidance=guidance, limits=limits, polish_iterations=polish_iterations,
                                duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s)
+                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback)
         with transport_errors():
             response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
@@ -101,13 +102,14 @@ class AsyncFlowMPClient:
                    solver: str | None = None, guidance: Mapping[str, float] | None = None,
                    limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                    duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
-                   return_: str | None = None, timeout_s: float | None = None) -> PlanResult:
-        """POST /plan. Options left None take the service's defaults (DESIGN 3)."""
+                   return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
+                   fallback: str | None = None) -> PlanResult:
+        """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
         body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
                                num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
                                guidance=guidance, limits=limits, polish_iterations=polish_iterations,
                                duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s)
+                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback)
         with transport_errors():
             response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)

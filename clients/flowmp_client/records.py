@@ -89,6 +89,7 @@ class Trajectory(_Record):
     cost: Unbounded
     valid: bool
     rejected_by: tuple[Rejection, ...] = ()
+    source: str = "field"  # "field" | "fallback" (servers that predate the fallback: "field")
 
     @property
     def dof(self) -> int:
@@ -121,6 +122,7 @@ class Timing(_Record):
     sampling: float
     polish: float | None = None
     verification: float
+    fallback: float = 0.0  # the fallback stage; 0 when it did not run (or the server predates it)
     total: float
 
 

@@ -31,7 +31,7 @@ Sampling modes (`DiffusionMode`):
   `noise_free_steps` extra steps at k = 0 without noise (MPD's
   n_diffusion_steps_without_noise = 5). At each guided step the cost gradient is taken on
   the predicted x0 (collision + smoothness, models.sampler.PosteriorField.cost_gradient,
-  DESIGN 2.4), `guide_steps` times, and the accumulated displacement is added to the
+  ARCHITECTURE.md §4), `guide_steps` times, and the accumulated displacement is added to the
   posterior mean before the noise.
 
 Training composes models.field.training: the DDPM forward process is a `DDPMPath` with the

@@ -1,6 +1,6 @@
 """The one interface every planner in the benchmark shares (issue 3): a `BaselineQuery` in,
 `Channels` out, then the same fit -> polish -> time -> verify -> rank stage as the learned
-planner (`models.planner.finish`).
+planner (`models.finish.finish`).
 
 A sampler returns Q, Q', Q'' each (batch, horizon, d) in physical phase units (s in [0, 1]),
 rest to rest: Q[:, 0] = start, Q[:, -1] = goal, Q' and Q'' zero at both ends.
@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..collision import CollisionChecker
-from ..planner import FinishInputs, Verified, finish, fit_for_horizon
+from ..finish import FinishInputs, Verified, finish, fit_for_horizon
 from ..polish import PolishConfig
 from ..requests import Channels, Limits, StageTimings
 from ..resolve import resolve_limits

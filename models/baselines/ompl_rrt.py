@@ -1,4 +1,4 @@
-"""OMPL RRT-Connect with path simplification for point robots (DESIGN 2.2: it seeds the
+"""OMPL RRT-Connect with path simplification for point robots (ARCHITECTURE.md §2: it seeds the
 expert contexts that CMA-ES restarts do not solve; the benchmark reuses it as a baseline).
 
 A state is valid when it is inside the robot's position limits and its analytic signed

@@ -1,4 +1,4 @@
-"""The no-network control (DESIGN 2.5): straight lines from start to goal with random
+"""The no-network control (ARCHITECTURE.md §5): straight lines from start to goal with random
 lateral bends, as rest-to-rest quintic splines, sent through the same fit -> polish -> time
 -> verify pipeline as the learned samples. A learned prior that does not beat this has not
 earned its place."""

@@ -1,4 +1,4 @@
-"""Expert trajectories for training the motion field (DESIGN 2.2).
+"""Expert trajectories for training the motion field (ARCHITECTURE.md §2).
 
 For each context (start, goal):
 1. a rest-to-rest interpolating quintic spline runs from start to goal through `n_via`
@@ -17,7 +17,7 @@ For each context (start, goal):
 
 Each context draws from its own seed, derived from (seed, context index), so a dataset does
 not depend on the number of workers. OMPL's global RNG can only be seeded once per process,
-so each seeded RRT call runs in a freshly forked process (`rrt_seeds.plan_rrt_isolated`)
+so each seeded RRT call runs in a freshly forked process (`baselines.ompl_forked.plan_rrt_isolated`)
 from a process that never draws OMPL random numbers itself; generate_dataset warns when the
 calling process already has (then RRT-seeded contexts are not reproducible).
 
@@ -28,8 +28,7 @@ One job per module:
     dataset.py     ExpertSet (the dataset record, .npz save/load, resampling), summary
     config.py      ExpertConfig, per-scene defaults
     cost.py        the capped signed-distance field and the via-point cost of a population
-    solver.py      one context: draw it, CMA-ES restarts, RRT seeds, noisy copies (solve_context)
-    rrt_seeds.py   OMPL RRT-Connect in a forked child, its pickle-free array transfer
+    solver.py      one context: draw it, CMA-ES restarts, RRT seeds (baselines.ompl_forked), noisy copies
     generation.py  generate_dataset: the forked worker pool, thread limits, metadata
 """
 from .config import SCENE_DEFAULTS, ExpertConfig, default_config

@@ -1,4 +1,4 @@
-"""The expert dataset record (DESIGN 2.2): ExpertSet, its .npz file, and a summary."""
+"""The expert dataset record (ARCHITECTURE.md §2): ExpertSet, its .npz file, and a summary."""
 from __future__ import annotations
 
 import json
@@ -80,7 +80,7 @@ class ExpertSet:
     def at_horizon(self, horizon: int) -> "ExpertSet":
         """The same splines sampled at `horizon` waypoints. Every expert is the interpolating
         quintic through its (n_via + 2) via-points, so the via-points are recovered exactly by
-        least squares from the stored samples and re-evaluated (DESIGN 2.2)."""
+        least squares from the stored samples and re-evaluated (ARCHITECTURE.md §2)."""
         if horizon == self.horizon:
             return self
         n_via = int(self.metadata.get("n_via", 0))
@@ -97,7 +97,7 @@ class ExpertSet:
                          context=self.context.copy(), metadata=meta)
 
     def with_reversed(self) -> "ExpertSet":
-        """This set followed by its reversal (twice the trajectories, DESIGN 2.2)."""
+        """This set followed by its reversal (twice the trajectories, ARCHITECTURE.md §2)."""
         rev = self.reversed()
         meta = dict(self.metadata)
         meta["with_reversed"] = True

@@ -18,7 +18,7 @@ from ..scenes import Obstacle, random_scene
 from ..splines import via_point_operators
 from .config import ExpertConfig
 from .cost import CappedField, ViaPointProblem
-from .rrt_seeds import plan_rrt_isolated
+from ..baselines.ompl_forked import plan_rrt_isolated
 
 __all__ = ["ContextResult", "solve_context"]
 

@@ -1,5 +1,5 @@
 """The motion field: a 1-D temporal U-Net over the H waypoints predicting the u, v, w fields
-for the position, velocity and acceleration channels at once (DESIGN 2.3)."""
+for the position, velocity and acceleration channels at once (ARCHITECTURE.md §3)."""
 from __future__ import annotations
 
 import math

@@ -1,4 +1,4 @@
-"""The state normalisation of a motion field (DESIGN 2.1): positions by the robot's limits,
+"""The state normalisation of a motion field (ARCHITECTURE.md §1): positions by the robot's limits,
 the phase derivatives by per-axis scales measured on the training set. Part of every card."""
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ the network regresses, and the flow-time ODE the sampler integrates. One time co
 t = 0 noise, t = 1 data.
 
 Every path keeps the velocity and acceleration channels on the linear path. The position
-channel differs (DESIGN 2.3):
+channel differs (ARCHITECTURE.md §3):
   linear     q_t = (1 - t) e_q + t q1                                 target u = q1 - e_q
   quadratic  q_t = e_q + t e_q' + t^2 c/2,          c = 2(q1 - e_q) - 2 e_q'
   cubic      q_t = e_q + t e_q' + t^2 e_q''/2 + t^3 c/6,  c = 6(q1 - e_q) - 6 e_q' - 3 e_q''

@@ -1,0 +1,122 @@
+"""The fallback stage (ARCHITECTURE.md §5, step 6): when the field's batch holds fewer valid
+trajectories than the request's `min_valid` and its deadline leaves time, OMPL RRT-Connect
+plans paths among the same obstacles, and they go through the same finish as the field's
+samples (fit -> polish -> time -> verify -> rank, the verdict Coal's and Ruckig's).
+
+Each path becomes rest-to-rest channels: the polyline resampled at H phases whose arc-length
+fraction follows the quintic smoothstep 10s^3 - 15s^4 + 6s^5 (at rest at both ends), with its
+phase derivatives by finite differences. Beside the path itself, the field redraws it
+`refine_copies` times from flow time `refine_t0` (the path's interpolant with fresh noise,
+then the request's guided field to t = 1): those copies keep the path's route and take the
+field's smoothness; the ranking picks whichever is best. Completeness comes from RRT-Connect,
+the smoothness from the field.
+
+RRT-Connect runs in forked children (baselines.ompl_forked), each seeded from the request's
+seed, so a seeded request gives the same answer whatever ran before it in the process.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from .baselines.ompl_forked import plan_rrt_isolated_many
+from .baselines.ompl_rrt import resample_path
+from .finish import FinishInputs, Verified, finish
+from .requests import Channels, Source, StageTimings
+from .resolve import ResolvedRequest
+from .sampler import sample_flow
+from .scenes import ObstacleTensors
+
+__all__ = ["FallbackSettings", "path_channels", "run_fallback"]
+
+
+@dataclass(frozen=True)
+class FallbackSettings:
+    """paths_per_round RRT-Connect runs at once (one per core here), up to `rounds` rounds
+    until enough valid trajectories exist; each run gets at most `time_limit_s` and never
+    more than the deadline leaves after `finish_reserve_s` for the finish."""
+
+    paths_per_round: int = 2
+    rounds: int = 2
+    time_limit_s: float = 1.0
+    refine_copies: int = 3
+    refine_t0: float = 0.6
+    finish_reserve_s: float = 0.05
+    min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
+
+
+def path_channels(paths: list[np.ndarray], horizon: int) -> Channels:
+    """Rest-to-rest channels (N, H, d) along each polyline (K, d), in phase units."""
+    s = np.linspace(0.0, 1.0, horizon)
+    fraction = s**3 * (10.0 - 15.0 * s + 6.0 * s**2)  # 0 -> 1 with zero slope and curvature at both ends
+    q = np.stack([resample_path(p, horizon, fraction) for p in paths])
+    step = 1.0 / (horizon - 1)
+    qd = np.gradient(q, step, axis=1)
+    qdd = np.gradient(qd, step, axis=1)
+    qd[:, [0, -1]] = 0.0
+    qdd[:, [0, -1]] = 0.0
+    return Channels(*(torch.as_tensor(c, dtype=torch.float64) for c in (q, qd, qdd)))
+
+
+def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: float, seed: int) -> Channels:
+    """`copies` field redraws of each path from flow time t0 (same guidance as the request)."""
+    model, robot = request.model, request.robot
+    repeat = lambda c: c.repeat_interleave(copies, dim=0)
+    steps = max(1, round(request.steps * (1.0 - t0)))
+    flow = sample_flow(model, request.start, request.goal, channels.q.shape[0] * copies,
+                       ObstacleTensors.from_obstacles(request.obstacles, robot.dof, model.device),
+                       robot.collision_radius, request.guidance, steps, request.solver,
+                       torch.Generator().manual_seed(seed), refine=Channels(*map(repeat, (channels.q, channels.qd,
+                                                                                           channels.qdd))),
+                       t_start=t0)
+    return flow.channels
+
+
+@dataclass(frozen=True)
+class FallbackOutcome:
+    """The fallback's finished trajectories (source "fallback"), in one Verified batch per
+    round, the RRT paths it found, and its wall time."""
+
+    verified: tuple[Verified, ...]
+    paths: tuple[np.ndarray, ...]
+    timing: StageTimings
+
+
+def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: int,
+                 settings: FallbackSettings = FallbackSettings()) -> FallbackOutcome:
+    """Plan with RRT-Connect and finish the paths until `needed` valid trajectories are found,
+    the rounds are spent or the deadline is near. `finish_inputs` are the planner's (same
+    checker, fit, limits, length, polish)."""
+    started = time.perf_counter()
+    robot, horizon = request.robot, request.model.horizon
+    verified, paths = [], []
+    found = 0
+    for round_index in range(settings.rounds):
+        budget = settings.time_limit_s
+        if request.deadline is not None:
+            budget = min(budget, request.deadline - time.perf_counter() - settings.finish_reserve_s)
+        if budget < settings.min_time_s:
+            break
+        seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
+                 for k in range(settings.paths_per_round)]
+        new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
+                                                  seeds) if p is not None and len(p) >= 2]
+        if not new:
+            continue
+        paths.extend(new)
+        channels = path_channels(new, horizon)
+        if settings.refine_copies > 0:
+            redrawn = _refined(request, channels, settings.refine_copies, settings.refine_t0, seeds[0])
+            channels = Channels(*(torch.cat([a, b]) for a, b in zip(
+                (channels.q, channels.qd, channels.qdd), (redrawn.q, redrawn.qd, redrawn.qdd))))
+        batch, _ = finish(channels, finish_inputs)
+        batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
+        verified.append(batch)
+        found += sum(t.valid for t in batch.trajectories)
+        if found >= needed:
+            break
+    elapsed = (time.perf_counter() - started) * 1e3
+    return FallbackOutcome(tuple(verified), tuple(paths), StageTimings(fallback=elapsed))

@@ -1,0 +1,88 @@
+"""The fallback stage: RRT-Connect paths through the same finish when the field falls short
+(real OMPL, Coal, Ruckig; the tiny random network cannot find its way through the maze)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from flowmp.models.baselines.ompl_rrt import plan_rrt_connect
+from flowmp.models.fallback import path_channels
+from flowmp.models.field.checkpoint import load_checkpoint
+from flowmp.models.planner import plan
+from flowmp.models.requests import FallbackMode, PlanRequest, ReturnMode, Source
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import load_scene
+
+ROBOT = get_robot("point_mass_2d")
+START, GOAL = (-0.85, 0.85), (0.85, -0.85)  # across the maze
+
+
+@pytest.fixture(scope="module")
+def tiny(tiny_checkpoints):
+    return load_checkpoint(next(tiny_checkpoints.glob("*.json")))
+
+
+def maze_request(**options) -> PlanRequest:
+    return PlanRequest(robot=ROBOT.name, scene="maze2d", start=START, goal=GOAL, num_trajectories=8, seed=3,
+                       polish_iterations=15, return_mode=ReturnMode.ALL, **options)
+
+
+def test_path_channels_follow_the_polyline_and_rest_at_both_ends():
+    path = np.array([[-0.8, -0.8], [0.0, -0.8], [0.0, 0.5], [0.7, 0.6]])
+    channels = path_channels([path], 64)
+    q, qd, qdd = (c[0].numpy() for c in (channels.q, channels.qd, channels.qdd))
+    assert np.allclose(q[0], path[0]) and np.allclose(q[-1], path[-1])
+    assert np.all(qd[[0, -1]] == 0) and np.all(qdd[[0, -1]] == 0)
+    # every sample lies on one of the polyline's segments
+    a, b = path[:-1], path[1:]
+    t = np.clip(np.einsum("nsd,sd->ns", q[:, None] - a, b - a) / np.einsum("sd,sd->s", b - a, b - a), 0, 1)
+    distance = np.linalg.norm(q[:, None] - (a + t[..., None] * (b - a)), axis=-1).min(axis=1)
+    assert distance.max() < 1e-9
+    # at rest at the ends, fastest in the middle (the smoothstep's arc-length profile)
+    step = np.linalg.norm(np.diff(q, axis=0), axis=1)
+    assert step[0] < 0.1 * step[len(step) // 2] and step[-1] < 0.1 * step[len(step) // 2]
+
+
+def test_the_fallback_answers_what_the_field_alone_does_not(tiny):
+    alone = plan(tiny, maze_request(fallback=FallbackMode.NEVER))
+    assert alone.num_valid == 0 and alone.timing_ms.fallback == 0.0
+    assert alone.trajectories and all(t.source is Source.FIELD for t in alone.trajectories)
+
+    helped = plan(tiny, maze_request())
+    assert helped.status.value == "SUCCESS" and helped.timing_ms.fallback > 0
+    sources = {t.source for t in helped.trajectories}
+    assert sources == {Source.FIELD, Source.FALLBACK}
+    best = helped.trajectories[helped.best]
+    assert best.valid and best.source is Source.FALLBACK and best.collision_free and best.within_limits
+    assert np.allclose(best.q[0], START, atol=1e-9) and np.allclose(best.q[-1], GOAL, atol=1e-9)
+    assert helped.num_sampled > alone.num_sampled  # the field's 8 and the fallback's
+
+
+def test_a_seeded_fallback_is_reproducible_and_min_valid_zero_never_runs_it(tiny):
+    first, second = plan(tiny, maze_request()), plan(tiny, maze_request())
+    assert first.num_valid == second.num_valid > 0
+    assert np.array_equal(first.trajectories[first.best].q, second.trajectories[second.best].q)
+    skipped = plan(tiny, maze_request(min_valid=0))
+    assert skipped.timing_ms.fallback == 0.0 and all(t.source is Source.FIELD for t in skipped.trajectories)
+
+
+def test_rrt_connect_finds_the_maze_path_the_fallback_uses():
+    path = plan_rrt_connect(ROBOT, load_scene("maze2d").obstacles, START, GOAL, time_limit=2.0, seed=0)
+    assert path is not None and np.allclose(path[0], START) and np.allclose(path[-1], GOAL)
+    channels = path_channels([path], 64)
+    assert channels.q.shape == (1, 64, 2) and torch.isfinite(channels.qdd).all()
+
+
+def test_source_and_the_fallback_timing_come_through_http(base_url):
+    from flowmp_client import FlowMPClient
+
+    with FlowMPClient(base_url) as client:
+        helped = client.plan(robot=ROBOT.name, scene="maze2d", start=list(START), goal=list(GOAL), num_trajectories=4,
+                             seed=3, polish_iterations=15, return_="all")
+        alone = client.plan(robot=ROBOT.name, scene="maze2d", start=list(START), goal=list(GOAL), num_trajectories=4,
+                            seed=3, polish_iterations=15, return_="all", fallback="never")
+    assert helped.succeeded and helped.best.source == "fallback" and helped.timing_ms.fallback > 0
+    assert {t.source for t in helped.trajectories} == {"field", "fallback"}
+    assert alone.timing_ms.fallback == 0 and {t.source for t in alone.trajectories} == {"field"}
+    assert len(alone.trajectories) == 4 < len(helped.trajectories)
