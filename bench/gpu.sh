@@ -9,30 +9,30 @@ PY=${PY:-.venv/bin/python}
 import time
 import numpy as np
 import torch
-from models.field.checkpoint import load_checkpoint
-from models.planner import plan
-from models.queries import sample_queries
-from models.requests import PlanRequest, Solver
-from models.robots import get_robot
-from models.sampler import GuidanceWeights, sample_trajectories
-from models.scenes import load_scene
+from flowmp.models.field.checkpoint import load_checkpoint
+from flowmp.models.planner import plan
+from flowmp.models.queries import sample_queries
+from flowmp.models.registry import shipped_checkpoint_dir
+from flowmp.models.requests import FallbackMode, PlanRequest
+from flowmp.models.robots import get_robot
+from flowmp.models.sampler import sample_flow
+from flowmp.models.scenes import load_scene
+from flowmp.models.card import UNCALIBRATED
 
 assert torch.cuda.is_available(), "no CUDA device"
 print("device:", torch.cuda.get_device_name(0), "torch", torch.__version__)
 for robot_name, scene_name in (("point_mass_2d", "dense2d"), ("point_mass_3d", "spheres3d")):
-    model = load_checkpoint(f"models/checkpoints/{robot_name}-{scene_name}.json", "cuda")
+    model = load_checkpoint(shipped_checkpoint_dir() / f"{robot_name}-{scene_name}.json", "cuda")
     robot, scene = get_robot(robot_name), load_scene(scene_name)
     queries = sample_queries(robot, scene.obstacles, 10, seed=2026)
     obstacles = scene.tensors("cuda")
-    for solver, steps in ((Solver.RK4, 30), (Solver(model.recommended["solver"]), int(model.recommended["steps"]))):
+    rec = model.card.recommended
+    for solver, steps in ((UNCALIBRATED.solver, UNCALIBRATED.steps), (rec.solver, rec.steps)):
         times = []
         for i, q in enumerate(queries):
-            norm = model.normalisation
-            s = norm.normalise_positions(torch.as_tensor(q.start, dtype=torch.float32, device="cuda"))
-            g = norm.normalise_positions(torch.as_tensor(q.goal, dtype=torch.float32, device="cuda"))
             torch.cuda.synchronize(); t = time.perf_counter()
-            sample_trajectories(model, s, g, 25, obstacles, robot.collision_radius, GuidanceWeights(), steps, solver,
-                                torch.Generator().manual_seed(i))
+            sample_flow(model, q.start, q.goal, 25, obstacles, robot.collision_radius, rec.guidance, steps, solver,
+                        torch.Generator().manual_seed(i))
             torch.cuda.synchronize(); times.append(time.perf_counter() - t)
         print(f"{robot_name} {scene_name} sampler {solver.value}-{steps}: {np.mean(times[1:]):.4f} +- {np.std(times[1:]):.4f} s")
         for length in (64, 128, 256):
@@ -40,7 +40,8 @@ for robot_name, scene_name in (("point_mass_2d", "dense2d"), ("point_mass_3d", "
             for i, q in enumerate(queries):
                 t = time.perf_counter()
                 plan(model, PlanRequest(robot=robot_name, start=tuple(q.start), goal=tuple(q.goal), scene=scene_name,
-                                        solver=solver, steps=steps, length=length, seed=i))
+                                        solver=solver, steps=steps, length=length, seed=i,
+                                        fallback=FallbackMode.NEVER))
                 times.append(time.perf_counter() - t)
             print(f"{robot_name} {scene_name} plan {solver.value}-{steps} L={length}: "
                   f"{np.mean(times[1:]):.4f} +- {np.std(times[1:]):.4f} s")

@@ -1,7 +1,8 @@
 """02 - Plan in the process, with no server: the same pipeline the service runs.
 
 Loads the shipped checkpoints, picks the one for (robot, scene), plans one query with an
-extra obstacle the model never saw, and prints every trajectory's verdict.
+extra obstacle the model never saw, and prints every trajectory's source and verdict (with
+`"return": "all"`, the rejected ones too, with the checks they failed).
 
     .venv/bin/python examples/02_plan_in_process.py
 """
@@ -24,8 +25,8 @@ def main() -> int:
     result = plan(model, request)
     print(f"{result.status.value} with {model.id}: {result.num_valid}/{result.num_sampled} valid")
     for rank, trajectory in enumerate(result.trajectories):
-        verdict = "valid" if trajectory.valid else "rejected: " + ", ".join(getattr(trajectory, "rejected_by", ()) or ["?"])
-        print(f"  #{rank:2d} {trajectory.duration:5.2f} s  cost {trajectory.cost:8.2f}  "
+        verdict = "valid" if trajectory.valid else "rejected by " + ", ".join(r.value for r in trajectory.rejected_by)
+        print(f"  #{rank:2d} {trajectory.source.value:8s} {trajectory.duration:5.2f} s  cost {trajectory.cost:8.2f}  "
               f"clearance {trajectory.min_clearance:+.3f} m  {verdict}")
     return 0 if result.num_valid else 1
 

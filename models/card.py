@@ -1,4 +1,4 @@
-"""The model card: the JSON beside a checkpoint's weights (ARCHITECTURE.md §6) as one typed record.
+"""The model card: the JSON beside a checkpoint's weights (ARCHITECTURE.md §3) as one typed record.
 
 It is read and written here only (`read_card` / `write_card`, `card_from_json` /
 `card_to_json`): checkpoints, the registry, calibration and `flowmp train` all go through it.

@@ -37,9 +37,14 @@ __all__ = ["FallbackSettings", "path_channels", "run_fallback"]
 class FallbackSettings:
     """paths_per_round RRT-Connect runs at once (one per core here), up to `rounds` rounds
     until enough valid trajectories exist; each run gets at most `time_limit_s` and never
-    more than the deadline leaves after `finish_reserve_s` for the finish."""
+    more than the deadline leaves after `finish_reserve_s` for the finish. Run k of a round
+    demands the clearance margins[k % len(margins)] beyond the robot's radius: a margin keeps
+    paths away from the walls, and a run without one still finds the gaps only just wider
+    than the robot (measured: maze2d with its extra obstacles has queries whose only way
+    through keeps 1 mm)."""
 
     paths_per_round: int = 2
+    margins: tuple[float, ...] = (0.005, 0.0)
     rounds: int = 2
     time_limit_s: float = 1.0
     refine_copies: int = 3
@@ -78,9 +83,11 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
 @dataclass(frozen=True)
 class FallbackOutcome:
     """The fallback's finished trajectories (source "fallback"), in one Verified batch per
-    round, the RRT paths it found, and its wall time."""
+    round, and per batch which of its trajectories (in sample order) are field redraws rather
+    than the paths themselves; the RRT paths it found, and its wall time."""
 
     verified: tuple[Verified, ...]
+    redrawn: tuple[np.ndarray, ...]
     paths: tuple[np.ndarray, ...]
     timing: StageTimings
 
@@ -92,7 +99,7 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
     checker, fit, limits, length, polish)."""
     started = time.perf_counter()
     robot, horizon = request.robot, request.model.horizon
-    verified, paths = [], []
+    verified, redrawn, paths = [], [], []
     found = 0
     for round_index in range(settings.rounds):
         budget = settings.time_limit_s
@@ -102,21 +109,23 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
             break
         seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
                  for k in range(settings.paths_per_round)]
+        margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
-                                                  seeds) if p is not None and len(p) >= 2]
+                                                  seeds, margins=margins) if p is not None and len(p) >= 2]
         if not new:
             continue
         paths.extend(new)
         channels = path_channels(new, horizon)
         if settings.refine_copies > 0:
-            redrawn = _refined(request, channels, settings.refine_copies, settings.refine_t0, seeds[0])
+            redraws = _refined(request, channels, settings.refine_copies, settings.refine_t0, seeds[0])
             channels = Channels(*(torch.cat([a, b]) for a, b in zip(
-                (channels.q, channels.qd, channels.qdd), (redrawn.q, redrawn.qd, redrawn.qdd))))
+                (channels.q, channels.qd, channels.qdd), (redraws.q, redraws.qd, redraws.qdd))))
         batch, _ = finish(channels, finish_inputs)
         batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
         verified.append(batch)
+        redrawn.append(np.arange(len(batch.trajectories)) >= len(new))  # paths first, then their redraws
         found += sum(t.valid for t in batch.trajectories)
         if found >= needed:
             break
     elapsed = (time.perf_counter() - started) * 1e3
-    return FallbackOutcome(tuple(verified), tuple(paths), StageTimings(fallback=elapsed))
+    return FallbackOutcome(tuple(verified), tuple(redrawn), tuple(paths), StageTimings(fallback=elapsed))

@@ -48,6 +48,14 @@ def model_info(model: LoadedModel) -> ModelInfo:
     return ModelInfo(model.id, model.robot, model.scene, model.sha256)
 
 
+def finish_inputs(request: ResolvedRequest, checker: CollisionChecker) -> FinishInputs:
+    """The finish's inputs for a request: the same for the field's samples and the fallback's."""
+    return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon),
+                        ObstacleTensors.from_obstacles(request.obstacles, request.robot.dof), request.limits,
+                        request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
+                        request.duration)
+
+
 def plan_resolved(request: ResolvedRequest) -> PlanResult:
     """Run the pipeline on a resolved request (models.resolve); nothing is validated again."""
     started = time.perf_counter()
@@ -65,9 +73,7 @@ def plan_resolved(request: ResolvedRequest) -> PlanResult:
     sampled = StageTimings(sampling=(time.perf_counter() - t_sampling) * 1e3)
     if request.deadline is not None and time.perf_counter() > request.deadline:
         return _empty_result(PlanStatus.TIMED_OUT, model, started, sampled)
-    inputs = FinishInputs(robot, checker, fit_for_horizon(model.horizon),
-                          ObstacleTensors.from_obstacles(request.obstacles, robot.dof), request.limits, start, goal,
-                          request.length, PolishConfig(iterations=request.polish_iterations), request.duration)
+    inputs = finish_inputs(request, checker)
     verified, finished = finish(channels, inputs)
     stages = replace(finished, sampling=sampled.sampling)
     if request.deadline is not None and time.perf_counter() > request.deadline:

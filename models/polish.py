@@ -1,4 +1,4 @@
-"""Polish (ARCHITECTURE.md §5 item 1): a few batched Adam steps on the free control points of the
+"""Polish (ARCHITECTURE.md §5, step 1): a few batched Adam steps on the free control points of the
 fitted quintic against a collision hinge on a dense evaluation, a position-limit hinge and a
 small squared-jerk term. The first and last three control points stay fixed, so the endpoint
 position, velocity and acceleration stay exact."""

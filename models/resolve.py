@@ -118,7 +118,8 @@ def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
 
 
 def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
-    """The one place a plan request is validated; options it leaves open come from the card."""
+    """The one place a plan request is checked against its robot, scene and model (the wire schema
+    has checked types and ranges before); options it leaves open come from the card."""
     robot = get_robot(request.robot)
     if model.robot != robot.name:
         raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")

@@ -98,7 +98,7 @@ class PlanRequestIn(_Wire):
         "obstacles": [{"type": "sphere", "center": [0.0, 0.0], "radius": 0.1}],
         "num_trajectories": 8, "seed": 0}]})
 
-    robot: Annotated[str, Field(min_length=1, max_length=64, description="point_mass_2d | point_mass_3d | panda")]
+    robot: Annotated[str, Field(min_length=1, max_length=64, description="a registered robot: point_mass_2d | point_mass_3d")]
     start: Configuration
     goal: Configuration
     scene: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(

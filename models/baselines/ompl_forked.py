@@ -45,16 +45,21 @@ def plan_rrt_isolated(robot: Robot, obstacles: Sequence[Obstacle], start, goal, 
 
 
 def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float,
-                           seeds: Sequence[int], resolution: float = 0.002) -> list[np.ndarray | None]:
+                           seeds: Sequence[int], resolution: float = 0.002,
+                           margins: Sequence[float] | None = None) -> list[np.ndarray | None]:
     """One RRT-Connect per seed, each in its own forked child, all running at once; the
-    paths (or None) in the order of `seeds`."""
+    paths (or None) in the order of `seeds`. `margins` (one per seed) is the clearance each
+    run demands beyond the robot's radius (default: ompl_rrt.DEFAULT_MARGIN)."""
     from . import ompl_rrt
 
+    margins = list(margins) if margins is not None else [ompl_rrt.DEFAULT_MARGIN] * len(seeds)
+    if len(margins) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds but {len(margins)} margins")
     if not hasattr(os, "fork"):  # no fork (Windows): in-process, seeded only on a first call
         return [ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
-                                          resolution=resolution) for seed in seeds]
+                                          resolution=resolution, margin=margin) for seed, margin in zip(seeds, margins)]
     children: dict[int, tuple[int, int]] = {}  # read fd -> (index, pid)
-    for index, seed in enumerate(seeds):
+    for index, (seed, margin) in enumerate(zip(seeds, margins)):
         read_fd, write_fd = os.pipe()
         pid = os.fork()
         if pid == 0:  # child: plan, send the path, leave without running any exit handlers
@@ -62,7 +67,7 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
             try:
                 os.close(read_fd)
                 path = ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
-                                                 resolution=resolution)
+                                                 resolution=resolution, margin=margin)
                 with os.fdopen(write_fd, "wb") as fh:
                     if path is not None:
                         fh.write(array_to_bytes(np.asarray(path, dtype=np.float64)))

@@ -10,7 +10,7 @@ For each context (start, goal):
    smoothness (|Q''|^2). Several restarts from a straight line and random lateral bends find
    different homotopy classes; OMPL RRT-Connect seeds the contexts that no restart solves
    (its simplified path, resampled at the via-point phases, is the initial mean);
-3. every distinct optimum that Coal finds collision free (and within limits) gets
+3. every distinct optimum that Coal finds collision free (and inside the position bounds) gets
    `per_context` noisy copies (independent Gaussian noise on every via-point, sigma well
    below the optimum's clearance); copies that fail the exact Coal check are dropped;
 4. kept splines are evaluated at H phases with their first and second phase derivatives.

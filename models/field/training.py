@@ -1,5 +1,5 @@
 """Training of the motion field: a thin driver composing the dataset, the probability path
-and the network (ARCHITECTURE.md §3). Adam, EMA of the weights, gradient clipping, validation loss
+and the network (ARCHITECTURE.md §3). AdamW (one-cycle schedule), EMA of the weights, gradient clipping, validation loss
 per channel on held-out contexts, best EMA checkpoint kept, deterministic seed."""
 from __future__ import annotations
 
