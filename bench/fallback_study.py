@@ -1,7 +1,8 @@
-"""Does redrawing the fallback's RRT-Connect paths with the field pay? In-process, on held-out
-queries that the field alone leaves unanswered: the fallback with its paths only against the
-fallback with field redraws beside them, measured by success, the RMS jerk of the best
-trajectory and the fallback stage's time. Writes bench/fallback_study.md.
+"""Which fallback settings pay? In-process, on held-out queries that the field alone leaves
+unanswered: the fallback's paths fitted at the field's density or at twice it, with field
+redraws beside them or not, waiting for every RRT-Connect run or not; measured by the
+queries answered, the RMS jerk of the best trajectory and the fallback stage's time. Writes
+bench/fallback_study_<scene>[_extra].md.
 
     .venv/bin/python -m flowmp.bench.fallback_study --scene maze2d --queries 100
 """
@@ -28,7 +29,13 @@ from flowmp.models.scenes import load_scene
 
 from .service_benchmark import rms_jerk
 
-VARIANTS = {"paths only": 0, "paths + 3 field redraws (t0 0.6)": 3}
+DEFAULT = FallbackSettings()
+VARIANTS = {
+    "paths, 64 waypoints / 32 control points": replace(DEFAULT, path_horizon=64, path_control_points=32),
+    f"paths, {DEFAULT.path_horizon} / {DEFAULT.path_control_points} (default)": DEFAULT,
+    "default + 3 field redraws per path (t0 0.6)": replace(DEFAULT, refine_copies=3),
+    "default, others stopped 50 ms after a first path": replace(DEFAULT, settle_s=0.05),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
              f"{len(hard)} go to the fallback stage in each variant (RRT-Connect seeded alike in both).", "",
              "| fallback variant | answered (of the field's misses) | best is a field redraw | "
              "RMS jerk of the best (m/s^3) | fallback stage p50 ms | p95 ms |", "|---|---|---|---|---|---|"]
-    for label, copies in VARIANTS.items():
-        settings = replace(FallbackSettings(), refine_copies=copies)
+    for label, settings in VARIANTS.items():
         answered, redraw_best, jerks, times = 0, 0, [], []
         for request in tqdm(hard, desc=label):
             request = replace(request, deadline=None)

@@ -36,7 +36,7 @@ import torch
 
 from .arrays import as_float64, batched_paths
 from .robots import Robot
-from .scenes import Box, Obstacle, ObstacleTensors, Sphere, signed_distance
+from .scenes import Obstacle, ObstacleTensors, signed_distance
 
 __all__ = ["CollisionReport", "CollisionChecker", "CollisionScratch", "coal_geometry", "PREFILTER_MARGIN"]
 
@@ -84,21 +84,10 @@ def _embed3(points: np.ndarray) -> np.ndarray:
 
 
 def coal_geometry(obstacle: Obstacle, dim: int):
-    """Coal geometry and its centre in 3-D for a 2-D or 3-D obstacle.
-
-    2-D boxes get a z edge of max(1, largest edge), so that a point at z = 0 is never nearer
-    the z faces than the x / y faces: the z = 0 slice of the 3-D box, and its signed distance,
-    is exactly the 2-D box.
-    """
+    """Coal geometry (the obstacle's own `coal_shape`) and its centre in 3-D for a 2-D or 3-D
+    obstacle."""
     center = _embed3(np.asarray(obstacle.center, dtype=np.float64)[None])[0]
-    if isinstance(obstacle, Sphere):
-        return coal.Sphere(float(obstacle.radius)), center
-    if isinstance(obstacle, Box):
-        size = [float(s) for s in obstacle.size]
-        if dim == 2:
-            size = size + [max(1.0, max(size))]
-        return coal.Box(*size), center
-    raise TypeError(f"unsupported obstacle {obstacle!r}")
+    return obstacle.coal_shape(dim), center
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,13 +3,14 @@ trajectories than the request's `min_valid` and its deadline leaves time, OMPL R
 plans paths among the same obstacles, and they go through the same finish as the field's
 samples (fit -> polish -> time -> verify -> rank, the verdict Coal's and Ruckig's).
 
-Each path becomes rest-to-rest channels: the polyline resampled at H phases whose arc-length
-fraction follows the quintic smoothstep 10s^3 - 15s^4 + 6s^5 (at rest at both ends), with its
-phase derivatives by finite differences. Beside the path itself, the field redraws it
-`refine_copies` times from flow time `refine_t0` (the path's interpolant with fresh noise,
-then the request's guided field to t = 1): those copies keep the path's route and take the
-field's smoothness; the ranking picks whichever is best. Completeness comes from RRT-Connect,
-the smoothness from the field.
+Each path becomes rest-to-rest channels: the polyline resampled at `path_horizon` phases
+whose arc-length fraction follows the quintic smoothstep 10s^3 - 15s^4 + 6s^5 (at rest at
+both ends), with its phase derivatives by finite differences, fitted with `path_control_points`
+(twice the field's density: a maze corridor's corners need it). Optionally the field also
+redraws each path `refine_copies` times from flow time `refine_t0` (the path's interpolant
+with fresh noise, then the request's guided field to t = 1), and the ranking picks whichever is
+best; measured on held-out maze2d queries the redraws answered no more queries and were best
+in few (bench/fallback_study_maze2d*.md), so they are off by default.
 
 RRT-Connect runs in forked children (baselines.ompl_forked), each seeded from the request's
 seed, so a seeded request gives the same answer whatever ran before it in the process.
@@ -24,7 +25,7 @@ import torch
 
 from .baselines.ompl_forked import plan_rrt_isolated_many
 from .baselines.ompl_rrt import resample_path
-from .finish import FinishInputs, Verified, finish
+from .finish import FinishInputs, Verified, finish, fit_for_horizon
 from .requests import Channels, Source, StageTimings
 from .resolve import ResolvedRequest
 from .sampler import sample_flow
@@ -47,7 +48,12 @@ class FallbackSettings:
     margins: tuple[float, ...] = (0.005, 0.0)
     rounds: int = 2
     time_limit_s: float = 1.0
-    refine_copies: int = 3
+    # None: wait for every run of a round, so a seeded answer does not depend on which child
+    # was faster; a number stops the others that long after a first path (faster, not seeded)
+    settle_s: float | None = None
+    path_horizon: int = 128
+    path_control_points: int = 64
+    refine_copies: int = 0
     refine_t0: float = 0.6
     finish_reserve_s: float = 0.05
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
@@ -111,20 +117,22 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
                  for k in range(settings.paths_per_round)]
         margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
-                                                  seeds, margins=margins) if p is not None and len(p) >= 2]
+                                                  seeds, margins=margins, settle_s=settings.settle_s)
+               if p is not None and len(p) >= 2]
         if not new:
             continue
         paths.extend(new)
-        channels = path_channels(new, horizon)
-        if settings.refine_copies > 0:
-            redraws = _refined(request, channels, settings.refine_copies, settings.refine_t0, seeds[0])
-            channels = Channels(*(torch.cat([a, b]) for a, b in zip(
-                (channels.q, channels.qd, channels.qdd), (redraws.q, redraws.qd, redraws.qdd))))
-        batch, _ = finish(channels, finish_inputs)
-        batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
-        verified.append(batch)
-        redrawn.append(np.arange(len(batch.trajectories)) >= len(new))  # paths first, then their redraws
-        found += sum(t.valid for t in batch.trajectories)
+        path_inputs = replace(finish_inputs, fit=fit_for_horizon(settings.path_horizon, settings.path_control_points))
+        batches = [(finish(path_channels(new, settings.path_horizon), path_inputs)[0], False)]
+        if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
+            redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
+                               seeds[0])
+            batches.append((finish(redraws, finish_inputs)[0], True))
+        for batch, is_redraw in batches:
+            batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
+            verified.append(batch)
+            redrawn.append(np.full(len(batch.trajectories), is_redraw))
+            found += sum(t.valid for t in batch.trajectories)
         if found >= needed:
             break
     elapsed = (time.perf_counter() - started) * 1e3

@@ -205,6 +205,6 @@ def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.nd
 
 
 @lru_cache(maxsize=8)
-def fit_for_horizon(horizon: int) -> QuinticFit:
-    """One fit operator per horizon, built once (QuinticFit is immutable)."""
-    return QuinticFit.build(horizon)
+def fit_for_horizon(horizon: int, n_ctrl: int = 32) -> QuinticFit:
+    """One fit operator per (horizon, control points), built once (QuinticFit is immutable)."""
+    return QuinticFit.build(horizon, n_ctrl)

@@ -18,7 +18,7 @@ import numpy as np
 from .field.checkpoint import LoadedModel
 from .requests import FallbackMode, Guidance, GuidanceWeights, Limits, PlanRequest, ReturnMode, Solver
 from .robots import Robot, get_robot
-from .scenes import Box, Obstacle, load_scene
+from .scenes import Obstacle, load_scene
 
 
 class PlanInputError(ValueError):
@@ -109,11 +109,8 @@ def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
         raise PlanInputError("scene", f"scene {scene.name!r} is {scene.dim}-D; robot {robot.name} needs a {dim}-D "
                                       "scene")
     for i, o in enumerate(request.obstacles):
-        if len(o.center) != dim:
-            raise PlanInputError(f"obstacles[{i}].center", f"needs {dim} coordinates for robot {robot.name}, "
-                                                            f"got {len(o.center)}")
-        if isinstance(o, Box) and len(o.size) != dim:
-            raise PlanInputError(f"obstacles[{i}].size", f"needs {dim} edge lengths, got {len(o.size)}")
+        for name, reason in o.dimension_errors(dim):
+            raise PlanInputError(f"obstacles[{i}].{name}", f"{reason} (robot {robot.name})")
     return (tuple(scene.obstacles) if scene else ()) + tuple(request.obstacles)
 
 

@@ -22,6 +22,10 @@ class SceneFormatError(ValueError):
     """Raised for an obstacle or scene description that does not parse."""
 
 
+# An obstacle type knows what only it can say: its JSON, its vector fields' dimensions, its
+# Coal shape and its rounded-box form (centre, half size, radius: the experts' cost field).
+# The batched torch signed distance below packs each type for speed (ARCHITECTURE.md §11).
+
 @dataclass(frozen=True)
 class Sphere:
     center: tuple[float, ...]
@@ -29,6 +33,18 @@ class Sphere:
 
     def to_dict(self) -> dict:
         return {"type": "sphere", "center": list(self.center), "radius": self.radius}
+
+    def dimension_errors(self, dim: int) -> list[tuple[str, str]]:
+        """(field, reason) for each vector field without `dim` entries."""
+        return [] if len(self.center) == dim else [("center", f"needs {dim} coordinates, got {len(self.center)}")]
+
+    def coal_shape(self, dim: int):
+        import coal
+
+        return coal.Sphere(float(self.radius))
+
+    def rounded_box(self) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+        return tuple(self.center), (0.0,) * len(self.center), float(self.radius)
 
 
 @dataclass(frozen=True)
@@ -40,6 +56,24 @@ class Box:
 
     def to_dict(self) -> dict:
         return {"type": "box", "center": list(self.center), "size": list(self.size)}
+
+    def dimension_errors(self, dim: int) -> list[tuple[str, str]]:
+        errors = [] if len(self.center) == dim else [("center", f"needs {dim} coordinates, got {len(self.center)}")]
+        if len(self.size) != dim:
+            errors.append(("size", f"needs {dim} edge lengths, got {len(self.size)}"))
+        return errors
+
+    def coal_shape(self, dim: int):
+        """A 2-D box gets a z edge of max(1, largest edge), so that a point at z = 0 is never
+        nearer the z faces than the x / y faces: the z = 0 slice of the 3-D box, and its
+        signed distance, is exactly the 2-D box."""
+        import coal
+
+        size = [float(s) for s in self.size]
+        return coal.Box(*(size + [max(1.0, max(size))] if dim == 2 else size))
+
+    def rounded_box(self) -> tuple[tuple[float, ...], tuple[float, ...], float]:
+        return tuple(self.center), tuple(0.5 * s for s in self.size), 0.0
 
 
 Obstacle = Sphere | Box

@@ -21,14 +21,13 @@ from ._protocol import DEFAULT_BASE_URL, build_plan_body  # noqa: E402
 from .client import AsyncFlowMPClient, FlowMPClient  # noqa: E402
 from .errors import (APIError, FlowMPError, FlowMPTimeout, NotFoundError, PayloadTooLargeError,  # noqa: E402
                      ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError)
-from .records import (Box, Health, ModelCard, ModelInfo, PlanResult, PlanStatus, Rejection, Sphere,  # noqa: E402
-                      Timing, Trajectory)
+from . import records  # noqa: E402
+from .records import *  # noqa: E402,F401,F403 - the obstacle helpers and answer records, as records.__all__ lists them
 
 __all__ = [
     "__version__", "DEFAULT_BASE_URL",
     "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
-    "Sphere", "Box",
-    "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+    *records.__all__,
     "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
     "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
 ]

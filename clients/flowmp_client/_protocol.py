@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from .errors import (APIError, FlowMPTimeout, NotFoundError, PayloadTooLargeError, ProtocolError, RejectedError,
                      ServerError, ServiceUnavailableError, TransportError)
-from .records import Box, Health, ModelCard, PlanResult, Sphere
+from .records import Health, ModelCard, PlanResult, WireObstacle
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
 TIMEOUT_MARGIN_S = 5.0  # the HTTP timeout of a plan with timeout_s waits this much longer than the service
@@ -41,10 +41,10 @@ def _jsonable(value: Any, name: str) -> Any:
 
 
 def _obstacle(o: Any, i: int) -> dict[str, Any]:
-    if isinstance(o, (Sphere, Box)):
+    if isinstance(o, WireObstacle):  # the obstacle helpers of records (Sphere, Box, ...)
         o = o.to_dict()
     if not isinstance(o, Mapping):
-        raise TypeError(f"obstacles[{i}]: expected Sphere, Box or a dict, got {type(o).__name__}")
+        raise TypeError(f"obstacles[{i}]: expected an obstacle helper (Sphere, Box) or a dict, got {type(o).__name__}")
     return _jsonable(o, f"obstacles[{i}]")
 
 

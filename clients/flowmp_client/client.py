@@ -11,13 +11,13 @@ import httpx
 from . import __version__
 from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, plan_timeout,
                         transport_errors)
-from .records import Box, Health, ModelCard, PlanResult, Sphere
+from .records import Health, ModelCard, PlanResult, WireObstacle
 
 __all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL"]
 
 _HEADERS = {"user-agent": f"flowmp-client/{__version__}", "accept": "application/json"}
 
-Obstacles = Sequence[Union[Sphere, Box, Mapping[str, Any]]]  # Sphere / Box helpers or wire dicts
+Obstacles = Sequence[Union[WireObstacle, Mapping[str, Any]]]  # obstacle helpers (Sphere, Box) or wire dicts
 
 
 class FlowMPClient:

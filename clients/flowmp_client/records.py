@@ -10,12 +10,20 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import Enum
-from typing import Annotated, Any, Sequence
+from typing import Annotated, Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
-__all__ = ["Sphere", "Box", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+__all__ = ["WireObstacle", "Sphere", "Box", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+
+
+@runtime_checkable
+class WireObstacle(Protocol):
+    """What the client sends for an obstacle helper: its wire dict (a new obstacle type is a
+    new helper class here, nothing else in the client changes)."""
+
+    def to_dict(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)

@@ -46,10 +46,13 @@ def plan_rrt_isolated(robot: Robot, obstacles: Sequence[Obstacle], start, goal, 
 
 def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float,
                            seeds: Sequence[int], resolution: float = 0.002,
-                           margins: Sequence[float] | None = None) -> list[np.ndarray | None]:
+                           margins: Sequence[float] | None = None,
+                           settle_s: float | None = None) -> list[np.ndarray | None]:
     """One RRT-Connect per seed, each in its own forked child, all running at once; the
     paths (or None) in the order of `seeds`. `margins` (one per seed) is the clearance each
-    run demands beyond the robot's radius (default: ompl_rrt.DEFAULT_MARGIN)."""
+    run demands beyond the robot's radius (default: ompl_rrt.DEFAULT_MARGIN). With
+    `settle_s`, the others get at most that long once a first path is in (then they are
+    stopped): one path now beats two later."""
     from . import ompl_rrt
 
     margins = list(margins) if margins is not None else [ompl_rrt.DEFAULT_MARGIN] * len(seeds)
@@ -77,10 +80,11 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
                 os._exit(code)
         os.close(write_fd)
         children[read_fd] = (index, pid)
-    return _collect(children, len(seeds), time.monotonic() + time_limit + GRACE_S)
+    return _collect(children, len(seeds), time.monotonic() + time_limit + GRACE_S, settle_s)
 
 
-def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float) -> list[np.ndarray | None]:
+def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float,
+             settle_s: float | None = None) -> list[np.ndarray | None]:
     paths: list[np.ndarray | None] = [None] * count
     chunks: dict[int, list[bytes]] = {fd: [] for fd in children}
     open_fds = set(children)
@@ -98,6 +102,8 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
                     open_fds.discard(fd)
                     if chunks[fd]:
                         paths[children[fd][0]] = array_from_bytes(b"".join(chunks[fd])).astype(np.float64, copy=False)
+                        if settle_s is not None:
+                            give_up_at = min(give_up_at, time.monotonic() + settle_s)
     finally:
         for fd, (_, pid) in children.items():
             if fd in open_fds:  # late: stop it rather than wait past the deadline

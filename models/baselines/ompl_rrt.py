@@ -28,7 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from ..robots import Robot
-from ..scenes import Box, Obstacle, Scene, Sphere
+from ..scenes import Obstacle, Scene
 
 __all__ = ["plan_rrt_connect", "resample_path", "path_length", "StateChecker", "rng_started"]
 
@@ -44,62 +44,52 @@ def rng_started() -> bool:
 
 
 class StateChecker:
-    """Validity of single states: within limits and analytic sdf > radius + margin."""
+    """Validity of single states: within limits and analytic sdf > radius + margin. Every
+    obstacle is held in its rounded-box form (centre c, half size h, radius r; a sphere has
+    h = 0, a box r = 0): sdf = |max(|p - c| - h, 0)| + min(max_i(|p - c| - h)_i, 0) - r."""
 
     def __init__(self, robot: Robot, obstacles: Sequence[Obstacle], margin: float = DEFAULT_MARGIN):
         self.dim = robot.dof
         self.lower = np.asarray(robot.lower, dtype=np.float64)
         self.upper = np.asarray(robot.upper, dtype=np.float64)
         self.threshold = float(robot.collision_radius) + float(margin)
-        spheres = [o for o in obstacles if isinstance(o, Sphere)]
-        boxes = [o for o in obstacles if isinstance(o, Box)]
-        self.sphere_centers = np.array([s.center for s in spheres], dtype=np.float64).reshape(-1, self.dim)
-        self.sphere_radii = np.array([s.radius for s in spheres], dtype=np.float64)
-        self.box_centers = np.array([b.center for b in boxes], dtype=np.float64).reshape(-1, self.dim)
-        self.box_half = 0.5 * np.array([b.size for b in boxes], dtype=np.float64).reshape(-1, self.dim)
+        forms = [o.rounded_box() for o in obstacles]
+        self.centers = np.array([c for c, _, _ in forms], dtype=np.float64).reshape(-1, self.dim)
+        self.half = np.array([h for _, h, _ in forms], dtype=np.float64).reshape(-1, self.dim)
+        self.radii = np.array([r for _, _, r in forms], dtype=np.float64)
         self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
-        self._n_spheres, self._n_boxes = len(spheres), len(boxes)
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
         """(..., d) -> (...): the same formula as models.scenes.signed_distance (+inf if empty)."""
         p = np.asarray(points, dtype=np.float64)
-        best = np.full(p.shape[:-1], np.inf)
-        if len(self.sphere_radii):
-            d = np.linalg.norm(p[..., None, :] - self.sphere_centers, axis=-1) - self.sphere_radii
-            best = np.minimum(best, d.min(axis=-1))
-        if len(self.box_centers):
-            q = np.abs(p[..., None, :] - self.box_centers) - self.box_half
-            outside = np.sqrt(np.square(np.maximum(q, 0.0)).sum(axis=-1))
-            inside = np.minimum(q.max(axis=-1), 0.0)
-            best = np.minimum(best, (outside + inside).min(axis=-1))
-        return best
+        if not len(self.radii):
+            return np.full(p.shape[:-1], np.inf)
+        q = np.abs(p[..., None, :] - self.centers) - self.half
+        outside = np.sqrt(np.square(np.maximum(q, 0.0)).sum(axis=-1))
+        return (outside + np.minimum(q.max(axis=-1), 0.0) - self.radii).min(axis=-1)
 
     def valid_point(self, p) -> bool:
         """Within limits and sdf(p) > threshold, for one point (d,). Called once per OMPL
-        state, so it avoids numpy reductions on tiny arrays: a box's distance is
-        >= max_i(|p - c|_i - h_i), and only boxes with that bound <= threshold need the
-        full distance."""
+        state, so it avoids work on the far obstacles: an obstacle's distance is >=
+        max_i(|p - c| - h)_i - r, and only those with that bound <= threshold need the full
+        distance."""
         p = [float(x) for x in p]
         for x, lo, hi in zip(p, self._lower, self._upper):
             if not lo <= x <= hi:  # also rejects nan
                 return False
+        if not len(self.radii):
+            return True
         thr = self.threshold
-        pa = np.array(p)
-        if self._n_spheres:
-            diff = pa - self.sphere_centers
-            if (np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.sphere_radii).min() <= thr:
-                return False
-        if self._n_boxes:
-            q = np.abs(pa - self.box_centers)
-            q -= self.box_half
-            bound = q.max(axis=1)
-            if bound.min() <= thr:
-                near = bound <= thr
-                qn = np.maximum(q[near], 0.0)
-                dist = np.sqrt(np.einsum("ij,ij->i", qn, qn)) + np.minimum(bound[near], 0.0)
-                if dist.min() <= thr:
-                    return False
-        return True
+        q = np.abs(np.array(p) - self.centers)
+        q -= self.half
+        bound = q.max(axis=1) - self.radii
+        if bound.min() > thr:
+            return True
+        near = bound <= thr
+        qn = q[near]
+        outside = np.maximum(qn, 0.0)
+        dist = np.sqrt(np.einsum("ij,ij->i", outside, outside)) + np.minimum(qn.max(axis=1), 0.0) - self.radii[near]
+        return bool(dist.min() > thr)
 
     def __call__(self, state) -> bool:
         return self.valid_point([state[i] for i in range(self.dim)])

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from ..robots import Robot
-from ..scenes import Box, Obstacle, Sphere
+from ..scenes import Obstacle
 from ..splines import via_point_operators
 from .config import ExpertConfig
 
@@ -35,12 +35,8 @@ class CappedField:
         self.dim, self.cap = dim, float(cap)
         rows = []
         for o in obstacles:
-            if isinstance(o, Sphere):
-                rows.append(list(o.center) + [0.0] * dim + [o.radius])
-            elif isinstance(o, Box):
-                rows.append(list(o.center) + [0.5 * s for s in o.size] + [0.0])
-            else:
-                raise TypeError(f"unsupported obstacle {o!r}")
+            center, half, radius = o.rounded_box()
+            rows.append(list(center) + list(half) + [radius])
         packed = np.array(rows, dtype=np.float64).reshape(-1, 2 * dim + 1)
         self.count = len(packed)
         self.grid = None
