@@ -11,7 +11,7 @@ import torch
 from flowmp.models.card import UNCALIBRATED
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.planner import plan
-from flowmp.models.requests import GuidanceWeights, PlanRequest, ReturnMode, Solver
+from flowmp.models.requests import FallbackMode, GuidanceWeights, PlanRequest, ReturnMode, Solver
 from flowmp.models.sampler import sample_flow
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, Scene, Sphere
@@ -52,7 +52,7 @@ def plot_flow(model: LoadedModel, scene: Scene, start, goal, path: Path, seed: i
 
     snaps = flow_snapshots(model, scene, start, goal, seed=seed)
     result = plan(model, PlanRequest(robot=model.robot, start=tuple(start), goal=tuple(goal), scene=scene.name,
-                                     seed=seed, return_mode=ReturnMode.ALL))
+                                     seed=seed, return_mode=ReturnMode.ALL, fallback=FallbackMode.NEVER))
     fig = plt.figure(figsize=(3.2 * (len(snaps) + 1), 6.4))
     for i, (t, q) in enumerate(sorted(snaps.items())):
         ax = fig.add_subplot(2, len(snaps) + 1, i + 1)

@@ -117,8 +117,9 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
                              length=LENGTH, seed=i, return_mode="best", **options)
         latencies.append((time.perf_counter() - t) * 1e3)
         successes.append(result.num_valid > 0)
-        # fraction valid of the field's batch: the fallback's extra trajectories are not counted
-        fractions.append(min(result.num_valid, BATCH) / BATCH)
+        # fraction valid of the field's batch: the fallback runs only when the field gave fewer
+        # than min_valid (1) valid, i.e. none, so its trajectories must not count
+        fractions.append(0.0 if result.timing_ms.fallback > 0 else result.num_valid / BATCH)
         fallback_runs.append(result.timing_ms.fallback > 0)
         best = result.best
         jerks.append(rms_jerk(np.asarray(best.t), np.asarray(best.qdd)) if best is not None else np.nan)

@@ -2,8 +2,10 @@
 
 Starts `flowmp serve` on a free local port (or uses FLOWMP_URL when a service already runs),
 waits until it is ready, plans one query across the maze and prints the best trajectory.
-The learned field alone misses some maze queries (about one in five, bench/RESULTS.md); such
-an answer is NO_VALID_TRAJECTORY, and the script then exits with status 1.
+The learned field alone misses some maze queries (about one in five, bench/RESULTS.md); the
+fallback stage (on by default) then adds RRT-Connect paths put through the same finish, so
+`num_sampled` may exceed the 25 asked for; `fallback="never"` asks for the field alone. The
+script exits with status 1 when no trajectory is valid.
 
     .venv/bin/python examples/01_plan_with_client.py
 """

@@ -1,5 +1,7 @@
-"""03 - The learned field against OMPL's RRT-Connect and the no-network control, on the
-same query and through the same finish (fit -> polish -> time -> verify -> rank).
+"""03 - The learned field against the no-network control and OMPL's RRT-Connect, on the same
+query. The field's samples and the control's bent lines go through the same finish (fit ->
+polish -> time -> verify -> rank); RRT-Connect's raw path is shown as it comes, before any
+smoothing or timing (the planner's fallback stage is what puts such paths through the finish).
 
 Shows what the field buys: in the maze, straight lines bent at random and polished rarely
 find the way, RRT-Connect always does but its path is jerky before smoothing.

@@ -15,7 +15,7 @@ from .card import UNCALIBRATED, ModelCard, Recommendation, read_card, write_card
 from .field.checkpoint import load_weights
 from .planner import plan
 from .queries import sample_queries
-from .requests import Guidance, PlanRequest, Solver
+from .requests import FallbackMode, Guidance, PlanRequest, Solver
 from .robots import get_robot
 from .sampler import EVALUATIONS_PER_STEP
 from .scenes import load_scene, random_scene
@@ -52,7 +52,8 @@ def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanR
 def measure(model, requests: list[PlanRequest], **options) -> dict:
     successes, fractions, latencies = [], [], []
     for i, request in enumerate(requests):
-        request = replace(request, seed=1000 + i, **options)
+        # the field alone: the fallback stage would lend the field its successes
+        request = replace(request, seed=1000 + i, fallback=FallbackMode.NEVER, **options)
         t = time.perf_counter()
         result = plan(model, request)
         latencies.append((time.perf_counter() - t) * 1e3)

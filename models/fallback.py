@@ -55,7 +55,8 @@ class FallbackSettings:
     path_control_points: int = 64
     refine_copies: int = 0
     refine_t0: float = 0.6
-    finish_reserve_s: float = 0.05
+    simplify_time_s: float = 0.1  # OMPL's shortcutting per path: bounded, so the deadline holds
+    finish_reserve_s: float = 0.1  # kept for the finish of the paths (measured: 15-70 ms)
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
 
@@ -116,8 +117,12 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
                  for k in range(settings.paths_per_round)]
         margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
+        deadline = None if request.deadline is None else (
+            time.monotonic() + request.deadline - time.perf_counter() - settings.finish_reserve_s)
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
-                                                  seeds, margins=margins, settle_s=settings.settle_s)
+                                                  seeds, margins=margins, settle_s=settings.settle_s,
+                                                  deadline_monotonic=deadline,
+                                                  simplify_time=settings.simplify_time_s)
                if p is not None and len(p) >= 2]
         if not new:
             continue
@@ -126,7 +131,7 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         batches = [(finish(path_channels(new, settings.path_horizon), path_inputs)[0], False)]
         if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
             redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
-                               seeds[0])
+                               seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
             batches.append((finish(redraws, finish_inputs)[0], True))
         for batch, is_redraw in batches:
             batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))

@@ -85,6 +85,8 @@ def plan_resolved(request: ResolvedRequest) -> PlanResult:
         verified = Verified.merged((verified, *outcome.verified))
         num_valid = sum(t.valid for t in verified.trajectories)
         stages = replace(stages, fallback=outcome.timing.fallback)
+        if request.deadline is not None and time.perf_counter() > request.deadline:
+            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     returned, best = select_returned(verified, request.return_mode)
     timing = replace(stages, total=(time.perf_counter() - started) * 1e3)
     return PlanResult(PlanStatus.SUCCESS if num_valid else PlanStatus.NO_VALID_TRAJECTORY, best, returned,

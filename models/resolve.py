@@ -114,9 +114,27 @@ def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
     return (tuple(scene.obstacles) if scene else ()) + tuple(request.obstacles)
 
 
+def _check_ranges(request: PlanRequest) -> None:
+    """The ranges of the wire schema, for in-process callers too (the wire answers them first)."""
+    def at_least(name: str, value, low) -> None:
+        if value is not None and not value >= low:
+            raise PlanInputError(name, f"must be >= {low}, got {value}")
+
+    at_least("num_trajectories", request.num_trajectories, 1)
+    at_least("length", request.length, 8)
+    at_least("steps", request.steps, 1)
+    at_least("polish_iterations", request.polish_iterations, 0)
+    at_least("min_valid", request.min_valid, 0)
+    for name in ("duration", "timeout_s"):
+        value = getattr(request, name)
+        if value is not None and not (np.isfinite(value) and value > 0):
+            raise PlanInputError(name, f"must be a finite number > 0, got {value}")
+
+
 def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
     """The one place a plan request is checked against its robot, scene and model (the wire schema
     has checked types and ranges before); options it leaves open come from the card."""
+    _check_ranges(request)
     robot = get_robot(request.robot)
     if model.robot != robot.name:
         raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
@@ -136,5 +154,5 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         guidance=guidance_weights(recommended.guidance, request.guidance),
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
-        deadline=time.perf_counter() + request.timeout_s if request.timeout_s else None,
+        deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
         min_valid=request.min_valid, fallback=request.fallback)

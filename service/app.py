@@ -6,8 +6,10 @@ exception handlers that give every error the same JSON shape:
     {"detail": [{"field": "start", "reason": "...", ...}], "request_id": "..."}
 
 Status codes (ARCHITECTURE.md §7): malformed input 422, unknown robot / scene / model 404, oversized
-body 413, not ready 503. Nothing answers 500: an unexpected exception is logged with its
-traceback and answered 422 (the planner failed on this input) or 503 (anything else).
+body 413, not ready or out of memory 503 (with Retry-After). Input never causes a 500: a 500 is a
+failure of the service itself (an untyped exception from the planner, or anything that escaped
+the app), logged with its traceback and answered with the request id to report, never
+relabelled as a 4xx or 503.
 """
 from __future__ import annotations
 
@@ -36,11 +38,12 @@ from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 from .routers import health, models, plan
 from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
-from .schemas import error_body, validation_items
+from .schemas import error_body, internal_error_item, validation_items
 from .settings import Settings, get_settings
 
 log = logging.getLogger("flowmp.service")
 
+CLIENT_CLOSED = 499  # metrics only: no answer was sent because the client went away (not a failure of ours)
 DRAIN_LIMIT_BYTES = 64 << 20  # an oversized body is read and dropped up to this, so the client sees the 413
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 
@@ -126,10 +129,12 @@ def _add_exception_handlers(app: FastAPI) -> None:
                       headers={"Retry-After": "1"})
 
     async def plan_failed(request: Request, exc: PlanFailed) -> JSONResponse:
-        return _error(request, exc.status_code, [{"field": None, "reason": _message(exc), "type": "plan_failed"}])
+        retry = {"Retry-After": "1"} if exc.status_code == 503 else None
+        return _error(request, exc.status_code, [{"field": None, "reason": _message(exc), "type": exc.kind}],
+                      headers=retry)
 
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        status = exc.status_code if exc.status_code < 500 else 503
+        status = exc.status_code
         reason = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
         return _error(request, status, [{"field": "body" if status in (400, 413) else None, "reason": reason,
                                          "type": "http"}], headers=getattr(exc, "headers", None))
@@ -159,7 +164,7 @@ async def _send_json(send: Send, status: int, body: dict, headers: list[tuple[by
 class RequestContextMiddleware:
     """Outermost: gives each request an id (X-Request-ID, echoed, or a fresh one), records its
     status and latency in the metrics, and turns any exception that escaped the app into a
-    logged 503 instead of a 500."""
+    logged 500 whose body names the request id (when the answer has not started yet)."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics):
         self.app = app
@@ -188,12 +193,11 @@ class RequestContextMiddleware:
         except Exception:
             log.exception("request %s %s %s: unhandled error", request_id, scope.get("method"), scope.get("path"))
             if status["code"] == 0:
-                status["code"] = 503
-                await _send_json(send, 503, error_body(
-                    [{"field": None, "reason": f"internal error, logged as request {request_id}; please report it",
-                      "type": "internal"}], request_id), [(b"x-request-id", request_id.encode())])
+                status["code"] = 500
+                await _send_json(send, 500, error_body([internal_error_item(request_id)], request_id),
+                                 [(b"x-request-id", request_id.encode())])
         finally:
-            self.metrics.observe_request(scope.get("method", ""), scope.get("path", ""), status["code"] or 503,
+            self.metrics.observe_request(scope.get("method", ""), scope.get("path", ""), status["code"] or CLIENT_CLOSED,
                                          time.perf_counter() - started)
 
 

@@ -342,6 +342,12 @@ def error_body(items: list[dict[str, Any]], request_id: str | None) -> dict:
     return body
 
 
+def internal_error_item(request_id: str | None) -> dict[str, Any]:
+    """The detail item of a 500: a failure of the service itself, logged under the request id."""
+    return {"field": None, "reason": f"internal error, logged as request {request_id}; please report it",
+            "type": "internal"}
+
+
 _UNION_TAGS = {"sphere", "box"}
 
 

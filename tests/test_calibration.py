@@ -23,3 +23,18 @@ def test_calibration_writes_a_measured_recommendation(tmp_path):
     assert min(r["evaluations"] for r in eligible) == next(
         r["evaluations"] for r in table if (r["solver"], r["steps"]) == (rec["solver"], rec["steps"]))
     assert "unguided" in rec["chosen_by"]
+
+
+def test_calibration_measures_the_field_alone(tiny_checkpoints, monkeypatch):
+    """The fallback stage would lend the field its successes: calibration must never run it."""
+    from flowmp.models import calibration
+    from flowmp.models.field.checkpoint import load_checkpoint
+
+    model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
+    seen = []
+    real_plan = calibration.plan
+    monkeypatch.setattr(calibration, "plan", lambda m, r: seen.append(r.fallback) or real_plan(m, r))
+    rows = calibration.measure(model, calibration.calibration_requests(model.card, 2, seed=3), steps=1,
+                               polish_iterations=0)
+    assert len(seen) == 2 and {f.value for f in seen} == {"never"}
+    assert 0.0 <= rows["success"] <= 1.0

@@ -226,8 +226,8 @@ def test_async_client_503_while_not_ready(tiny_checkpoints):
 
 
 def test_answers_the_service_never_gives():
-    """5xx other than 503 and non-JSON answers (e.g. from a proxy): httpx's transport seam
-    stands in for the service, which by contract never answers them."""
+    """Answers in shapes the service never gives (e.g. from a proxy: a 502 in HTML, a 200 that
+    is not JSON, a 500 in FastAPI's plain {"detail": "..."}): httpx's transport seam stands in."""
     def proxy(request: httpx.Request) -> httpx.Response:
         if request.url.path == "/plan":
             return httpx.Response(502, text="<html>Bad Gateway</html>")

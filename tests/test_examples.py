@@ -33,13 +33,19 @@ def test_example_runs(script: Path, tmp_path):
     done = run([sys.executable, str(script)], cwd=tmp_path)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     out = done.stdout
-    if script.name.startswith("01_"):
-        assert re.search(r"SUCCESS: \d+/25 valid", out) and "best:" in out and "t =" in out
+    if script.name.startswith("01_"):  # the fallback may add trajectories to the 25 sampled
+        counts = re.search(r"SUCCESS: (\d+)/(\d+) valid", out)
+        assert counts and 1 <= int(counts[1]) <= int(counts[2]) and int(counts[2]) >= 25, out
+        assert "best:" in out and "t =" in out
     elif script.name.startswith("02_"):
         assert re.search(r"SUCCESS with point_mass_2d-dense2d: \d+/16 valid", out)
         assert len(re.findall(r"^\s+#\s*\d+ ", out, flags=re.M)) == 16
     elif script.name.startswith("03_"):
-        assert "FlowMP (recommended)" in out and "bent_lines" in out and "OMPL RRT-Connect" in out
+        valid = dict(re.findall(r"^(FlowMP \(recommended\)|bent_lines)\s+(\d+)/25 valid", out, flags=re.M))
+        assert set(valid) == {"FlowMP (recommended)", "bent_lines"}, out
+        assert all(0 <= int(n) <= 25 for n in valid.values()), valid
+        rrt = re.search(r"^OMPL RRT-Connect\s+a path of (\d+) vertices, (\d+\.\d+) m long", out, flags=re.M)
+        assert rrt and int(rrt[1]) >= 2 and float(rrt[2]) > 0, out
 
 
 @pytest.mark.parametrize("request_file", sorted((EXAMPLES / "requests").glob("*.json")), ids=lambda p: p.stem)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from flowmp.models.baselines.ompl_rrt import StateChecker, path_length, plan_rrt_connect, resample_path
+from flowmp.models.baselines.ompl_rrt import StateChecker, path_length, resample_path
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.experts import ContextResult, ExpertSet, default_config, generate_dataset, solve_context, summary
 from flowmp.models.experts.cost import CappedField
@@ -225,7 +225,9 @@ def test_rrt_connect_solves_maze_between_far_cells():
     scene = load_scene("maze2d")
     start, goal = np.array([-0.875, -0.875]), np.array([0.875, 0.875])
     t0 = time.perf_counter()
-    path = plan_rrt_connect(ROBOT_2D, scene, start, goal, time_limit=5.0, seed=1)
+    # in a forked child like every RRT-Connect of the suite: one in-process run would leave this
+    # process's OMPL stream drawn, and forked runs after it could not honour their seeds
+    path = plan_rrt_isolated(ROBOT_2D, scene.obstacles, start, goal, 5.0, 1)
     assert time.perf_counter() - t0 < 8.0
     assert path is not None and path.shape[1] == 2
     np.testing.assert_array_equal(path[0], start)
@@ -238,7 +240,7 @@ def test_rrt_connect_solves_maze_between_far_cells():
 def test_rrt_rejects_invalid_start():
     scene = load_scene("maze2d")
     inside_wall = np.array([-0.75, -0.875])
-    assert plan_rrt_connect(ROBOT_2D, scene, inside_wall, np.array([0.875, 0.875]), time_limit=0.2) is None
+    assert plan_rrt_isolated(ROBOT_2D, scene.obstacles, inside_wall, np.array([0.875, 0.875]), 0.2, 1) is None
 
 
 def test_resample_path_by_arc_length():

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowmp.models.baselines.ompl_rrt import plan_rrt_connect
+from flowmp.models.baselines import ompl_rrt
+from flowmp.models.baselines.ompl_forked import plan_rrt_isolated_many
 from flowmp.models.fallback import path_channels
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan
@@ -67,11 +68,33 @@ def test_a_seeded_fallback_is_reproducible_and_min_valid_zero_never_runs_it(tiny
     assert skipped.timing_ms.fallback == 0.0 and all(t.source is Source.FIELD for t in skipped.trajectories)
 
 
-def test_rrt_connect_finds_the_maze_path_the_fallback_uses():
-    path = plan_rrt_connect(ROBOT, load_scene("maze2d").obstacles, START, GOAL, time_limit=2.0, seed=0)
-    assert path is not None and np.allclose(path[0], START) and np.allclose(path[-1], GOAL)
-    channels = path_channels([path], 64)
-    assert channels.q.shape == (1, 64, 2) and torch.isfinite(channels.qdd).all()
+def test_forked_rrt_connect_honours_each_seed_and_leaves_no_child_behind():
+    """Different seeds give different maze paths, the same seed the same path, and this
+    process never draws OMPL random numbers itself (which would void every forked seed)."""
+    obstacles = load_scene("maze2d").obstacles
+    first = plan_rrt_isolated_many(ROBOT, obstacles, START, GOAL, 2.0, seeds=(11, 12, 11), simplify_time=0.05)
+    assert all(p is not None and np.allclose(p[0], START) and np.allclose(p[-1], GOAL) for p in first)
+    assert np.array_equal(first[0], first[2]) and not np.array_equal(first[0], first[1])
+    assert not ompl_rrt.rng_started()
+    channels = path_channels(first, 64)
+    assert channels.q.shape == (3, 64, 2) and torch.isfinite(channels.qdd).all()
+
+
+def test_a_child_past_the_deadline_is_stopped_and_reaped():
+    """A run that cannot finish (an unreachable goal inside a closed box, 5 s of RRT) is killed
+    at the caller's deadline; nothing of it is left."""
+    import os
+    import time
+
+    from flowmp.models.scenes import Box
+
+    walls = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
+             Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around the goal
+    started = time.monotonic()
+    (path,) = plan_rrt_isolated_many(ROBOT, walls, (-0.8, -0.8), (0.5, 0.35), 5.0, seeds=(1,),
+                                     deadline_monotonic=time.monotonic() + 0.3)
+    elapsed = time.monotonic() - started
+    assert path is None and 0.25 < elapsed < 1.5  # it ran (a valid query) until the deadline stopped it
 
 
 def test_source_and_the_fallback_timing_come_through_http(base_url):

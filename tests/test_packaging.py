@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import sysconfig
@@ -81,16 +82,19 @@ def test_plain_install_plans_and_serves_without_the_checkout(wheel, tmp_path):
     where = subprocess.run([str(bin_dir / "python"), "-c", "import flowmp.models.planner as p; print(p.__file__)"],
                            cwd=work, env=env, check=True, capture_output=True, text=True).stdout.strip()
     assert str(ROOT) not in where and "site-packages" in where
+    body = {"robot": "point_mass_2d", "scene": "simple2d", "start": [-0.8, -0.8], "goal": [0.8, 0.7],
+            "num_trajectories": 8, "seed": 0}
     request = work / "request.json"
-    request.write_text(json.dumps({"robot": "point_mass_2d", "scene": "simple2d", "start": [-0.8, -0.8],
-                                   "goal": [0.8, 0.7], "num_trajectories": 8, "seed": 0}))
+    request.write_text(json.dumps(body))
     planned = subprocess.run([str(bin_dir / "flowmp"), "plan", str(request)], cwd=work, env=env,
                              capture_output=True, text=True, timeout=300)
     assert planned.returncode == 0, planned.stderr[-2000:]
     answer = json.loads(planned.stdout)
     assert answer["status"] == "SUCCESS" and answer["model"]["id"] == "point_mass_2d-simple2d"
 
-    port = 18000 + os.getpid() % 1000
+    with socket.socket() as s:  # a port the OS says is free now (the server binds it itself)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     server = subprocess.Popen([str(bin_dir / "flowmp"), "serve", "--port", str(port), "--log-level", "warning"],
                               cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -106,6 +110,11 @@ def test_plain_install_plans_and_serves_without_the_checkout(wheel, tmp_path):
             time.sleep(0.2)
         assert health is not None and health["ready"], f"server never ready: {health}"
         assert "point_mass_2d-maze2d" in health["models"]
+        served = httpx.post(f"http://127.0.0.1:{port}/plan", json=body, timeout=120)
+        assert served.status_code == 200, served.text
+        answer = served.json()
+        assert answer["status"] == "SUCCESS" and answer["model"]["id"] == "point_mass_2d-simple2d"
+        assert answer["num_valid"] >= 1 and answer["trajectories"][0]["valid"]
     finally:
         server.terminate()
         server.wait(timeout=30)

@@ -10,7 +10,7 @@ from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.finish import FinishInputs, finish, sanitise
 from flowmp.models.planner import plan
 from flowmp.models.polish import PolishConfig
-from flowmp.models.requests import Limits, PlanRequest, PlanStatus, ReturnMode
+from flowmp.models.requests import FallbackMode, Limits, PlanRequest, PlanStatus, ReturnMode
 from flowmp.models.resolve import PlanInputError, resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
@@ -62,7 +62,8 @@ def test_return_modes_and_exact_endpoints(tiny_model):
 
 
 def test_requested_length_and_duration(tiny_model):
-    result = plan(tiny_model, request(length=200, duration=12.0, return_mode=ReturnMode.ALL))
+    result = plan(tiny_model, request(length=200, duration=12.0, return_mode=ReturnMode.ALL,
+                                      fallback=FallbackMode.NEVER))
     assert all(t.q.shape == (200, 2) and t.duration == 12.0 for t in result.trajectories)
 
 

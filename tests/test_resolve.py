@@ -107,7 +107,8 @@ def test_a_scene_is_read_once(monkeypatch, tiny_model):
     scenes._read_scene.cache_clear()
     try:
         for _ in range(3):
-            plan_resolved(resolve_request(request(scene="dense2d", steps=1, polish_iterations=0), tiny_model))
+            plan_resolved(resolve_request(request(scene="dense2d", steps=1, polish_iterations=0,
+                                                  fallback=FallbackMode.NEVER), tiny_model))
     finally:
         scenes._read_scene.cache_clear()
     assert reads == ["dense2d"]
@@ -124,3 +125,12 @@ def test_the_planner_runs_the_resolved_request_as_it_is(tiny_model):
     assert timing.sampling + timing.polish + timing.verification <= timing.total
     blocked = plan_resolved(replace(resolved, obstacles=(Sphere((-0.8, -0.8), 0.05),)))
     assert blocked.status is PlanStatus.START_IN_COLLISION and blocked.timing_ms.sampling == 0.0
+
+
+@pytest.mark.parametrize("field,value", [("num_trajectories", 0), ("length", 1), ("steps", 0),
+                                         ("polish_iterations", -1), ("min_valid", -5), ("duration", -1.0),
+                                         ("timeout_s", 0.0), ("duration", float("nan"))])
+def test_in_process_requests_get_the_ranges_of_the_wire(tiny_model, field, value):
+    with pytest.raises(PlanInputError) as raised:
+        resolve_request(request(**{field: value}), tiny_model)
+    assert raised.value.field == field

@@ -1,5 +1,5 @@
 """The HTTP service against a real uvicorn server (conftest): the contract of ARCHITECTURE.md §7, every
-returned trajectory re-checked here, errors with field and reason, no 5xx for any input."""
+returned trajectory re-checked here, errors with field and reason, no 5xx for any input (a 500 only for a failure of the service)."""
 from __future__ import annotations
 
 import asyncio
@@ -132,7 +132,7 @@ def test_timing_reports_each_stage_once(http):
     assert timing["sampling"] > 0 and timing["polish"] > 0 and timing["verification"] > 0
     assert timing["sampling"] + timing["polish"] + timing["verification"] <= timing["total"]
     metrics = http.get("/metrics").text
-    for stage in ("sampling", "polish", "verification", "total"):
+    for stage in ("sampling", "polish", "verification", "fallback", "total"):
         assert f'flowmp_plan_stage_milliseconds_total{{stage="{stage}"}}' in metrics
 
 
@@ -295,7 +295,8 @@ def test_bad_input_names_field_and_reason(http, change, status, field):
     {"seed": 2**64 - 1, "num_trajectories": 1, "length": 8, "steps": 1, "polish_iterations": 0},
 ])
 def test_legal_extremes_never_5xx(http, change):
-    response = post(http, {k: v for k, v in {**BODY, **change}.items() if v is not None})
+    body = {**BODY, "fallback": "never", **change}  # the field alone: most extremes leave nothing valid
+    response = post(http, {k: v for k, v in body.items() if v is not None})
     assert response.status_code < 500, response.text
     if response.status_code == 200:
         assert response.json()["status"] in {s.value for s in PlanStatus}
@@ -351,7 +352,8 @@ def test_still_healthy_after_bad_inputs(http):
 _WEIRD = [None, True, False, 0, 1, -1, 2, 7, 8, 255, 256, 257, 1024, 2**31, 2**64, 10**30, 0.0, -0.0, 1e-300,
           1e300, -1e300, 0.5, 1.0, "", "x", "rk4", "all", "sphere", [], [0.0], [0.0, 0.0], [0.0, 0.0, 0.0], [[0.0]],
           {}, {"type": "sphere"}, {"collision": 1.0}, {"velocity_scale": 0.5}, ["a", "b"], [None, None]]
-_FUZZ_BASE = {**BODY, "num_trajectories": 2, "steps": 2, "polish_iterations": 0, "length": 16, "timeout_s": 2.0}
+_FUZZ_BASE = {**BODY, "num_trajectories": 2, "steps": 2, "polish_iterations": 0, "length": 16, "timeout_s": 2.0,
+              "fallback": "never"}  # the field alone (fast); "fallback" is fuzzed like every other field
 _FIELDS = list(_FUZZ_BASE) + ["obstacles", "model", "solver", "guidance", "limits", "duration", "return", "extra"]
 
 
@@ -398,6 +400,48 @@ def test_fuzz_never_5xx(http):
         assert response.headers["content-type"].startswith("application/json")
         statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
     assert statuses.get(422, 0) > 50 and http.get("/health").json()["status"] == "ok"
+
+
+# --- failures of the service ------------------------------------------------------------
+
+def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints, monkeypatch):
+    """An untyped exception from the planner, or one escaping the app, is the service's fault:
+    500 with the request id in the body (never a 4xx or 503), and the client's ServerError;
+    running out of memory stays a 503 with Retry-After."""
+    import flowmp.service.routers.deps as deps
+    import flowmp.service.routers.plan as plan_router
+    from flowmp_client import FlowMPClient, ServerError, ServiceUnavailableError
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug in the planner")
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError
+
+    body = {**BODY, "fallback": "never"}
+    with run_server(tiny_settings(tiny_checkpoints, warmup=False)) as running:
+        with httpx.Client(base_url=running.base_url, timeout=30.0) as http, FlowMPClient(running.base_url) as client:
+            for where, name in ((deps, "plan_resolved"), (plan_router, "resolve_request")):  # in the pool; escaping
+                with monkeypatch.context() as patch:
+                    patch.setattr(where, name, broken)
+                    response = http.post("/plan", json=body, headers={"x-request-id": f"bug-{name}"})
+                    assert response.status_code == 500, response.text
+                    assert response.json() == {"detail": [{
+                        "field": None, "reason": f"internal error, logged as request bug-{name}; please report it",
+                        "type": "internal"}], "request_id": f"bug-{name}"}
+                    assert response.headers["x-request-id"] == f"bug-{name}"
+                    with pytest.raises(ServerError) as info:
+                        client.plan(**{k: v for k, v in body.items() if k != "return"})
+                    err = info.value
+                    assert err.status_code == 500 and not isinstance(err, ServiceUnavailableError)
+                    assert err.request_id and err.request_id in err.reason and err.details[0]["type"] == "internal"
+            with monkeypatch.context() as patch:
+                patch.setattr(deps, "plan_resolved", out_of_memory)
+                response = http.post("/plan", json=body)
+                assert response.status_code == 503 and response.headers["retry-after"] == "1"
+                assert response.json()["detail"][0]["type"] == "out_of_memory"
+            assert http.post("/plan", json=body).status_code == 200  # the service itself still serves
+            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 4' in http.get("/metrics").text
 
 
 # --- start-up states -------------------------------------------------------------------

@@ -98,7 +98,7 @@ def transport_errors() -> Iterator[None]:
 
 
 _BY_STATUS: dict[int, type[APIError]] = {400: RejectedError, 422: RejectedError, 404: NotFoundError,
-                                         413: PayloadTooLargeError, 503: ServiceUnavailableError}
+                                         413: PayloadTooLargeError, 500: ServerError, 503: ServiceUnavailableError}
 
 
 def error_for(response: httpx.Response) -> APIError:

@@ -12,7 +12,8 @@
         │                           "obstacles[0].radius"), .reason says why
         ├── NotFoundError           404: unknown robot, scene or model (.field says which)
         ├── PayloadTooLargeError    413: request body over the service's limit
-        └── ServerError             5xx
+        └── ServerError             500 (and other 5xx): the service itself failed; quote
+            │                       .request_id when reporting it (the service logged it)
             └── ServiceUnavailableError   503: models still loading, or out of memory
 
 A plan that runs but finds no valid trajectory is not an exception: `PlanResult.status`
@@ -80,7 +81,7 @@ class PayloadTooLargeError(APIError):
 
 
 class ServerError(APIError):
-    """5xx: the service failed."""
+    """500 (and other 5xx): the service failed; `.request_id` names its log entry."""
 
 
 class ServiceUnavailableError(ServerError):

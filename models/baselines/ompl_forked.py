@@ -1,20 +1,27 @@
 """OMPL RRT-Connect in forked children, so that OMPL's process-global RNG is seeded for each
-call alone (it ignores a seed once the process has drawn random numbers): the expert
+call alone (it ignores a seed once a process has drawn random numbers): the expert
 generator's RRT seeds and the planner's fallback stage both plan this way, so a seeded call
-gives the same path whatever ran before it in the process.
+gives the same path whatever ran before it, as long as the forking process itself never draws
+OMPL random numbers (a child inherits its parent's RNG; `plan_rrt_isolated_many` warns once
+when the parent already has, and seeds are then not honoured).
 
-Each child writes its path (K, d) float64 to a pipe as .npy bytes (never a pickle), nothing
-when it found none, and leaves with os._exit (no exit handlers of the parent run twice).
-Children that outlive their time limit plus `GRACE_S` are killed: nothing waits on OMPL
-past the caller's deadline.
+Each child closes every inherited file descriptor but its own pipe (the server's sockets and
+other threads' pipes stay out of it), writes its path (K, d) float64 as .npy bytes (never a
+pickle), nothing when it found none, and leaves with os._exit (no exit handlers run twice).
+Children still running at the caller's deadline, or at their time limit plus `GRACE_S`, are
+killed and reaped; a child that failed is logged. At most `MAX_CHILDREN` plan at once in the
+process (one per core), whatever the number of threads asking.
 """
 from __future__ import annotations
 
 import io
+import logging
 import os
-import select
+import selectors
 import signal
+import threading
 import time
+import warnings
 from typing import Sequence
 
 import numpy as np
@@ -24,7 +31,12 @@ from ..scenes import Obstacle
 
 __all__ = ["plan_rrt_isolated", "plan_rrt_isolated_many", "array_to_bytes", "array_from_bytes"]
 
+log = logging.getLogger("flowmp.fallback")
+
 GRACE_S = 0.5  # beyond its own time limit: simplification and the write back
+MAX_CHILDREN = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+_slots = threading.BoundedSemaphore(MAX_CHILDREN)
+_warned_rng = False
 
 
 def array_to_bytes(array: np.ndarray) -> bytes:
@@ -39,48 +51,118 @@ def array_from_bytes(data: bytes) -> np.ndarray:
 
 
 def plan_rrt_isolated(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float, seed: int,
-                      resolution: float = 0.002) -> np.ndarray | None:
+                      resolution: float | None = None) -> np.ndarray | None:
     """plan_rrt_connect in a forked child, seeded with `seed` for this call alone."""
     return plan_rrt_isolated_many(robot, obstacles, start, goal, time_limit, (seed,), resolution)[0]
 
 
 def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float,
-                           seeds: Sequence[int], resolution: float = 0.002,
-                           margins: Sequence[float] | None = None,
-                           settle_s: float | None = None) -> list[np.ndarray | None]:
-    """One RRT-Connect per seed, each in its own forked child, all running at once; the
-    paths (or None) in the order of `seeds`. `margins` (one per seed) is the clearance each
-    run demands beyond the robot's radius (default: ompl_rrt.DEFAULT_MARGIN). With
-    `settle_s`, the others get at most that long once a first path is in (then they are
-    stopped): one path now beats two later."""
+                           seeds: Sequence[int], resolution: float | None = None,
+                           margins: Sequence[float] | None = None, settle_s: float | None = None,
+                           deadline_monotonic: float | None = None,
+                           simplify_time: float = 0.0) -> list[np.ndarray | None]:
+    """One RRT-Connect per seed, each in its own forked child, all running at once (up to
+    MAX_CHILDREN); the paths (or None) in the order of `seeds`.
+
+    margins: one per seed, the clearance each run demands beyond the robot's radius (default
+    ompl_rrt.DEFAULT_MARGIN). settle_s: once a first path is in, the others get at most that
+    long (faster, but which runs finish first is then a matter of timing, not of the seed).
+    deadline_monotonic: no child outlives it (time.monotonic clock). simplify_time: OMPL's
+    simplification budget per path (0: until it converges)."""
     from . import ompl_rrt
 
+    resolution = ompl_rrt.DEFAULT_RESOLUTION if resolution is None else resolution
     margins = list(margins) if margins is not None else [ompl_rrt.DEFAULT_MARGIN] * len(seeds)
     if len(margins) != len(seeds):
         raise ValueError(f"{len(seeds)} seeds but {len(margins)} margins")
+    plan = lambda seed, margin: ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit,
+                                                          seed=seed, resolution=resolution, margin=margin,
+                                                          simplify_time=simplify_time)
     if not hasattr(os, "fork"):  # no fork (Windows): in-process, seeded only on a first call
-        return [ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
-                                          resolution=resolution, margin=margin) for seed, margin in zip(seeds, margins)]
-    children: dict[int, tuple[int, int]] = {}  # read fd -> (index, pid)
-    for index, (seed, margin) in enumerate(zip(seeds, margins)):
-        read_fd, write_fd = os.pipe()
-        pid = os.fork()
-        if pid == 0:  # child: plan, send the path, leave without running any exit handlers
-            code = 0
+        return [plan(seed, margin) for seed, margin in zip(seeds, margins)]
+    _warn_if_rng_started(ompl_rrt)
+    give_up_at = time.monotonic() + time_limit + GRACE_S
+    if deadline_monotonic is not None:
+        give_up_at = min(give_up_at, deadline_monotonic)
+    paths: list[np.ndarray | None] = [None] * len(seeds)
+    for first in range(0, len(seeds), MAX_CHILDREN):  # in batches of at most MAX_CHILDREN
+        batch = list(range(first, min(first + MAX_CHILDREN, len(seeds))))
+        with _Slots(len(batch)):
+            children = _fork_children([(seeds[i], margins[i]) for i in batch], plan)
+            for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s)):
+                paths[index] = path
+    return paths
+
+
+def _warn_if_rng_started(ompl_rrt) -> None:
+    global _warned_rng
+    if ompl_rrt.rng_started() and not _warned_rng:
+        _warned_rng = True
+        warnings.warn("this process has drawn OMPL random numbers itself: forked RRT-Connect runs inherit that "
+                      "stream, and their seeds are not honoured", RuntimeWarning, stacklevel=3)
+
+
+class _Slots:
+    """Acquire `count` child slots (in order, one at a time, so two callers cannot deadlock
+    holding part each: a caller holds at most its own batch, and batches never exceed the
+    pool)."""
+
+    _lock = threading.Lock()
+
+    def __init__(self, count: int):
+        self.count = count
+
+    def __enter__(self):
+        with self._lock:  # all-or-nothing for one caller at a time
+            for _ in range(self.count):
+                _slots.acquire()
+        return self
+
+    def __exit__(self, *exc):
+        for _ in range(self.count):
+            _slots.release()
+
+
+def _fork_children(jobs: list[tuple[int, float]], plan) -> dict[int, tuple[int, int]]:
+    """Fork one child per (seed, margin); read fd -> (index, pid). On a failure to fork,
+    the children already started are killed and reaped before the error propagates."""
+    children: dict[int, tuple[int, int]] = {}
+    try:
+        for index, (seed, margin) in enumerate(jobs):
+            read_fd, write_fd = os.pipe()
             try:
+                pid = os.fork()
+            except BaseException:
                 os.close(read_fd)
-                path = ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit, seed=seed,
-                                                 resolution=resolution, margin=margin)
-                with os.fdopen(write_fd, "wb") as fh:
-                    if path is not None:
-                        fh.write(array_to_bytes(np.asarray(path, dtype=np.float64)))
-            except BaseException:  # noqa: BLE001 - the parent sees an empty answer
-                code = 1
-            finally:
-                os._exit(code)
-        os.close(write_fd)
-        children[read_fd] = (index, pid)
-    return _collect(children, len(seeds), time.monotonic() + time_limit + GRACE_S, settle_s)
+                os.close(write_fd)
+                raise
+            if pid == 0:
+                _child(read_fd, write_fd, lambda: plan(seed, margin))
+            os.close(write_fd)
+            children[read_fd] = (index, pid)
+    except BaseException:
+        _stop(children, set(children))
+        raise
+    return children
+
+
+def _child(read_fd: int, write_fd: int, plan) -> None:
+    """In the child: keep only the pipe's write end, plan, send, leave at once."""
+    code = 0
+    try:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.close(read_fd)
+        os.closerange(3, write_fd)
+        os.closerange(write_fd + 1, os.sysconf("SC_OPEN_MAX") if hasattr(os, "sysconf") else 4096)
+        path = plan()
+        with os.fdopen(write_fd, "wb") as fh:
+            if path is not None:
+                fh.write(array_to_bytes(np.asarray(path, dtype=np.float64)))
+    except BaseException:  # noqa: BLE001 - reported to the parent by the exit code
+        code = 1
+    finally:
+        os._exit(code)
 
 
 def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float,
@@ -88,29 +170,45 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
     paths: list[np.ndarray | None] = [None] * count
     chunks: dict[int, list[bytes]] = {fd: [] for fd in children}
     open_fds = set(children)
+    selector = selectors.DefaultSelector()  # not select.select: server fds may pass 1024
+    for fd in children:
+        selector.register(fd, selectors.EVENT_READ)
     try:
         while open_fds:
             wait = give_up_at - time.monotonic()
             if wait <= 0:
                 break
-            ready, _, _ = select.select(list(open_fds), [], [], wait)
-            for fd in ready:
+            for key, _ in selector.select(wait):
+                fd = key.fd
                 data = os.read(fd, 1 << 16)
                 if data:
                     chunks[fd].append(data)
-                else:  # the child closed its end: its answer is complete
-                    open_fds.discard(fd)
-                    if chunks[fd]:
+                    continue
+                open_fds.discard(fd)  # the child closed its end: its answer is complete
+                selector.unregister(fd)
+                if chunks[fd]:
+                    try:
                         paths[children[fd][0]] = array_from_bytes(b"".join(chunks[fd])).astype(np.float64, copy=False)
-                        if settle_s is not None:
-                            give_up_at = min(give_up_at, time.monotonic() + settle_s)
+                    except ValueError:
+                        log.error("RRT-Connect child %d sent an unreadable path", children[fd][1])
+                        continue
+                    if settle_s is not None:
+                        give_up_at = min(give_up_at, time.monotonic() + settle_s)
     finally:
-        for fd, (_, pid) in children.items():
-            if fd in open_fds:  # late: stop it rather than wait past the deadline
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-            os.close(fd)
-            os.waitpid(pid, 0)
+        selector.close()
+        _stop(children, open_fds)
     return paths
+
+
+def _stop(children: dict[int, tuple[int, int]], still_open: set[int]) -> None:
+    """Kill the children still running, close every read end, reap them all (no zombies)."""
+    for fd, (_, pid) in children.items():
+        if fd in still_open:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        os.close(fd)
+        _, status = os.waitpid(pid, 0)
+        if fd not in still_open and status != 0:
+            log.warning("RRT-Connect child %d ended with status %d", pid, status)

@@ -29,12 +29,15 @@ class ServiceNotReady(RuntimeError):
 
 
 class PlanFailed(RuntimeError):
-    """The planner raised something other than a typed input error. `status_code` is 422 for a
-    request the planner could not handle and 503 when the machine ran out of memory."""
+    """The planner raised something other than a typed input error (already logged with its
+    traceback). `status_code` is 503 (with Retry-After) when the machine ran out of memory and
+    500 for anything else: a failure of the service, never relabelled as the client's fault.
+    `kind` is the answer's detail type ("out_of_memory", "internal")."""
 
-    def __init__(self, message: str, status_code: int):
+    def __init__(self, message: str, status_code: int, kind: str):
         super().__init__(message)
         self.status_code = status_code
+        self.kind = kind
 
 
 @dataclass

@@ -1,6 +1,8 @@
 """POST /plan: pick the model, resolve the request against it (the one validation, answering
 422 / 404 before anything is queued), run the planner on the bounded pool, map the result.
-Every failure is a typed exception that the app's handlers turn into its 4xx/503 answer."""
+Bad input is a typed exception that the app's handlers turn into its 4xx answer; running out of
+memory answers 503, and any other exception from the planner is a failure of the service: logged
+with its traceback and answered 500 with the request id (ARCHITECTURE.md §7)."""
 from __future__ import annotations
 
 import asyncio
@@ -16,8 +18,9 @@ from flowmp.models.resolve import PlanInputError, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
-from ..schemas import ErrorResponse, PlanRequestIn, PlanResponse, plan_response, timed_out_result, to_plan_request
-from .deps import PlanFailed, RequestId, State
+from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_response,
+                       timed_out_result, to_plan_request)
+from .deps import PlanFailed, RequestId, ServiceNotReady, State
 
 log = logging.getLogger("flowmp.service")
 router = APIRouter(tags=["plan"])
@@ -26,7 +29,8 @@ _ERRORS = {
     404: {"model": ErrorResponse, "description": "unknown robot, scene or model"},
     413: {"model": ErrorResponse, "description": "request body too large"},
     422: {"model": ErrorResponse, "description": "malformed input: the field and the reason"},
-    503: {"model": ErrorResponse, "description": "the service is not ready"},
+    500: {"model": ErrorResponse, "description": "a failure of the service, logged under the answer's request_id"},
+    503: {"model": ErrorResponse, "description": "the service is not ready or ran out of memory (Retry-After)"},
 }
 
 
@@ -41,15 +45,16 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
         result = await state.run_plan(resolved, body.timeout_s)
     except asyncio.TimeoutError:
         result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
-    except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError):
-        raise  # typed: the app's handlers answer 422 / 404
+    except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError,
+            ServiceNotReady):
+        raise  # typed: the app's handlers answer 422 / 404 / 503
     except (MemoryError, torch.cuda.OutOfMemoryError) as exc:
         log.exception("request %s: out of memory", request_id)
         raise PlanFailed(f"out of memory while planning ({type(exc).__name__}); retry with fewer or shorter "
-                         "trajectories", 503) from exc
-    except Exception as exc:
+                         "trajectories", 503, "out_of_memory") from exc
+    except Exception as exc:  # not the request's fault: a 500 that names the logged request
         log.exception("request %s: the planner failed", request_id)
-        raise PlanFailed(f"the planner could not handle this request ({type(exc).__name__}: {exc})", 422) from exc
+        raise PlanFailed(internal_error_item(request_id)["reason"], 500, "internal") from exc
     state.metrics.observe_plan(result.status.value, result.timing_ms)
     response = plan_response(result, request_id)
     return Response(response.model_dump_json(), media_type="application/json")
