@@ -235,8 +235,8 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)
             rows.extend(new)
-            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries)
-    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries)
+            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes)
+    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes)
     _flow_figures(out_dir, registry, [v[1] for v in variants if v[0] == "point_mass_2d"], seed)
     print((out_dir / "RESULTS.md").read_text())
     return 0
@@ -263,8 +263,10 @@ def _merge_previous(out_dir: Path, rows: list[Row]) -> list[Row]:
 
 
 def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float,
-           paper_queries: int | None = None):
+           paper_queries: int | None = None, scenes: list[str] | None = None):
+    measured = sorted({r.scene for r in rows})
     rows = _merge_previous(out_dir, rows)
+    kept = sorted({r.scene for r in rows} - set(measured))
     fields = list(Row.__dataclass_fields__)
     with open(out_dir / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
@@ -272,10 +274,12 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
         for r in rows:
             w.writerow({k: getattr(r, k) for k in fields})
     command = ("flowmp bench" + (" --quick" if quick else "") + (f" --queries {n}" if n not in (10, 100) else "")
-               + (f" --paper-queries {paper_queries}" if paper_queries and paper_queries < n else ""))
+               + (f" --paper-queries {paper_queries}" if paper_queries and paper_queries < n else "")
+               + (f" --scenes {' '.join(scenes)}" if scenes else ""))
     lines = ["# Benchmark results", "",
              f"Machine: {machine_description()}, no GPU. Command: `{command}` (seed {seed}). "
-             f"Wall time of the run: {elapsed / 60:.1f} min.", "",
+             f"Wall time of the run: {elapsed / 60:.1f} min."
+             + (f" The rows of {', '.join(kept)} are kept from the previous run (results.csv)." if kept else ""), "",
              f"{n} start/goal queries per scene, drawn with a fixed seed from free space (at least 1.0 apart), "
              f"never the training seed; {BATCH} trajectories of {LENGTH} waypoints per query. FlowMP rows go "
              "through the HTTP service (latency = client wall time per request); the control and OMPL run "

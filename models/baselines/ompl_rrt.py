@@ -57,6 +57,7 @@ class StateChecker:
         self.centers = np.array([c for c, _, _ in forms], dtype=np.float64).reshape(-1, self.dim)
         self.half = np.array([h for _, h, _ in forms], dtype=np.float64).reshape(-1, self.dim)
         self.radii = np.array([r for _, _, r in forms], dtype=np.float64)
+        self._rounded = bool(np.any(self.radii))  # all boxes (a maze): skip the radius arithmetic
         self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
@@ -82,13 +83,15 @@ class StateChecker:
         thr = self.threshold
         q = np.abs(np.array(p) - self.centers)
         q -= self.half
-        bound = q.max(axis=1) - self.radii
+        q_max = q.max(axis=1)
+        bound = q_max - self.radii if self._rounded else q_max
         if bound.min() > thr:
             return True
         near = bound <= thr
-        qn = q[near]
-        outside = np.maximum(qn, 0.0)
-        dist = np.sqrt(np.einsum("ij,ij->i", outside, outside)) + np.minimum(qn.max(axis=1), 0.0) - self.radii[near]
+        outside = np.maximum(q[near], 0.0)
+        dist = np.sqrt(np.einsum("ij,ij->i", outside, outside)) + np.minimum(q_max[near], 0.0)
+        if self._rounded:
+            dist -= self.radii[near]
         return bool(dist.min() > thr)
 
     def __call__(self, state) -> bool:
