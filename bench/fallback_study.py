@@ -31,10 +31,11 @@ from .service_benchmark import rms_jerk
 
 DEFAULT = FallbackSettings()
 VARIANTS = {
-    "paths, 64 waypoints / 32 control points": replace(DEFAULT, path_horizon=64, path_control_points=32),
-    f"paths, {DEFAULT.path_horizon} / {DEFAULT.path_control_points} (default)": DEFAULT,
+    "paths, 64 waypoints / 32 control points, polish 2 cm":
+        replace(DEFAULT, path_horizon=64, path_control_points=32, polish_margins=(0.02,)),
+    "paths, 128 / 64, polish 2 cm": replace(DEFAULT, polish_margins=(0.02,)),
+    "paths, 128 / 64, polish 2 cm and 5 mm (default)": DEFAULT,
     "default + 3 field redraws per path (t0 0.6)": replace(DEFAULT, refine_copies=3),
-    "default, others stopped 50 ms after a first path": replace(DEFAULT, settle_s=0.05),
 }
 
 

@@ -53,6 +53,11 @@ class FallbackSettings:
     settle_s: float | None = None
     path_horizon: int = 128
     path_control_points: int = 64
+    # each path is polished once per clearance goal (ARCHITECTURE.md §5, step 1): the field's 2 cm
+    # keeps paths off the walls, 5 mm lets a path settle in a gap only just wider than the robot
+    # (measured: 9 of the 12 maze2d + extra queries the default left unanswered, against 3)
+    polish_margins: tuple[float, ...] = (0.02, 0.005)
+    polish_iterations: int = 60  # at least; the request's when it asks for more
     refine_copies: int = 0
     refine_t0: float = 0.6
     simplify_time_s: float = 0.1  # OMPL's shortcutting per path: bounded, so the deadline holds
@@ -127,8 +132,12 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         if not new:
             continue
         paths.extend(new)
-        path_inputs = replace(finish_inputs, fit=fit_for_horizon(settings.path_horizon, settings.path_control_points))
-        batches = [(finish(path_channels(new, settings.path_horizon), path_inputs)[0], False)]
+        fit = fit_for_horizon(settings.path_horizon, settings.path_control_points)
+        channels = path_channels(new, settings.path_horizon)
+        iterations = max(settings.polish_iterations, finish_inputs.polish.iterations)
+        batches = [(finish(channels, replace(finish_inputs, fit=fit, polish=replace(
+            finish_inputs.polish, iterations=iterations, margin=margin)))[0], False)
+                   for margin in settings.polish_margins]
         if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
             redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
                                seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
