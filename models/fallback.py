@@ -60,7 +60,9 @@ class FallbackSettings:
     polish_iterations: int = 60  # at least; the request's when it asks for more
     refine_copies: int = 0
     refine_t0: float = 0.6
-    simplify_time_s: float = 0.1  # OMPL's shortcutting per path: bounded, so the deadline holds
+    # OMPL's shortcutting per path, until it converges (0): a wall-clock bound would make a seeded
+    # path depend on the machine's load; the deadline still holds, children are killed at it
+    simplify_time_s: float = 0.0
     finish_reserve_s: float = 0.1  # kept for the finish of the paths (measured: 15-70 ms)
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
@@ -124,6 +126,8 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
         deadline = None if request.deadline is None else (
             time.monotonic() + request.deadline - time.perf_counter() - settings.finish_reserve_s)
+        if request.deadline is not None and budget < settings.time_limit_s:
+            budget = max(settings.min_time_s, 0.8 * budget)  # the deadline binds: leave the child time to simplify
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
                                                   seeds, margins=margins, settle_s=settings.settle_s,
                                                   deadline_monotonic=deadline,
@@ -134,7 +138,8 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         paths.extend(new)
         fit = fit_for_horizon(settings.path_horizon, settings.path_control_points)
         channels = path_channels(new, settings.path_horizon)
-        iterations = max(settings.polish_iterations, finish_inputs.polish.iterations)
+        # at least the fallback's own polish, unless the request turned polish off (0)
+        iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
         batches = [(finish(channels, replace(finish_inputs, fit=fit, polish=replace(
             finish_inputs.polish, iterations=iterations, margin=margin)))[0], False)
                    for margin in settings.polish_margins]
@@ -142,11 +147,14 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
             redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
                                seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
             batches.append((finish(redraws, finish_inputs)[0], True))
+        answered_paths = set()  # a path counts once towards min_valid, however many finishes made it valid
         for batch, is_redraw in batches:
             batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
             verified.append(batch)
             redrawn.append(np.full(len(batch.trajectories), is_redraw))
-            found += sum(t.valid for t in batch.trajectories)
+            per_path = settings.refine_copies if is_redraw else 1  # redraws come copies-per-path in a row
+            answered_paths |= {i // per_path for i, t in enumerate(batch.trajectories) if t.valid}
+        found += len(answered_paths)
         if found >= needed:
             break
     elapsed = (time.perf_counter() - started) * 1e3

@@ -72,7 +72,7 @@ def test_forked_rrt_connect_honours_each_seed_and_leaves_no_child_behind():
     """Different seeds give different maze paths, the same seed the same path, and this
     process never draws OMPL random numbers itself (which would void every forked seed)."""
     obstacles = load_scene("maze2d").obstacles
-    first = plan_rrt_isolated_many(ROBOT, obstacles, START, GOAL, 2.0, seeds=(11, 12, 11), simplify_time=0.05)
+    first = plan_rrt_isolated_many(ROBOT, obstacles, START, GOAL, 2.0, seeds=(11, 12, 11))
     assert all(p is not None and np.allclose(p[0], START) and np.allclose(p[-1], GOAL) for p in first)
     assert np.array_equal(first[0], first[2]) and not np.array_equal(first[0], first[1])
     assert not ompl_rrt.rng_started()
@@ -80,13 +80,19 @@ def test_forked_rrt_connect_honours_each_seed_and_leaves_no_child_behind():
     assert channels.q.shape == (3, 64, 2) and torch.isfinite(channels.qdd).all()
 
 
-def test_a_child_past_the_deadline_is_stopped_and_reaped():
+def test_a_child_past_the_deadline_is_stopped_and_reaped(monkeypatch):
     """A run that cannot finish (an unreachable goal inside a closed box, 5 s of RRT) is killed
-    at the caller's deadline; nothing of it is left."""
+    at the caller's deadline; nothing of it is left (its pid no longer exists)."""
     import os
     import time
 
+    from flowmp.models.baselines import ompl_forked
     from flowmp.models.scenes import Box
+
+    pids = []
+    real_fork_children = ompl_forked._fork_children
+    monkeypatch.setattr(ompl_forked, "_fork_children",
+                        lambda *a: (lambda c: pids.extend(pid for _, pid in c.values()) or c)(real_fork_children(*a)))
 
     walls = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
              Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around the goal
@@ -95,6 +101,9 @@ def test_a_child_past_the_deadline_is_stopped_and_reaped():
                                      deadline_monotonic=time.monotonic() + 0.3)
     elapsed = time.monotonic() - started
     assert path is None and 0.25 < elapsed < 1.5  # it ran (a valid query) until the deadline stopped it
+    assert len(pids) == 1
+    with pytest.raises(ProcessLookupError):  # killed and reaped: not even a zombie is left
+        os.kill(pids[0], 0)
 
 
 def test_source_and_the_fallback_timing_come_through_http(base_url):
@@ -109,3 +118,25 @@ def test_source_and_the_fallback_timing_come_through_http(base_url):
     assert {t.source for t in helped.trajectories} == {"field", "fallback"}
     assert alone.timing_ms.fallback == 0 and {t.source for t in alone.trajectories} == {"field"}
     assert len(alone.trajectories) == 4 < len(helped.trajectories)
+
+
+def test_waiting_for_a_child_slot_keeps_the_deadline(monkeypatch):
+    """With every child slot held by other requests' runs, a call whose deadline passes while
+    it waits forks nothing and returns at its deadline."""
+    import time
+
+    from flowmp.models.baselines import ompl_forked
+
+    held = [ompl_forked._slots.acquire(timeout=1.0) for _ in range(ompl_forked.MAX_CHILDREN)]
+    assert all(held)
+    try:
+        forked = []
+        monkeypatch.setattr(ompl_forked, "_fork_children", lambda *a: forked.append(a) or {})
+        started = time.monotonic()
+        paths = plan_rrt_isolated_many(ROBOT, (), START, GOAL, 2.0, seeds=(1, 2),
+                                       deadline_monotonic=time.monotonic() + 0.2)
+        elapsed = time.monotonic() - started
+    finally:
+        for _ in held:
+            ompl_forked._slots.release()
+    assert paths == [None, None] and not forked and 0.15 < elapsed < 1.0

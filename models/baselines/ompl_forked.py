@@ -81,16 +81,21 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
     if not hasattr(os, "fork"):  # no fork (Windows): in-process, seeded only on a first call
         return [plan(seed, margin) for seed, margin in zip(seeds, margins)]
     _warn_if_rng_started(ompl_rrt)
-    give_up_at = time.monotonic() + time_limit + GRACE_S
-    if deadline_monotonic is not None:
-        give_up_at = min(give_up_at, deadline_monotonic)
     paths: list[np.ndarray | None] = [None] * len(seeds)
     for first in range(0, len(seeds), MAX_CHILDREN):  # in batches of at most MAX_CHILDREN
         batch = list(range(first, min(first + MAX_CHILDREN, len(seeds))))
-        with _Slots(len(batch)):
+        slots = _Slots(len(batch), deadline_monotonic)
+        if not slots.acquire():  # the deadline passed while other requests' runs held the cores
+            break
+        try:
+            give_up_at = time.monotonic() + time_limit + GRACE_S  # per batch: each gets its time limit
+            if deadline_monotonic is not None:
+                give_up_at = min(give_up_at, deadline_monotonic)
             children = _fork_children([(seeds[i], margins[i]) for i in batch], plan)
             for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s)):
                 paths[index] = path
+        finally:
+            slots.release()
     return paths
 
 
@@ -103,24 +108,37 @@ def _warn_if_rng_started(ompl_rrt) -> None:
 
 
 class _Slots:
-    """Acquire `count` child slots (in order, one at a time, so two callers cannot deadlock
-    holding part each: a caller holds at most its own batch, and batches never exceed the
-    pool)."""
+    """`count` child slots of the process-wide pool, taken all-or-nothing (one caller at a
+    time takes its batch, which never exceeds the pool, so callers cannot deadlock holding
+    part each), waiting no later than `deadline` (time.monotonic)."""
 
     _lock = threading.Lock()
 
-    def __init__(self, count: int):
-        self.count = count
+    def __init__(self, count: int, deadline: float | None):
+        self.count, self.deadline, self.held = count, deadline, 0
 
-    def __enter__(self):
-        with self._lock:  # all-or-nothing for one caller at a time
-            for _ in range(self.count):
-                _slots.acquire()
-        return self
+    def _left(self) -> float | None:
+        return None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
 
-    def __exit__(self, *exc):
-        for _ in range(self.count):
+    def acquire(self) -> bool:
+        left = self._left()
+        if not (self._lock.acquire(timeout=left) if left is not None else self._lock.acquire()):
+            return False
+        try:
+            while self.held < self.count:
+                left = self._left()
+                if not (_slots.acquire(timeout=left) if left is not None else _slots.acquire()):
+                    self.release()
+                    return False
+                self.held += 1
+            return True
+        finally:
+            self._lock.release()
+
+    def release(self) -> None:
+        for _ in range(self.held):
             _slots.release()
+        self.held = 0
 
 
 def _fork_children(jobs: list[tuple[int, float]], plan) -> dict[int, tuple[int, int]]:
@@ -152,6 +170,7 @@ def _child(read_fd: int, write_fd: int, plan) -> None:
     try:
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.set_wakeup_fd(-1)  # the parent's wakeup fd is closed below
         os.close(read_fd)
         os.closerange(3, write_fd)
         os.closerange(write_fd + 1, os.sysconf("SC_OPEN_MAX") if hasattr(os, "sysconf") else 4096)
@@ -161,6 +180,12 @@ def _child(read_fd: int, write_fd: int, plan) -> None:
                 fh.write(array_to_bytes(np.asarray(path, dtype=np.float64)))
     except BaseException:  # noqa: BLE001 - reported to the parent by the exit code
         code = 1
+        try:
+            import traceback
+
+            traceback.print_exc()  # to the inherited stderr: the parent logs only the exit code
+        except BaseException:  # noqa: BLE001
+            pass
     finally:
         os._exit(code)
 
@@ -170,10 +195,11 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
     paths: list[np.ndarray | None] = [None] * count
     chunks: dict[int, list[bytes]] = {fd: [] for fd in children}
     open_fds = set(children)
-    selector = selectors.DefaultSelector()  # not select.select: server fds may pass 1024
-    for fd in children:
-        selector.register(fd, selectors.EVENT_READ)
+    selector = None
     try:
+        selector = selectors.DefaultSelector()  # not select.select: server fds may pass 1024
+        for fd in children:
+            selector.register(fd, selectors.EVENT_READ)
         while open_fds:
             wait = give_up_at - time.monotonic()
             if wait <= 0:
@@ -195,7 +221,8 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
                     if settle_s is not None:
                         give_up_at = min(give_up_at, time.monotonic() + settle_s)
     finally:
-        selector.close()
+        if selector is not None:
+            selector.close()
         _stop(children, open_fds)
     return paths
 
@@ -203,12 +230,17 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
 def _stop(children: dict[int, tuple[int, int]], still_open: set[int]) -> None:
     """Kill the children still running, close every read end, reap them all (no zombies)."""
     for fd, (_, pid) in children.items():
-        if fd in still_open:
-            try:
+        try:
+            if fd in still_open:
                 os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        os.close(fd)
-        _, status = os.waitpid(pid, 0)
-        if fd not in still_open and status != 0:
-            log.warning("RRT-Connect child %d ended with status %d", pid, status)
+        except ProcessLookupError:
+            pass
+        finally:
+            os.close(fd)
+        try:
+            _, status = os.waitpid(pid, 0)
+        except ChildProcessError:  # reaped by someone else (SIGCHLD ignored): nothing left of it
+            continue
+        code = os.waitstatus_to_exitcode(status)
+        if fd not in still_open and code != 0:
+            log.warning("RRT-Connect child %d failed (exit code %d; it writes its traceback to stderr)", pid, code)
