@@ -106,6 +106,19 @@ class FallbackOutcome:
     timing: StageTimings
 
 
+def _round_budget(request: ResolvedRequest, settings: FallbackSettings) -> tuple[float, float | None]:
+    """An RRT-Connect run's time limit for this round, and the deadline its children must not
+    outlive (time.monotonic clock; None without a deadline), both short of the request's
+    deadline by the finish's reserve."""
+    if request.deadline is None:
+        return settings.time_limit_s, None
+    left = request.deadline - time.perf_counter() - settings.finish_reserve_s
+    # where the deadline binds, the search gets 80% of what is left: the child still simplifies
+    budget = (settings.time_limit_s if left >= settings.time_limit_s
+              else left if left < settings.min_time_s else max(settings.min_time_s, 0.8 * left))
+    return budget, time.monotonic() + left
+
+
 def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: int,
                  settings: FallbackSettings = FallbackSettings()) -> FallbackOutcome:
     """Plan with RRT-Connect and finish the paths until `needed` valid trajectories are found,
@@ -116,18 +129,12 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
     verified, redrawn, paths = [], [], []
     found = 0
     for round_index in range(settings.rounds):
-        budget = settings.time_limit_s
-        if request.deadline is not None:
-            budget = min(budget, request.deadline - time.perf_counter() - settings.finish_reserve_s)
+        budget, deadline = _round_budget(request, settings)
         if budget < settings.min_time_s:
             break
         seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
                  for k in range(settings.paths_per_round)]
         margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
-        deadline = None if request.deadline is None else (
-            time.monotonic() + request.deadline - time.perf_counter() - settings.finish_reserve_s)
-        if request.deadline is not None and budget < settings.time_limit_s:
-            budget = max(settings.min_time_s, 0.8 * budget)  # the deadline binds: leave the child time to simplify
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
                                                   seeds, margins=margins, settle_s=settings.settle_s,
                                                   deadline_monotonic=deadline,
@@ -140,16 +147,16 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         channels = path_channels(new, settings.path_horizon)
         # at least the fallback's own polish, unless the request turned polish off (0)
         iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
-        batches = [(finish(channels, replace(finish_inputs, fit=fit, polish=replace(
-            finish_inputs.polish, iterations=iterations, margin=margin)))[0], False)
+        ours = replace(finish_inputs, source=Source.FALLBACK)
+        batches = [(finish(channels, replace(ours, fit=fit, polish=replace(
+            ours.polish, iterations=iterations, margin=margin)))[0], False)
                    for margin in settings.polish_margins]
         if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
             redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
                                seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
-            batches.append((finish(redraws, finish_inputs)[0], True))
+            batches.append((finish(redraws, ours)[0], True))
         answered_paths = set()  # a path counts once towards min_valid, however many finishes made it valid
         for batch, is_redraw in batches:
-            batch = replace(batch, trajectories=tuple(replace(t, source=Source.FALLBACK) for t in batch.trajectories))
             verified.append(batch)
             redrawn.append(np.full(len(batch.trajectories), is_redraw))
             per_path = settings.refine_copies if is_redraw else 1  # redraws come copies-per-path in a row

@@ -13,7 +13,7 @@ import torch
 from .collision import CollisionChecker
 from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
-from .requests import Channels, ReturnMode, StageTimings, TrajectoryResult
+from .requests import Channels, ReturnMode, Source, StageTimings, TrajectoryResult
 from .resolve import DynamicLimits
 from .robots import Robot
 from .scenes import ObstacleTensors
@@ -90,7 +90,7 @@ class Verified:
 
 
 def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
-                    start: np.ndarray, goal: np.ndarray) -> Verified:
+                    start: np.ndarray, goal: np.ndarray, source: Source = Source.FIELD) -> Verified:
     q = timed.q.double().numpy()
     qd, qdd = timed.qd.double().numpy(), timed.qdd.double().numpy()
     T = timed.duration.double().numpy()
@@ -123,8 +123,8 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
         ratio[best], failing[best] = audit.limit_ratio[0], audit.failing_segment[0]
     reports = trajectory_reports(collision, LimitReport(limits_ok, ratio, failing), workspace_ok, ends_ok)
     t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
-    trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i])
-                         for i in range(q.shape[0]))
+    trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i],
+                                          source) for i in range(q.shape[0]))
     order = np.lexsort((costs, ~valid))
     return Verified(trajectories, order)
 
@@ -157,6 +157,7 @@ class FinishInputs:
     length: int
     polish: PolishConfig
     duration: float | None = None
+    source: Source = Source.FIELD  # the stage whose samples these are, stamped on every trajectory
 
 
 def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTimings]:
@@ -180,7 +181,7 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     control = sanitise(control, robot, start, goal)
     t1 = time.perf_counter()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
-    verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal)
+    verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source)
     t2 = time.perf_counter()
     polish_ms, verification_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
     return verified, StageTimings(polish=polish_ms, verification=verification_ms, total=polish_ms + verification_ms)

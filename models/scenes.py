@@ -10,6 +10,7 @@ from importlib import resources
 from importlib.resources.abc import Traversable
 from typing import Iterable, Sequence
 
+import coal
 import numpy as np
 import torch
 
@@ -39,8 +40,6 @@ class Sphere:
         return [] if len(self.center) == dim else [("center", f"needs {dim} coordinates, got {len(self.center)}")]
 
     def coal_shape(self, dim: int):
-        import coal
-
         return coal.Sphere(float(self.radius))
 
     def rounded_box(self) -> tuple[tuple[float, ...], tuple[float, ...], float]:
@@ -67,8 +66,6 @@ class Box:
         """A 2-D box gets a z edge of max(1, largest edge), so that a point at z = 0 is never
         nearer the z faces than the x / y faces: the z = 0 slice of the 3-D box, and its
         signed distance, is exactly the 2-D box."""
-        import coal
-
         size = [float(s) for s in self.size]
         return coal.Box(*(size + [max(1.0, max(size))] if dim == 2 else size))
 
