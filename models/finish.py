@@ -13,8 +13,11 @@ import torch
 from .collision import CollisionChecker
 from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
-from .requests import Channels, ReturnMode, Source, StageTimings, TrajectoryResult
+from .metrics import normalised_jerk, path_length
+from .requests import Channels, RankingWeights, ReturnMode, Source, StageTimings, TrajectoryResult
 from .resolve import DynamicLimits
+from .retime import RetimeConfig, retime_controls
+from .smooth import SmoothConfig, smooth_controls
 from .robots import Robot
 from .scenes import ObstacleTensors
 from .splines import QuinticFit, minimum_duration
@@ -41,6 +44,17 @@ class Timed:
     certified: torch.Tensor
 
 
+def _limit_tensors(limits: DynamicLimits, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return tuple(torch.as_tensor(v, dtype=dtype) for v in (limits.velocity, limits.acceleration, limits.jerk))
+
+
+def certified_duration(fit: QuinticFit, control: torch.Tensor, limits: DynamicLimits) -> torch.Tensor:
+    """The shortest uniform-timing duration (N,) that the peak bounds prove within the limits."""
+    peaks = fit.derivative_bounds(control, (1, 2, 3))
+    limit = _limit_tensors(limits, control.dtype)
+    return minimum_duration(*(p[:, None, :] for p in peaks), *limit) * (1.0 + CERTIFICATE_TOLERANCE)
+
+
 def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
                       duration: float | None) -> Timed:
     """Shortest duration within the limits (or the requested one), evaluated at `length`.
@@ -49,8 +63,7 @@ def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limit
     minimum-duration trajectory is within the limits at every instant, and neither the timing
     nor its certificate costs more at a larger L."""
     peaks = fit.derivative_bounds(control, (1, 2, 3))                         # each (N, d)
-    as_t = lambda v: torch.as_tensor(v, dtype=control.dtype)
-    limit = (as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk))
+    limit = _limit_tensors(limits, control.dtype)
     if duration is None:
         T = minimum_duration(*(p[:, None, :] for p in peaks), *limit) * (1.0 + CERTIFICATE_TOLERANCE)
     else:
@@ -63,15 +76,16 @@ def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limit
     return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified)
 
 
-def trajectory_costs(timed: Timed) -> np.ndarray:
-    """jerk integral (int |q'''|^2 dt, trapezoid) + path length, per trajectory."""
-    T = timed.duration
-    L = timed.q.shape[1]
-    dt = (T / (L - 1))[:, None]
-    sq = timed.jerk.pow(2).sum(dim=-1)
-    jerk_integral = (0.5 * (sq[:, 1:] + sq[:, :-1]) * dt).sum(dim=1)
-    length = (timed.q[:, 1:] - timed.q[:, :-1]).norm(dim=-1).sum(dim=1)
-    return (jerk_integral + length).numpy().astype(float)
+def trajectory_costs(timed: Timed, weights: RankingWeights = RankingWeights()) -> np.ndarray:
+    """weights.duration * T + weights.length * path length + weights.jerk * normalised jerk,
+    per trajectory (models.requests.RankingWeights); non-finite costs rank last."""
+    T = timed.duration.double().numpy()
+    t = np.linspace(0.0, 1.0, timed.q.shape[1])[None] * T[:, None]
+    q = timed.q.double().numpy()
+    with np.errstate(invalid="ignore", over="ignore"):
+        cost = (weights.duration * T + weights.length * path_length(q)
+                + weights.jerk * normalised_jerk(t, q, timed.jerk.double().numpy()))
+    return np.where(np.isfinite(cost), cost, np.inf)
 
 
 @dataclass(frozen=True)
@@ -90,9 +104,10 @@ class Verified:
 
 
 def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
-                    start: np.ndarray, goal: np.ndarray, source: Source = Source.FIELD) -> Verified:
+                    start: np.ndarray, goal: np.ndarray, source: Source = Source.FIELD,
+                    ranking: RankingWeights = RankingWeights()) -> Verified:
     q = timed.q.double().numpy()
-    qd, qdd = timed.qd.double().numpy(), timed.qdd.double().numpy()
+    qd, qdd, qddd = timed.qd.double().numpy(), timed.qdd.double().numpy(), timed.jerk.double().numpy()
     T = timed.duration.double().numpy()
     dt = T / (q.shape[1] - 1)
     collision = checker.check(q)
@@ -106,7 +121,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
                        segments_for=candidates, certified=certified)
     limits_ok, ratio, failing = lim.within_limits.copy(), lim.limit_ratio.copy(), lim.failing_segment.copy()
-    costs = trajectory_costs(timed)
+    costs = trajectory_costs(timed, ranking)
     valid = candidates & limits_ok
     # Ruckig still checks every segment of the best certified trajectory, so what the service
     # ranks first is Ruckig-verified whatever the certificate says (one trajectory: ~1 ms at L = 256)
@@ -124,7 +139,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     reports = trajectory_reports(collision, LimitReport(limits_ok, ratio, failing), workspace_ok, ends_ok)
     t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
     trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i],
-                                          source) for i in range(q.shape[0]))
+                                          source, qddd[i]) for i in range(q.shape[0]))
     order = np.lexsort((costs, ~valid))
     return Verified(trajectories, order)
 
@@ -158,6 +173,9 @@ class FinishInputs:
     polish: PolishConfig
     duration: float | None = None
     source: Source = Source.FIELD  # the stage whose samples these are, stamped on every trajectory
+    retime: RetimeConfig = RetimeConfig()
+    smooth: SmoothConfig = SmoothConfig()
+    ranking: RankingWeights = RankingWeights()
 
 
 def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTimings]:
@@ -178,10 +196,16 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     # A sample that left the workspace far behind (extreme guidance weights) or went non-finite
     # is pulled back to the straight line here: it is reported invalid-or-valid honestly by the
     # checks below instead of costing unbounded sub-steps or durations.
+    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth)
     control = sanitise(control, robot, start, goal)
+    # retimed along the path within the limits (models.retime); the original polygon is a
+    # candidate, so no motion gets longer
+    control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
+                              inputs.retime)
     t1 = time.perf_counter()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
-    verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source)
+    verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source,
+                               inputs.ranking)
     t2 = time.perf_counter()
     polish_ms, verification_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
     return verified, StageTimings(polish=polish_ms, verification=verification_ms, total=polish_ms + verification_ms)

@@ -10,6 +10,9 @@ All take numpy arrays; a batch is (N, L, d) with time stamps t (N, L) or phase s
   interpolating spline). Raw output and final trajectory are measured on the same L samples,
   so the final figure is the quadrature floor at that resolution (~1e-3 m at L = 64, ~1e-7 m
   at L = 257 for a rest-to-rest quintic).
+- normalised jerk: sqrt(T^5 / (2 D^2) int |jerk|^2 dt), D the path length: dimensionless and
+  free of the duration and the size of the motion (a minimum-jerk rest-to-rest straight
+  line has sqrt(360) ~ 19.0 whatever its length and duration); lower is smoother.
 - path length: sum_k |q_{k+1} - q_k|.
 - diversity: mean per-waypoint variance across the batch (sum over axes), and in 2-D the
   number of distinct homotopy classes: trajectories closed by the straight line from goal
@@ -35,6 +38,19 @@ def mean_squared_jerk(t: np.ndarray, qdd: np.ndarray) -> np.ndarray:
     jerk = np.diff(qdd, axis=1) / dt[..., None]
     sq = (jerk ** 2).sum(axis=-1)
     return (sq * dt).sum(axis=1) / (t[:, -1] - t[:, 0])
+
+
+def normalised_jerk(t: np.ndarray, q: np.ndarray, jerk: np.ndarray) -> np.ndarray:
+    """(N, L) times, (N, L, d) positions and jerks -> (N,) sqrt(T^5 / (2 D^2) int |jerk|^2 dt)
+    (trapezoid; D the polyline length of q). One trajectory ((L,), (L, d)) -> (1,)."""
+    t, q, jerk = np.atleast_2d(t), np.asarray(q, dtype=float), np.asarray(jerk, dtype=float)
+    if q.ndim == 2:
+        q, jerk = q[None], jerk[None]
+    sq = (jerk ** 2).sum(axis=-1)
+    integral = (0.5 * (sq[:, 1:] + sq[:, :-1]) * np.diff(t, axis=1)).sum(axis=1)
+    T = t[:, -1] - t[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.sqrt(T ** 5 / (2.0 * path_length(q) ** 2) * integral)
 
 
 def path_length(q: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ def finish_inputs(request: ResolvedRequest, checker: CollisionChecker) -> Finish
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon),
                         ObstacleTensors.from_obstacles(request.obstacles, request.robot.dof), request.limits,
                         request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
-                        request.duration)
+                        request.duration, ranking=request.ranking)
 
 
 def plan_resolved(request: ResolvedRequest) -> PlanResult:

@@ -89,6 +89,18 @@ class Limits:
 
 
 @dataclass(frozen=True)
+class RankingWeights:
+    """Cost of a valid trajectory, lower ranks first (ARCHITECTURE.md §5):
+    duration * T [s] + length * D [path length] + jerk * normalised jerk (dimensionless,
+    models.metrics.normalised_jerk; ~19 for a minimum-jerk straight line). Robots are judged
+    by cycle time, so duration leads; the jerk term breaks ties towards smooth motion."""
+
+    duration: float = 1.0
+    length: float = 0.0
+    jerk: float = 0.02
+
+
+@dataclass(frozen=True)
 class PlanRequest:
     robot: str
     start: tuple[float, ...]
@@ -109,6 +121,7 @@ class PlanRequest:
     timeout_s: float | None = None
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
+    ranking: RankingWeights = field(default_factory=RankingWeights)
 
 
 @dataclass(frozen=True)
@@ -124,7 +137,7 @@ class Channels:
 
 @dataclass(frozen=True)
 class TrajectoryResult:
-    """One timed trajectory and its verification report. t (L,), q/qd/qdd (L, d) in
+    """One timed trajectory and its verification report. t (L,), q/qd/qdd/qddd (L, d) in
     physical units. The verdict's fields read through (valid, rejected_by, ...)."""
 
     duration: float
@@ -135,6 +148,7 @@ class TrajectoryResult:
     cost: float
     verification: VerificationReport
     source: Source = Source.FIELD
+    qddd: np.ndarray | None = None  # (L, d) jerk; None where a stage has none to give
 
     @property
     def valid(self) -> bool:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .field.checkpoint import LoadedModel
-from .requests import FallbackMode, Guidance, GuidanceWeights, Limits, PlanRequest, ReturnMode, Solver
+from .requests import FallbackMode, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode, Solver
 from .robots import Robot, get_robot
 from .scenes import Obstacle, load_scene
 
@@ -62,6 +62,7 @@ class ResolvedRequest:
     deadline: float | None
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
+    ranking: RankingWeights = RankingWeights()
 
 
 def workspace_dim(robot: Robot) -> int:
@@ -125,6 +126,10 @@ def _check_ranges(request: PlanRequest) -> None:
     at_least("steps", request.steps, 1)
     at_least("polish_iterations", request.polish_iterations, 0)
     at_least("min_valid", request.min_valid, 0)
+    for name in ("duration", "length", "jerk"):
+        value = getattr(request.ranking, name)
+        if not (np.isfinite(value) and value >= 0):
+            raise PlanInputError(f"ranking.{name}", f"must be a finite number >= 0, got {value}")
     for name in ("duration", "timeout_s"):
         value = getattr(request, name)
         if value is not None and not (np.isfinite(value) and value > 0):
@@ -155,4 +160,4 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
         deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
-        min_valid=request.min_valid, fallback=request.fallback)
+        min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking)

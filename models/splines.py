@@ -40,6 +40,11 @@ def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
     return values
 
 
+def basis_matrix(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
+    """The (length, n_ctrl) basis of the `order`-th phase derivative (cached, read-only use)."""
+    return _basis(tuple(knots), length, order)
+
+
 @dataclass(frozen=True)
 class QuinticFit:
     """Constrained weighted least-squares quintic fit to the three sampled channels.

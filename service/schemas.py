@@ -16,7 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from flowmp.models.card import ModelCard, card_to_json
-from flowmp.models.requests import (FallbackMode, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, ReturnMode, Solver,
+from flowmp.models.requests import (FallbackMode, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, RankingWeights, ReturnMode, Solver,
                                     StageTimings, TrajectoryResult)
 from flowmp.models.scenes import Box, Obstacle, Sphere
 
@@ -90,6 +90,15 @@ class LimitsIn(_Wire):
     max_jerk: PerAxis | None = None
 
 
+class RankingIn(_Wire):
+    """Cost of a valid trajectory (lower ranks first): duration * T + length * path length +
+    jerk * normalised jerk (sqrt(T^5 / (2 D^2) int |jerk|^2 dt), ~19 for a minimum-jerk line)."""
+
+    duration: NonNegative = 1.0
+    length: NonNegative = 0.0
+    jerk: NonNegative = 0.02
+
+
 class PlanRequestIn(_Wire):
     """Body of POST /plan (ARCHITECTURE.md §7)."""
 
@@ -126,6 +135,7 @@ class PlanRequestIn(_Wire):
         "auto", description="auto: a sampling-based planner (RRT-Connect) supplies paths through the same finish "
                             "when the field gives fewer than min_valid valid trajectories and the deadline allows; "
                             "never: the field alone")
+    ranking: RankingIn = RankingIn()
 
 
 # --- response ----------------------------------------------------------------------------
@@ -143,6 +153,7 @@ class TrajectoryOut(_Out):
     q: list[list[float]] = Field(description="[L][d] positions")
     qd: list[list[float]] = Field(description="[L][d] velocities")
     qdd: list[list[float]] = Field(description="[L][d] accelerations")
+    qddd: list[list[float]] | None = Field(None, description="[L][d] jerks (the timed spline's third derivative)")
     collision_free: bool
     min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
     within_limits: bool = Field(description="velocity / acceleration / jerk within limits and every waypoint "
@@ -272,6 +283,7 @@ def to_plan_request(body: PlanRequestIn) -> PlanRequest:
         timeout_s=body.timeout_s,
         min_valid=body.min_valid,
         fallback=FallbackMode(body.fallback),
+        ranking=RankingWeights(body.ranking.duration, body.ranking.length, body.ranking.jerk),
     )
 
 
@@ -290,7 +302,7 @@ def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
     # (only in invalid trajectories) are written as null by pydantic's serialiser.
     return TrajectoryOut.model_construct(
         duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
-        collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
+        qddd=None if t.qddd is None else _rows(t.qddd), collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
         within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
         cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by],
         source=t.source.value)

@@ -66,6 +66,11 @@ def test_plan_returns_typed_result(client):
     assert isinstance(best.q, np.ndarray) and best.q.shape == (64, 2) and best.q.dtype == np.float64
     assert best.qd.shape == best.qdd.shape == (64, 2) and best.t.shape == (64,) and best.dof == 2
     assert best.t[-1] == pytest.approx(best.duration)
+    # the jerk channel is the timed spline's third derivative: the acceleration's rate of change
+    assert best.qddd is not None and best.qddd.shape == (64, 2)
+    rate = np.diff(best.qdd, axis=0) / np.diff(best.t)[:, None]
+    mid = 0.5 * (best.qddd[1:] + best.qddd[:-1])
+    assert np.corrcoef(rate.ravel(), mid.ravel())[0, 1] > 0.95
     assert result.num_valid == len(result.valid_trajectories) == len(result.trajectories)
     assert result.model.id == TINY_MODEL_ID and result.timing_ms.total > 0 and result.request_id
 

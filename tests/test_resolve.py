@@ -14,7 +14,9 @@ import pytest
 from flowmp.models import scenes
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan_resolved
-from flowmp.models.requests import FallbackMode, Guidance, Limits, PlanRequest, PlanStatus, Solver, StageTimings
+from flowmp.models.metrics import normalised_jerk
+from flowmp.models.requests import (FallbackMode, Guidance, Limits, PlanRequest, PlanStatus, RankingWeights, ReturnMode,
+                                    Solver, StageTimings)
 from flowmp.models.resolve import PlanInputError, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import Box, Sphere, UnknownSceneError, load_scene, scene_names
@@ -134,3 +136,22 @@ def test_in_process_requests_get_the_ranges_of_the_wire(tiny_model, field, value
     with pytest.raises(PlanInputError) as raised:
         resolve_request(request(**{field: value}), tiny_model)
     assert raised.value.field == field
+
+
+@pytest.mark.parametrize("weights", [RankingWeights(duration=-1.0), RankingWeights(jerk=float("nan")),
+                                     RankingWeights(length=float("inf"))])
+def test_ranking_weights_are_checked(tiny_model, weights):
+    with pytest.raises(PlanInputError) as raised:
+        resolve_request(request(ranking=weights), tiny_model)
+    assert raised.value.field.startswith("ranking.")
+
+
+def test_ranking_by_duration_puts_the_fastest_valid_first(tiny_model):
+    result = plan_resolved(resolve_request(request(ranking=RankingWeights(duration=1.0, length=0.0, jerk=0.0),
+                                                   return_mode=ReturnMode.VALID, num_trajectories=8), tiny_model))
+    durations = [t.duration for t in result.trajectories]
+    assert len(durations) >= 2 and durations == sorted(durations)
+    by_jerk = plan_resolved(resolve_request(request(ranking=RankingWeights(duration=0.0, length=0.0, jerk=1.0),
+                                                    return_mode=ReturnMode.VALID, num_trajectories=8), tiny_model))
+    jerks = [normalised_jerk(t.t, t.q, t.qddd)[0] for t in by_jerk.trajectories]
+    assert jerks == sorted(jerks) and [t.cost for t in by_jerk.trajectories] == pytest.approx(jerks)

@@ -83,7 +83,7 @@ def test_docs_and_openapi(http):
     props = spec["components"]["schemas"]["PlanRequestIn"]["properties"]
     assert {"robot", "start", "goal", "scene", "model", "obstacles", "num_trajectories", "length", "steps", "solver",
             "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s",
-            "min_valid", "fallback"} == set(props)
+            "min_valid", "fallback", "ranking"} == set(props)
 
 
 def test_metrics(http):

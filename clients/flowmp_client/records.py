@@ -1,6 +1,6 @@
 """Typed records of the client: obstacle helpers to send, and the parsed answers.
 
-Trajectory arrays are numpy: `t` (L,), `q`, `qd`, `qdd` (L, d), float64, in seconds and the
+Trajectory arrays are numpy: `t` (L,), `q`, `qd`, `qdd`, `qddd` (L, d), float64, in seconds and the
 robot's units. Scalars the service cannot write as JSON numbers come back as null and are
 restored: min_clearance +inf (no obstacles), limit_ratio +inf (Ruckig failed), cost +inf.
 `rejected_by` says why a trajectory is not valid (empty from servers that predate it).
@@ -98,6 +98,7 @@ class Trajectory(_Record):
     valid: bool
     rejected_by: tuple[Rejection, ...] = ()
     source: str = "field"  # "field" | "fallback" (servers that predate the fallback: "field")
+    qddd: FloatArray | None = None  # (L, d) jerks (servers that predate them: None)
 
     @property
     def dof(self) -> int:
@@ -106,13 +107,19 @@ class Trajectory(_Record):
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Trajectory):
             return NotImplemented
-        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=True) if k in _ARRAYS
+        return all(_same_array(getattr(self, k), getattr(other, k)) if k in _ARRAYS
                    else getattr(self, k) == getattr(other, k) for k in type(self).model_fields)
 
     __hash__ = None  # arrays are not hashable
 
 
-_ARRAYS = frozenset({"t", "q", "qd", "qdd"})
+def _same_array(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return np.array_equal(a, b, equal_nan=True)
+
+
+_ARRAYS = frozenset({"t", "q", "qd", "qdd", "qddd"})
 
 
 class ModelInfo(_Record):

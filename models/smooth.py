@@ -1,0 +1,107 @@
+"""Smoothing after the polish (ARCHITECTURE.md §5, step 1b): the polish buys clearance with
+jerk (its hinge moves control points locally), so the free control points are then pulled
+towards the jerk-minimising curve as far as the clearance allows.
+
+For a smoothing strength mu the target is, in closed form,
+
+    argmin_c  |B3 c|^2 + mu * u * sum_i w_i |c_i - c_polished,i|^2
+
+over the free control points (the first and last three stay fixed, so the endpoint states
+stay exact), B3 the phase jerk basis on a dense grid, u the mean diagonal of B3^T B3 and
+w_i = 1, or `hold` for a control point whose section of the curve runs within `room` of an
+obstacle: the curve straightens where it has room and keeps its polished shape where it
+has not. One small batched linear solve per mu. Each trajectory keeps the strongest smoothing whose dense points stay at
+least `keep` clear of every obstacle (or no closer than the polished curve was) and inside
+the position limits; the weakest candidate is the polished curve itself. Coal then
+verifies what is kept, as for every trajectory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+
+from .scenes import ObstacleTensors, signed_distance
+from .splines import QuinticFit, basis_matrix
+
+FIXED = 3
+
+__all__ = ["SmoothConfig", "smooth_controls"]
+
+
+@dataclass(frozen=True)
+class SmoothConfig:
+    strengths: tuple[float, ...] = (1e-4, 1e-3, 1e-2, 1e-1)  # mu, strongest first
+    keep: float = 0.01      # clearance (beyond the robot's radius) a smoothed curve must keep
+    room: float = 0.05      # control points whose curve section is closer than this are held ...
+    hold: float = 1e3       # ... this many times more firmly
+    dense: int = 128
+    enabled: bool = True
+
+
+@lru_cache(maxsize=32)
+def _jerk_operators(knots: tuple[float, ...], n_ctrl: int, dense: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Gram (F, F) of the free columns of the dense jerk basis, its coupling (F, 2 FIXED) to the
+    fixed control points, and the mean diagonal of the Gram (the unit of the strengths)."""
+    b3 = basis_matrix(knots, dense, 3)
+    free_cols = np.arange(FIXED, n_ctrl - FIXED)
+    fixed_cols = np.r_[np.arange(FIXED), np.arange(n_ctrl - FIXED, n_ctrl)]
+    bf, bx = b3[:, free_cols], b3[:, fixed_cols]
+    gram = bf.T @ bf
+    return gram, bf.T @ bx, float(np.trace(gram) / len(free_cols))
+
+
+@lru_cache(maxsize=32)
+def _support(knots: tuple[float, ...], n_ctrl: int, dense: int) -> np.ndarray:
+    """(F, dense) bool: the dense points each free control point moves."""
+    return (basis_matrix(knots, dense, 0)[:, FIXED:n_ctrl - FIXED] > 1e-9).T
+
+
+def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, radius: float,
+                    lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig()) -> torch.Tensor:
+    """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring."""
+    if not config.enabled or control.shape[1] <= 2 * FIXED + 1:
+        return control
+    dtype = control.dtype
+    c = control.double()
+    b0 = fit.basis(config.dense, 0, c)
+    lo, hi = lower.to(torch.float64), upper.to(torch.float64)
+
+    def clearance(polygons: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per dense point (N, dense) and worst (N,), -inf outside the position limits."""
+        points = torch.einsum("lc,ncd->nld", b0, polygons)
+        if not obstacles.count:
+            gap = torch.full(points.shape[:2], float("inf"), dtype=torch.float64)
+        else:
+            gap = signed_distance(points.to(obstacles.sphere_centers.dtype), obstacles).double() - radius
+        gap = torch.where(((points >= lo) & (points <= hi)).all(dim=2), gap, torch.full_like(gap, -float("inf")))
+        return gap, gap.amin(dim=1)
+
+    gram, coupling, unit = (torch.as_tensor(m, dtype=torch.float64) if isinstance(m, np.ndarray) else m
+                            for m in _jerk_operators(fit.knots, fit.n_ctrl, config.dense))
+    support = torch.as_tensor(_support(fit.knots, fit.n_ctrl, config.dense))
+    gap, worst = clearance(c)
+    required = torch.clamp(worst, max=config.keep)
+    # a control point whose curve section runs close to an obstacle is held near its polished
+    # place; one with room is free to straighten the curve
+    local = torch.where(support[None], gap[:, None, :], torch.full_like(gap[:, None, :], float("inf"))).amin(dim=2)
+    tight = (local < config.room).to(torch.float64)                              # (N, F)
+    fixed = torch.cat([c[:, :FIXED], c[:, -FIXED:]], dim=1)
+    free = c[:, FIXED:-FIXED]
+    rhs_fixed = -torch.einsum("fx,nxd->nfd", coupling, fixed)
+    eye = torch.eye(gram.shape[0], dtype=torch.float64)
+    chosen = c.clone()
+    settled = torch.zeros(c.shape[0], dtype=torch.bool)
+    for strength in config.strengths:
+        weight = strength * unit * (1.0 + config.hold * tight)                  # (N, F)
+        system = gram[None] + weight[:, :, None] * eye[None]
+        candidate = c.clone()
+        candidate[:, FIXED:-FIXED] = torch.linalg.solve(system, weight[:, :, None] * free + rhs_fixed)
+        ok = ~settled & (clearance(candidate)[1] >= required)
+        chosen[ok] = candidate[ok]
+        settled |= ok
+        if bool(settled.all()):
+            break
+    return chosen.to(dtype)
