@@ -92,6 +92,8 @@ def trajectory_costs(timed: Timed, weights: RankingWeights = RankingWeights()) -
 class Verified:
     trajectories: tuple[TrajectoryResult, ...]  # in sample order
     order: np.ndarray  # ranking: valid by cost first, then invalid by cost
+    collision_ms: float = 0.0  # Coal
+    limits_ms: float = 0.0     # Ruckig
 
     @staticmethod
     def merged(batches: "list[Verified] | tuple[Verified, ...]") -> "Verified":
@@ -100,7 +102,8 @@ class Verified:
         trajectories = tuple(t for b in batches for t in b.trajectories)
         costs = np.array([t.cost for t in trajectories], dtype=float)
         valid = np.array([t.valid for t in trajectories], dtype=bool)
-        return Verified(trajectories, np.lexsort((costs, ~valid)))
+        return Verified(trajectories, np.lexsort((costs, ~valid)), sum(b.collision_ms for b in batches),
+                        sum(b.limits_ms for b in batches))
 
 
 def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
@@ -110,7 +113,9 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     qd, qdd, qddd = timed.qd.double().numpy(), timed.qdd.double().numpy(), timed.jerk.double().numpy()
     T = timed.duration.double().numpy()
     dt = T / (q.shape[1] - 1)
+    t0 = time.perf_counter()
     collision = checker.check(q)
+    t1 = time.perf_counter()
     workspace_ok = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)
     # Ruckig's per-segment check runs for the candidates only (the others are invalid anyway and
@@ -118,6 +123,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     # have the trajectory itself as a witness (limits.check_limits, segments_for / certified)
     candidates = collision.collision_free & workspace_ok & ends_ok
     certified = timed.certified.numpy()
+    t2 = time.perf_counter()
     lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
                        segments_for=candidates, certified=certified)
     limits_ok, ratio, failing = lim.within_limits.copy(), lim.limit_ratio.copy(), lim.failing_segment.copy()
@@ -136,12 +142,13 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
         # the certificate was wrong here: Ruckig's verdict stands, and the next one is audited
         valid[best] = limits_ok[best] = False
         ratio[best], failing[best] = audit.limit_ratio[0], audit.failing_segment[0]
+    t3 = time.perf_counter()
     reports = trajectory_reports(collision, LimitReport(limits_ok, ratio, failing), workspace_ok, ends_ok)
     t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
     trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i],
                                           source, qddd[i]) for i in range(q.shape[0]))
     order = np.lexsort((costs, ~valid))
-    return Verified(trajectories, order)
+    return Verified(trajectories, order, (t1 - t0) * 1e3, (t3 - t2) * 1e3)
 
 
 def select_returned(verified: Verified, mode: ReturnMode) -> tuple[tuple[TrajectoryResult, ...], int | None]:
@@ -196,19 +203,24 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     # A sample that left the workspace far behind (extreme guidance weights) or went non-finite
     # is pulled back to the straight line here: it is reported invalid-or-valid honestly by the
     # checks below instead of costing unbounded sub-steps or durations.
-    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth)
     control = sanitise(control, robot, start, goal)
+    t_smooth = time.perf_counter()
+    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth)
+    t_retime = time.perf_counter()
     # retimed along the path within the limits (models.retime); the original polygon is a
     # candidate, so no motion gets longer
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
                               inputs.retime)
-    t1 = time.perf_counter()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
+    t1 = time.perf_counter()
     verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source,
                                inputs.ranking)
     t2 = time.perf_counter()
-    polish_ms, verification_ms = (t1 - t0) * 1e3, (t2 - t1) * 1e3
-    return verified, StageTimings(polish=polish_ms, verification=verification_ms, total=polish_ms + verification_ms)
+    polish_ms, smoothing_ms, timing_ms = (t_smooth - t0) * 1e3, (t_retime - t_smooth) * 1e3, (t1 - t_retime) * 1e3
+    verification_ms = timing_ms + (t2 - t1) * 1e3
+    return verified, StageTimings(polish=polish_ms, smoothing=smoothing_ms, verification=verification_ms,
+                                  timing=timing_ms, collision=verified.collision_ms, limits=verified.limits_ms,
+                                  total=polish_ms + smoothing_ms + verification_ms)
 
 
 def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.ndarray, slack: float = 1.0) -> torch.Tensor:

@@ -187,16 +187,21 @@ class ModelInfo:
 class StageTimings:
     """Milliseconds per stage, the same stages for the planner and every baseline.
     sampling: the sampler alone (the field's integration, a baseline's `sample`); polish: fit,
-    polish and sanitise; verification: timing, Coal, Ruckig and ranking; fallback: the whole
-    fallback stage (RRT-Connect, its field redraws and their finish; 0 when it did not run);
-    total: the wall time of the whole request (at least the sum: it also holds checks and
-    set-up)."""
+    polish and sanitise; smoothing: the jerk-minimising pass after the polish; verification:
+    timing, Coal, Ruckig and ranking, of which `timing` (retiming along the path and the time
+    scaling), `collision` (Coal) and `limits` (Ruckig); fallback: the whole fallback stage
+    (RRT-Connect, its field redraws and their finish; 0 when it did not run); total: the wall
+    time of the whole request (at least the sum: it also holds checks and set-up)."""
 
     sampling: float = 0.0
     polish: float = 0.0
     verification: float = 0.0
     fallback: float = 0.0
     total: float = 0.0
+    smoothing: float = 0.0
+    timing: float = 0.0
+    collision: float = 0.0
+    limits: float = 0.0
 
 
 @dataclass(frozen=True)

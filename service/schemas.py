@@ -187,7 +187,11 @@ class TimingOut(_Out):
 
     sampling: float = Field(description="the motion field's integration alone")
     polish: float = Field(description="fit and polish of the samples")
+    smoothing: float = Field(0.0, description="the jerk-minimising pass after the polish")
     verification: float = Field(description="timing, Coal collision check, Ruckig limits, ranking")
+    timing: float = Field(0.0, description="of verification: retiming along the path and the time scaling")
+    collision: float = Field(0.0, description="of verification: the Coal collision check")
+    limits: float = Field(0.0, description="of verification: the Ruckig limit check")
     fallback: float = Field(0.0, description="the fallback stage (RRT-Connect, field redraws and their finish); "
                                              "0 when it did not run")
     total: float = Field(description="the whole request in the planner, set-up and checks included")
@@ -302,7 +306,8 @@ def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
     # (only in invalid trajectories) are written as null by pydantic's serialiser.
     return TrajectoryOut.model_construct(
         duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
-        qddd=None if t.qddd is None else _rows(t.qddd), collision_free=bool(t.collision_free), min_clearance=_finite_or_none(t.min_clearance),
+        qddd=None if t.qddd is None else _rows(t.qddd), collision_free=bool(t.collision_free),
+        min_clearance=_finite_or_none(t.min_clearance),
         within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
         cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by],
         source=t.source.value)
@@ -322,8 +327,9 @@ def model_card_out(card: ModelCard) -> ModelCardOut:
 
 
 def timing_out(timing: StageTimings) -> TimingOut:
-    return TimingOut(sampling=timing.sampling, polish=timing.polish, verification=timing.verification,
-                     fallback=timing.fallback, total=timing.total)
+    return TimingOut(sampling=timing.sampling, polish=timing.polish, smoothing=timing.smoothing,
+                     verification=timing.verification, timing=timing.timing, collision=timing.collision,
+                     limits=timing.limits, fallback=timing.fallback, total=timing.total)
 
 
 def plan_response(result: PlanResult, request_id: str) -> PlanResponse:

@@ -68,7 +68,7 @@ def test_bent_lines_run_end_to_end_through_the_shared_stage():
     assert all(t.q.shape == (40, 2) for t in verified.trajectories)
     assert isinstance(timings, StageTimings)
     assert timings.sampling >= 0 and timings.polish > 0 and timings.verification > 0
-    assert timings.total == pytest.approx(timings.sampling + timings.polish + timings.verification)
+    assert timings.total == pytest.approx(timings.sampling + timings.polish + timings.smoothing + timings.verification)
 
 
 def test_run_sampler_refuses_channels_of_the_wrong_shape():

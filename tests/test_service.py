@@ -128,12 +128,19 @@ def test_request_obstacles_are_avoided_too(base_url):
 
 def test_timing_reports_each_stage_once(http):
     timing = post(http, {**BODY, "polish_iterations": 20}).json()["timing_ms"]
-    assert set(timing) == {"sampling", "polish", "verification", "fallback", "total"}
+    assert set(timing) == {"sampling", "polish", "smoothing", "verification", "timing", "collision", "limits",
+                           "fallback", "total"}
     assert timing["sampling"] > 0 and timing["polish"] > 0 and timing["verification"] > 0
-    assert timing["sampling"] + timing["polish"] + timing["verification"] <= timing["total"]
+    assert timing["sampling"] + timing["polish"] + timing["smoothing"] + timing["verification"] <= timing["total"]
+    # the parts of verification are inside it
+    assert 0 < timing["timing"] and 0 < timing["collision"]
+    assert timing["timing"] + timing["collision"] + timing["limits"] <= timing["verification"]
     metrics = http.get("/metrics").text
-    for stage in ("sampling", "polish", "verification", "fallback", "total"):
+    for stage in ("sampling", "polish", "smoothing", "verification", "timing", "collision", "limits", "fallback",
+                  "total", "validation", "serialisation"):
         assert f'flowmp_plan_stage_milliseconds_total{{stage="{stage}"}}' in metrics
+    serialised = float(metrics.split('flowmp_plan_stage_milliseconds_total{stage="serialisation"} ')[1].split()[0])
+    assert serialised > 0
 
 
 def test_same_request_and_seed_same_answer(http):

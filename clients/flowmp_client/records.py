@@ -139,6 +139,12 @@ class Timing(_Record):
     verification: float
     fallback: float = 0.0  # the fallback stage; 0 when it did not run (or the server predates it)
     total: float
+    # parts (servers that predate them: None): the jerk-minimising pass after the polish, and of
+    # verification the retiming and time scaling, the Coal check, the Ruckig check
+    smoothing: float | None = None
+    timing: float | None = None
+    collision: float | None = None
+    limits: float | None = None
 
 
 class PlanResult(_Record):

@@ -45,11 +45,16 @@ class Metrics:
             self._latency_sum[path] += seconds
             self._latency_count[path] += 1
 
-    def observe_plan(self, status: str, timing_ms: StageTimings) -> None:
+    def observe_plan(self, status: str, timing_ms: StageTimings, validation_ms: float = 0.0,
+                     serialisation_ms: float = 0.0) -> None:
+        """The planner's stages, and the service's own: resolving the request against its model
+        (validation, after the body's parse) and writing the response's JSON (serialisation)."""
         with self._lock:
             self._plans[status] += 1
             for stage in fields(StageTimings):
                 self._plan_ms_sum[stage.name] += getattr(timing_ms, stage.name)
+            self._plan_ms_sum["validation"] += validation_ms
+            self._plan_ms_sum["serialisation"] += serialisation_ms
 
     def plans_in_flight(self, delta: int) -> None:
         with self._lock:

@@ -37,6 +37,7 @@ _ERRORS = {
 @router.post("/plan", response_model=PlanResponse, responses=_ERRORS, summary="Plan trajectories")
 async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId) -> Response:
     registry = state.require_registry()
+    validating = time.perf_counter()
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)  # 404s
     resolved = resolve_request(request, model)  # 422s / 404s
@@ -55,7 +56,10 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     except Exception as exc:  # not the request's fault: a 500 that names the logged request
         log.exception("request %s: the planner failed", request_id)
         raise PlanFailed(internal_error_item(request_id)["reason"], 500, "internal") from exc
-    state.metrics.observe_plan(result.status.value, result.timing_ms)
-    response = plan_response(result, request_id)
-    return Response(response.model_dump_json(), media_type="application/json")
+    serialising = time.perf_counter()
+    payload = plan_response(result, request_id).model_dump_json()
+    done = time.perf_counter()
+    state.metrics.observe_plan(result.status.value, result.timing_ms,
+                               validation_ms=(started - validating) * 1e3, serialisation_ms=(done - serialising) * 1e3)
+    return Response(payload, media_type="application/json")
 
