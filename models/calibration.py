@@ -20,9 +20,9 @@ from .robots import get_robot
 from .sampler import EVALUATIONS_PER_STEP
 from .scenes import load_scene, random_scene
 
-# equal numbers of network evaluations across solvers: 4, 8, 16
-SOLVER_GRID = {Solver.EULER: (4, 8, 16), Solver.MIDPOINT: (2, 4, 8), Solver.RK4: (1, 2, 4)}
-POLISH_GRID = (0, 15, 30, 60)
+# equal numbers of network evaluations across solvers: 4, 8, 16; and the few-step end (1, 2)
+SOLVER_GRID = {Solver.EULER: (1, 2, 4, 8, 16), Solver.MIDPOINT: (1, 2, 4, 8), Solver.RK4: (1, 2, 4)}
+POLISH_GRID = (0, 15, 30, 45, 60)
 GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0.75 normalised units
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish
 REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)

@@ -33,39 +33,60 @@ def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors, radius: fl
 
 def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, radius: float,
            lower: torch.Tensor, upper: torch.Tensor, config: PolishConfig) -> torch.Tensor:
-    """Return polished control points (N, n_ctrl, d). Stops early once no sample has any
-    point inside the margin (the jerk term alone is not worth the time).
+    """Return polished control points (N, n_ctrl, d). A trajectory stops being polished once
+    none of its points is inside the margin and all are inside the limits (the jerk term
+    alone is not worth the time: the smoothing pass after the polish, models.smooth, is
+    cheaper), so each step costs only what is still in collision.
 
     The loss  sum_n [ hinge(clearance) + 10 * limit excess + jerk_weight * jerk / jerk_ref ]
     has an analytic gradient (the signed distance's unit direction where the hinge is
-    active, the limit signs, the jerk's quadratic form), applied through the basis matrices:
+    active, the limit signs, the jerk's quadratic form), applied through the basis matrices
+    and a batched Adam step written out (per-trajectory state, so the active set can shrink):
     no autograd graph per step, which cost as much as everything else together."""
     if config.iterations <= 0 or control.shape[1] <= 2 * FIXED:
         return control
     head, tail = control[:, :FIXED].detach(), control[:, -FIXED:].detach()
     free = control[:, FIXED:-FIXED].detach().clone()
-    optimiser = torch.optim.Adam([free], lr=config.learning_rate)
     b0 = fit.basis(config.dense, 0, control)
     b3 = fit.basis(config.dense, 3, control)
     b0_free, b3_free = b0[:, FIXED:-FIXED], b3[:, FIXED:-FIXED]
     n_jerk = b3.shape[0] * control.shape[-1]
     jerk_ref = torch.einsum("lc,ncd->nld", b3, control).pow(2).mean(dim=(1, 2)).clamp(min=1e-9)
     jerk_scale = (2.0 * config.jerk_weight / n_jerk / jerk_ref)[:, None, None]
+    # Adam (torch.optim.Adam's defaults) on every trajectory's own moments and step count
+    beta1, beta2, eps = 0.9, 0.999, 1e-8
+    m, v = torch.zeros_like(free), torch.zeros_like(free)
+    steps = torch.zeros(free.shape[0], dtype=free.dtype)
+    active = torch.arange(free.shape[0])
     for _ in range(config.iterations):
-        ctrl = torch.cat([head, free, tail], dim=1)
+        if not len(active):
+            break
+        ctrl = torch.cat([head[active], free[active], tail[active]], dim=1)
         points = torch.einsum("lc,ncd->nld", b0, ctrl)
+        outside = (points > upper).to(points.dtype) - (points < lower).to(points.dtype)
         if obstacles.count:
             sdf, direction = signed_distance_with_gradient(points, obstacles)
-            active = (config.margin - (sdf - radius)) > 0  # (N, L)
-            if config.early_stop and not bool(active.any()):
-                break
-            d_points = -direction * active[..., None].to(points.dtype)
-        elif config.early_stop:
-            break
+            hinge = (config.margin - (sdf - radius)) > 0  # (n, L)
+            d_points = -direction * hinge[..., None].to(points.dtype)
+            busy = hinge.any(dim=1) | outside.abs().amax(dim=(1, 2)).bool()
         else:
             d_points = torch.zeros_like(points)
-        d_points = d_points + 10.0 * ((points > upper).to(points.dtype) - (points < lower).to(points.dtype))
+            busy = outside.abs().amax(dim=(1, 2)).bool()
+        if config.early_stop:
+            if not bool(busy.any()):
+                break
+            keep = busy.nonzero().squeeze(1)
+            active, points, d_points, outside = active[keep], points[keep], d_points[keep], outside[keep]
+            ctrl = ctrl[keep]
+        d_points = d_points + 10.0 * outside
         jerk = torch.einsum("lc,ncd->nld", b3, ctrl)
-        free.grad = torch.einsum("lc,nld->ncd", b0_free, d_points) + torch.einsum("lc,nld->ncd", b3_free, jerk) * jerk_scale
-        optimiser.step()
+        grad = (torch.einsum("lc,nld->ncd", b0_free, d_points)
+                + torch.einsum("lc,nld->ncd", b3_free, jerk) * jerk_scale[active])
+        steps[active] += 1
+        m[active] = beta1 * m[active] + (1 - beta1) * grad
+        v[active] = beta2 * v[active] + (1 - beta2) * grad.square()
+        t = steps[active][:, None, None]
+        m_hat = m[active] / (1 - beta1 ** t)
+        v_hat = v[active] / (1 - beta2 ** t)
+        free[active] -= config.learning_rate * m_hat / (v_hat.sqrt() + eps)
     return torch.cat([head, free, tail], dim=1)

@@ -18,10 +18,12 @@ whole motion. Here, batched over the trajectories:
    velocity, acceleration and jerk at every instant, stretching it where the refit's jerk
    asks for more time.
 
-Several acceleration fractions are tried at once and each trajectory keeps the one whose
-certified duration is shortest; the original polygon (uniform timing) is among the
-candidates, so retiming never lengthens a motion. The refit path differs from the original
-by the fit's residual (reported); Coal verifies the path that is returned.
+The profile is then slowed where the refit's jerk is over the limit (the path's own jerk term
+grows as sdot^3) and recomputed, `jerk_iterations` times. Candidates (acceleration fractions
+x smoothing widths) go through as one batch, and each trajectory keeps the one whose
+certified duration is shortest; the original polygon (uniform timing) is among them, so
+retiming never lengthens a motion. The refit path differs from the original by the fit's
+residual; Coal verifies the path that is returned, as for every trajectory.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ SMOOTHING_PASSES = 2  # moving averages of the profile: continuous sddot and pha
 class RetimeConfig:
     grid: int = 128                # arc-length intervals of the TOPP grid
     samples: int = 96              # uniform time samples the refit sees
-    acceleration_fractions: tuple[float, ...] = (0.8, 1.0)
+    acceleration_fractions: tuple[float, ...] = (1.0,)
     smoothing_widths: tuple[float, ...] = (0.75,)  # x (a_max / j_max)
     jerk_iterations: int = 2       # profiles slowed where the refit's jerk is over the limit
     jerk_spread: int = 3           # grid points either side that the slowdown covers
@@ -62,7 +64,7 @@ def optimal_profile(d1: np.ndarray, d2: np.ndarray, v_max: np.ndarray, a_max: np
     delta = 1.0 / (points - 1)
     tiny = 1e-12
     moving = np.abs(d1) > 1e-9
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         x_vel = np.where(moving, (v_max / np.abs(d1)) ** 2, np.inf).min(axis=2)
         A = np.where(moving, a_max / np.abs(d1), np.inf)                       # (N, P, d)
         c = np.where(moving, d2 / np.where(moving, d1, 1.0), 0.0)
@@ -76,27 +78,32 @@ def optimal_profile(d1: np.ndarray, d2: np.ndarray, v_max: np.ndarray, a_max: np
     if x_cap is not None:
         x_max = np.minimum(x_max, x_cap)
     x_max[:, 0] = x_max[:, -1] = 0.0
-    # the passes step along the grid: grid-major copies make each step's slice contiguous
-    A_fin = np.ascontiguousarray(np.where(np.isfinite(A), A, 0.0).transpose(1, 0, 2))   # (P, N, d)
-    has_bound = np.ascontiguousarray(np.isfinite(A).transpose(1, 0, 2))
-    c_t = np.ascontiguousarray(c.transpose(1, 0, 2))
+    # The passes step along the grid, so everything that does not depend on the previous step
+    # is computed for all steps at once, grid-major (each step's slice contiguous); an axis
+    # with no acceleration bound (S'_j ~ 0) contributes +inf to each minimum.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        bounded = np.isfinite(A)
+        slope = 1.0 - 2.0 * delta * c
+        usable = bounded & (slope > tiny)
+        back_offset = np.where(usable, 2.0 * delta * A, np.inf).transpose(1, 0, 2).copy()     # (P, N, d)
+        back_scale = np.where(usable, 1.0 / np.where(usable, slope, 1.0), 1.0).transpose(1, 0, 2).copy()
+        fwd_offset = np.where(bounded, A, np.inf).transpose(1, 0, 2).copy()
+        fwd_slope = np.where(bounded, c, 0.0).transpose(1, 0, 2).copy()
     x_max_t = np.ascontiguousarray(x_max.T)
+    step = 2.0 * delta
 
     # backward: largest x_i from which some admissible u reaches x_{i+1} <= K_{i+1}
     K = np.empty((points, n))
     K[-1] = 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for i in range(points - 2, -1, -1):
-            slope = 1.0 - 2.0 * delta * c_t[i]                                  # (N, d)
-            cap = np.where(has_bound[i] & (slope > tiny), (K[i + 1, :, None] + 2.0 * delta * A_fin[i]) / slope,
-                           np.inf).min(axis=1)
-            K[i] = np.minimum(x_max_t[i], cap)
+    for i in range(points - 2, -1, -1):
+        cap = ((K[i + 1][:, None] + back_offset[i]) * back_scale[i]).min(axis=1)
+        np.minimum(x_max_t[i], cap, out=K[i])
     # forward: from rest, the largest admissible u that stays controllable
     x = np.empty((points, n))
     x[0] = 0.0
     for i in range(points - 1):
-        u_max = np.where(has_bound[i], A_fin[i] - c_t[i] * x[i, :, None], np.inf).min(axis=1)
-        x[i + 1] = np.clip(x[i] + 2.0 * delta * u_max, 0.0, K[i + 1])
+        u_max = (fwd_offset[i] - fwd_slope[i] * x[i][:, None]).min(axis=1)
+        np.clip(x[i] + step * u_max, 0.0, K[i + 1], out=x[i + 1])
     return np.ascontiguousarray(x.T)
 
 
