@@ -147,6 +147,18 @@ def test_422_is_rejected_error_with_field_and_reason(client):
     with pytest.raises(RejectedError) as info:
         client.plan(**PLAN, obstacles=[Sphere((0.0, 0.0), -1.0)])
     assert info.value.field == "obstacles[0].radius"
+    with pytest.raises(RejectedError) as info:
+        client.plan(**PLAN, ranking={"duration": -1.0})
+    assert info.value.field == "ranking.duration"
+
+
+def test_ranking_weights_reach_the_service(client):
+    by_duration = client.plan(**PLAN, ranking={"duration": 1.0, "length": 0.0, "jerk": 0.0})
+    durations = [t.duration for t in by_duration.trajectories]
+    assert len(durations) >= 2 and durations == sorted(durations)
+    by_length = client.plan(**PLAN, ranking={"duration": 0.0, "length": 1.0, "jerk": 0.0})
+    lengths = [float(np.linalg.norm(np.diff(t.q, axis=0), axis=1).sum()) for t in by_length.trajectories]
+    assert lengths == sorted(lengths) and [t.cost for t in by_length.trajectories] == pytest.approx(lengths)
 
 
 @pytest.mark.parametrize("change, field", [({"robot": "unicycle"}, "robot"), ({"scene": "atlantis"}, "scene"),

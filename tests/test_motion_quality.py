@@ -94,7 +94,11 @@ flowmp_ready 1
 
 def test_metrics_text_gives_the_service_stage_counters():
     assert service_counters(SAMPLE) == {"plans": 4.0, "validation": 2.0, "serialisation": 8.25}
-    assert all(math.isnan(v) for v in service_counters("flowmp_ready 1\n").values())
+    # before the first plan the series are absent: every counter is 0
+    assert service_counters("flowmp_ready 1\n") == {"plans": 0.0, "validation": 0.0, "serialisation": 0.0}
+    # a server that answers plans but does not count a stage: nan
+    older = service_counters('flowmp_plans_total{status="SUCCESS"} 2\n')
+    assert older["plans"] == 2.0 and math.isnan(older["validation"]) and math.isnan(older["serialisation"])
     # the service's own rendering reads back
     metrics = Metrics()
     for status in ("SUCCESS", "SUCCESS", "NO_VALID_TRAJECTORY"):
@@ -104,8 +108,8 @@ def test_metrics_text_gives_the_service_stage_counters():
 
 
 def test_stage_row_adds_up_to_the_wall_time(monkeypatch):
-    counters = iter([{"plans": 4.0, "validation": 2.0, "serialisation": 8.0},
-                     {"plans": 6.0, "validation": 4.0, "serialisation": 10.0}])
+    counters = iter([service_counters(""),  # the first row: no plan answered yet
+                     {"plans": 2.0, "validation": 2.0, "serialisation": 2.0}])
     monkeypatch.setattr(stage_table, "fetch_counters", lambda url: next(counters))
     recorder = StageRecorder("http://127.0.0.1:1")
     timing = Timing(sampling=10.0, polish=5.0, smoothing=2.0, verification=8.0, timing=3.0, collision=1.0,

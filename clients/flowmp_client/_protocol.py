@@ -55,7 +55,7 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
                     limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                     duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
                     return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
-                    fallback: str | None = None) -> dict[str, Any]:
+                    fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> dict[str, Any]:
     """The POST /plan body (ARCHITECTURE.md §7). Options left None are omitted: the service's (or the
     model card's) defaults apply. `return_mode` and `return_` both name the wire's "return"."""
     if return_ is not None and return_mode is not None and return_ != return_mode:
@@ -68,7 +68,7 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
                "steps": steps, "solver": getattr(solver, "value", solver), "guidance": guidance, "limits": limits,
                "polish_iterations": polish_iterations, "duration": duration, "seed": seed,
                "return": getattr(mode, "value", mode), "timeout_s": timeout_s, "min_valid": min_valid,
-               "fallback": fallback}
+               "fallback": fallback, "ranking": ranking}
     body.update({k: _jsonable(v, k) for k, v in options.items() if v is not None})
     if obstacles is not None:
         body["obstacles"] = [_obstacle(o, i) for i, o in enumerate(obstacles)]

@@ -50,13 +50,14 @@ class FlowMPClient:
              polish_iterations: int | None = None, duration: float | None = None, seed: int | None = None,
              return_mode: str | None = None, return_: str | None = None,
              timeout_s: float | None = None, min_valid: int | None = None,
-             fallback: str | None = None) -> PlanResult:
+             fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
         """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
         body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
                                num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
                                guidance=guidance, limits=limits, polish_iterations=polish_iterations,
                                duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback)
+                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback,
+                               ranking=ranking)
         with transport_errors():
             response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
@@ -103,13 +104,14 @@ class AsyncFlowMPClient:
                    limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                    duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
                    return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
-                   fallback: str | None = None) -> PlanResult:
+                   fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
         """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
         body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
                                num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
                                guidance=guidance, limits=limits, polish_iterations=polish_iterations,
                                duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback)
+                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback,
+                               ranking=ranking)
         with transport_errors():
             response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
