@@ -3,11 +3,12 @@ machine. The learned planner is measured through the HTTP service (a real uvicor
 on 127.0.0.1, the project's client); OMPL RRT-Connect + simplification and the no-network
 control (bent lines + the same polish) run in-process on the same queries in the same run.
 
-Writes bench/RESULTS.md, bench/results.csv and bench/success_latency.png.
+Writes bench/RESULTS.md, bench/results.csv, bench/results-stages.csv (where the time goes,
+bench/stage_table.py) and bench/success_latency.png; the motion time and smoothness
+columns are bench/motion_quality.py.
 """
 from __future__ import annotations
 
-import csv
 import os
 import platform
 import socket
@@ -31,7 +32,10 @@ from flowmp.models.requests import Limits
 from flowmp.models.resolve import DynamicLimits, resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene
-from flowmp.models.splines import minimum_duration, via_point_operators
+
+from .csv_rows import merge_previous, write_rows
+from .motion_quality import MotionStats, smooth_timed
+from .stage_table import StageRecorder, StageRow, stage_table_lines
 
 VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
             for extra in (False, True)] + [("point_mass_3d", "spheres3d", False), ("point_mass_3d", "spheres3d", True)]
@@ -53,6 +57,10 @@ class Row:
     mean_jerk: float
     note: str = ""
     fallback_share: float = float("nan")  # answers in which the fallback stage ran (FlowMP + fallback rows)
+    # medians over the queries with a valid best trajectory (bench/motion_quality.py)
+    duration_s: float = float("nan")
+    duration_ratio: float = float("nan")  # / toppra's time-optimal velocity + acceleration timing of its path
+    normalised_jerk: float = float("nan")
 
 
 def _free_port() -> int:
@@ -99,23 +107,29 @@ def rms_jerk(t: np.ndarray, qdd: np.ndarray) -> float:
     return float(np.sqrt((jerk**2).sum(axis=1).mean()))
 
 
-def _summary(robot, scene, extra, method, successes, fractions, latencies, jerks, note="",
+def _summary(robot, scene, extra, method, successes, fractions, latencies, jerks, motion: MotionStats, note="",
              fallback_runs: list[bool] | None = None) -> Row:
     lat = np.asarray(latencies)
     return Row(robot, scene, extra, method, len(successes), float(np.mean(successes)), float(np.mean(fractions)),
                float(np.percentile(lat, 50)), float(np.percentile(lat, 95)),
-               float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"), note,
-               float(np.mean(fallback_runs)) if fallback_runs else float("nan"))
+               float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"), motion.note(note),
+               float(np.mean(fallback_runs)) if fallback_runs else float("nan"), **motion.fields())
 
 
-def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, label: str) -> Row:
+def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, label: str,
+               stages: list[StageRow] | None = None) -> Row:
+    """One FlowMP row through HTTP; with `stages`, its "where the time goes" row is appended."""
     successes, fractions, latencies, jerks, fallback_runs = [], [], [], [], []
+    motion = MotionStats(resolve_limits(robot, Limits()))
+    recorder = StageRecorder(client.base_url) if stages is not None else None
     for i, q in enumerate(tqdm(queries, desc=f"{scene}{'+extra' if extra_obstacles else ''} {label}", leave=False)):
         t = time.perf_counter()
         result = client.plan(robot=robot.name, start=q.start.tolist(), goal=q.goal.tolist(), scene=scene,
                              obstacles=[o.to_dict() for o in extra_obstacles] or None, num_trajectories=BATCH,
                              length=LENGTH, seed=i, return_mode="best", **options)
         latencies.append((time.perf_counter() - t) * 1e3)
+        if recorder is not None:
+            recorder.add(result.timing_ms, latencies[-1])
         successes.append(result.num_valid > 0)
         # fraction valid of the field's batch: the fallback runs only when the field gave fewer
         # than min_valid (1) valid, i.e. none, so its trajectories must not count
@@ -123,7 +137,11 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
         fallback_runs.append(result.timing_ms.fallback > 0)
         best = result.best
         jerks.append(rms_jerk(np.asarray(best.t), np.asarray(best.qdd)) if best is not None else np.nan)
-    return _summary(robot.name, scene, bool(extra_obstacles), label, successes, fractions, latencies, jerks,
+        if best is not None and best.valid:
+            motion.add(best.t, best.q, best.qddd)
+    if recorder is not None:
+        stages.append(recorder.row(robot.name, scene, bool(extra_obstacles), label))
+    return _summary(robot.name, scene, bool(extra_obstacles), label, successes, fractions, latencies, jerks, motion,
                     note="through HTTP, client wall time",
                     fallback_runs=fallback_runs if options.get("fallback") != "never" else None)
 
@@ -132,6 +150,7 @@ def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) 
     """25 bent straight lines + the same polish, in-process (no network at all)."""
     sampler = BentLines(bend=bend)
     successes, fractions, latencies, jerks = [], [], [], []
+    motion = MotionStats(resolve_limits(robot, Limits()))
     for i, q in enumerate(queries):
         query = BaselineQuery(robot, q.start, q.goal, tuple(obstacles), batch=BATCH, horizon=64, seed=i)
         verified, timing = run_sampler(sampler, query, polish_iterations, LENGTH)
@@ -141,29 +160,24 @@ def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) 
         fractions.append(len(valid) / BATCH)
         best = verified.trajectories[verified.order[0]]
         jerks.append(rms_jerk(best.t, best.qdd) if best.valid else np.nan)
+        if best.valid:
+            motion.add(best.t, best.q, best.qddd)
     return _summary(robot.name, "", False, f"bent lines (bend {bend}) + polish {polish_iterations}", successes,
-                    fractions, latencies, jerks, note="in-process, no network")
+                    fractions, latencies, jerks, motion, note="in-process, no network")
 
 
 def smooth_path(robot, path: np.ndarray, limits: DynamicLimits, n_via: int = 12):
     """Rest-to-rest quintic through the simplified path resampled by arc length, timed with
-    the same rule as ours: the smoothing an engineer would put after OMPL."""
-    via = resample_path(path, n_via + 2)
-    d0, d1, d2 = via_point_operators(n_via, 1024)
-    ev = lambda m: torch.as_tensor(m @ via)[None]
-    s, s1, s2 = ev(d0), ev(d1), ev(d2)
-    s3 = torch.as_tensor(np.gradient(s2[0].numpy(), 1.0 / 1023, axis=0))[None]
-    as_t = lambda v: torch.as_tensor(v, dtype=torch.float64)
-    T = float(minimum_duration(s1, s2, s3, as_t(limits.velocity), as_t(limits.acceleration), as_t(limits.jerk),
-                               margin=1.01)[0])
-    t = np.linspace(0, T, 1024)
-    return t, s[0].numpy(), s2[0].numpy() / T**2
+    the same rule as ours: the smoothing an engineer would put after OMPL -> t, q, qdd
+    (motion_quality.smooth_timed also gives its jerk)."""
+    return smooth_timed(path, limits, n_via)[:3]
 
 
 def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, Row]:
     checker = CollisionChecker(robot, obstacles)
     limits = resolve_limits(robot, Limits())
     raw_ok, smooth_ok, latencies, jerks = [], [], [], []
+    motion = MotionStats(limits)
     for i, q in enumerate(queries):
         t = time.perf_counter()
         path = plan_rrt_connect(robot, obstacles, q.start, q.goal, time_limit=time_limit, simplify=True, seed=i)
@@ -173,16 +187,20 @@ def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, R
             continue
         dense = resample_path(path, 512)
         raw_ok.append(bool(checker.check(dense[None]).collision_free[0]))
-        ts, qs, qdds = smooth_path(robot, path, limits)
+        ts, qs, qdds, qddds = smooth_timed(path, limits)
         smooth_ok.append(bool(checker.check(qs[None]).collision_free[0]) and bool(np.all(np.abs(qs) <= 1)))
         jerks.append(rms_jerk(ts, qdds))
+        if smooth_ok[-1]:
+            motion.add(ts, qs, qddds)
     base = dict(robot=robot.name, scene="", extra=False, queries=len(queries),
                 p50_ms=float(np.percentile(latencies, 50)), p95_ms=float(np.percentile(latencies, 95)))
     raw = Row(method="OMPL RRT-Connect + simplify", success=float(np.mean(raw_ok)), fraction_valid=float(np.mean(raw_ok)),
-              mean_jerk=float("inf"), note=f"piecewise linear; time limit {time_limit} s", **base)
+              mean_jerk=float("inf"), note=f"piecewise linear; time limit {time_limit} s",
+              normalised_jerk=float("inf") if any(raw_ok) else float("nan"), **base)
     smooth = Row(method="OMPL + simplify + quintic smoothing", success=float(np.mean(smooth_ok)),
                  fraction_valid=float(np.mean(smooth_ok)), mean_jerk=float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
-                 note="jerk of the smoothed, timed path; success = smoothed path still collision-free", **base)
+                 note=motion.note("jerk of the smoothed, timed path; success = smoothed path still collision-free"),
+                 **motion.fields(), **base)
     return raw, smooth
 
 
@@ -210,6 +228,7 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
     registry = ModelRegistry.from_directory(device="cpu")
     variants = [v for v in VARIANTS if not scenes or v[1] in scenes]
     rows: list[Row] = []
+    stage_rows: list[StageRow] = []  # "where the time goes": the recommended and + fallback rows
     started = time.perf_counter()
     with Server() as server, FlowMPClient(server.url, timeout=600) as client:
         for robot_name, scene_name, extra in variants:
@@ -223,9 +242,9 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             label_rec = f"FlowMP {rec.solver.value}-{rec.steps} (recommended)"
             paper = {"solver": UNCALIBRATED.solver.value, "steps": UNCALIBRATED.steps}
             alone = {"fallback": "never"}  # the learned field alone, as the tables before the fallback stage
-            new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, alone, label_rec),
+            new = [run_flowmp(client, robot, scene_name, extra_obstacles, qs, alone, label_rec, stage_rows),
                    run_flowmp(client, robot, scene_name, extra_obstacles, qs, {"fallback": "auto"},
-                              f"FlowMP {rec.solver.value}-{rec.steps} + fallback"),
+                              f"FlowMP {rec.solver.value}-{rec.steps} + fallback", stage_rows),
                    run_flowmp(client, robot, scene_name, extra_obstacles, qs[:paper_queries],
                               paper | alone, f"FlowMP {paper['solver']}-{paper['steps']} (paper)"),
                    # the control gets at least the paper's polish
@@ -235,44 +254,32 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)
             rows.extend(new)
-            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes)
-    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes)
+            _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes,
+                   stage_rows)
+    _write(out_dir, rows, registry, n, seed, quick, time.perf_counter() - started, paper_queries, scenes, stage_rows)
     _flow_figures(out_dir, registry, [v[1] for v in variants if v[0] == "point_mass_2d"], seed)
     print((out_dir / "RESULTS.md").read_text())
     return 0
 
 
+_ORDER = {v: i for i, v in enumerate(dict.fromkeys((r, s, e) for r, s, e in VARIANTS))}
+
+
 def _merge_previous(out_dir: Path, rows: list[Row]) -> list[Row]:
-    """Rows of earlier runs (e.g. `--scenes maze2d`) for variants this run did not measure."""
-    path = out_dir / "results.csv"
-    if not path.exists():
-        return rows
-    measured = {(r.scene, r.extra) for r in rows}
-    previous = []
-    with open(path) as f:
-        for d in csv.DictReader(f):
-            row = Row(d["robot"], d["scene"], d["extra"] == "True", d["method"], int(d["queries"]), float(d["success"]),
-                      float(d["fraction_valid"]), float(d["p50_ms"]), float(d["p95_ms"]), float(d["mean_jerk"]), d["note"],
-                      float(d.get("fallback_share") or "nan"))
-            if (row.scene, row.extra) not in measured:
-                previous.append(row)
-    order = {v: i for i, v in enumerate(dict.fromkeys((r, s, e) for r, s, e in VARIANTS))}
-    merged = previous + rows
-    merged.sort(key=lambda r: order.get((r.robot, r.scene, r.extra), 99))
-    return merged
+    """Rows of earlier runs (e.g. `--scenes maze2d`) for variants this run did not measure
+    (an older results.csv without the motion columns reads with nan there)."""
+    return merge_previous(out_dir / "results.csv", Row, rows, {(r.scene, r.extra) for r in rows}, _ORDER)
 
 
 def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed: int, quick: bool, elapsed: float,
-           paper_queries: int | None = None, scenes: list[str] | None = None):
+           paper_queries: int | None = None, scenes: list[str] | None = None, stage_rows: list[StageRow] = ()):
     measured = sorted({r.scene for r in rows})
+    stage_rows = merge_previous(out_dir / "results-stages.csv", StageRow, stage_rows,
+                                {(r.scene, r.extra) for r in rows}, _ORDER)
     rows = _merge_previous(out_dir, rows)
     kept = sorted({r.scene for r in rows} - set(measured))
-    fields = list(Row.__dataclass_fields__)
-    with open(out_dir / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: getattr(r, k) for k in fields})
+    write_rows(out_dir / "results.csv", rows, Row)
+    write_rows(out_dir / "results-stages.csv", stage_rows, StageRow)
     command = ("flowmp bench" + (" --quick" if quick else "") + (f" --queries {n}" if n not in (10, 100) else "")
                + (f" --paper-queries {paper_queries}" if paper_queries and paper_queries < n else "")
                + (f" --scenes {' '.join(scenes)}" if scenes else ""))
@@ -290,13 +297,23 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
              "RRT-Connect paths through the same finish when the field gives no valid trajectory); its "
              "fraction valid counts the field's batch only, and `fallback ran` is the share of answers in "
              "which the fallback stage ran.", "",
+             "Motion time and smoothness, medians over the queries whose best trajectory is valid (n/a: "
+             "none was): `duration s` is the best trajectory's duration. `duration / optimal` divides it by "
+             "the time-optimal timing of its own path within the robot's default velocity and acceleration "
+             "limits (toppra, no jerk limit), so 1 is the floor and ~1.1-1.2 is what a jerk limit leaves; "
+             "paths toppra fails on are left out and counted in the note. `normalised jerk` = "
+             "sqrt(T^5 / (2 D^2) * integral of |jerk|^2 dt), T the duration and D the path length: "
+             "dimensionless, ~19 for a minimum-jerk straight line, lower is smoother (inf: piecewise linear).", "",
              "| scene | extra obstacles | method | success | mean fraction valid | fallback ran | p50 ms | p95 ms | "
-             "RMS jerk |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "RMS jerk | duration s | duration / optimal | normalised jerk |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    num = lambda v, fmt: "n/a" if np.isnan(v) else format(v, fmt)
     for r in rows:
         share = "" if np.isnan(r.fallback_share) else f"{100 * r.fallback_share:.0f}%"
         lines.append(f"| {r.scene} | {'yes' if r.extra else 'no'} | {r.method} | {100 * r.success:.0f}% | "
-                     f"{r.fraction_valid:.2f} | {share} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} |")
+                     f"{r.fraction_valid:.2f} | {share} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} | "
+                     f"{num(r.duration_s, '.2f')} | {num(r.duration_ratio, '.2f')} | {num(r.normalised_jerk, '.1f')} |")
+    lines += ["", *stage_table_lines(stage_rows)]
     lines += ["", "## Against the targets of the point-mass slice", "", *target_summary(rows)]
     lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
     for m in registry.models.values():
