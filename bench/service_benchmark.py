@@ -24,14 +24,18 @@ from tqdm import tqdm
 
 from flowmp.models.baselines.ompl_rrt import plan_rrt_connect, resample_path
 from flowmp.models.baselines.interface import BaselineQuery, BentLines, run_sampler
+from flowmp.models.baselines.stoch_gpmp import StochGPMP
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.card import UNCALIBRATED
+from flowmp.models.fallback import FallbackSettings, path_channels
+from flowmp.models.finish import FinishInputs, finish, fit_for_horizon
+from flowmp.models.polish import PolishConfig
 from flowmp.models.queries import sample_queries
 from flowmp.models.registry import ModelRegistry
 from flowmp.models.requests import Limits
 from flowmp.models.resolve import DynamicLimits, resolve_limits
 from flowmp.models.robots import get_robot
-from flowmp.models.scenes import load_scene
+from flowmp.models.scenes import ObstacleTensors, load_scene
 
 from .csv_rows import merge_previous, write_rows
 from .motion_quality import MotionStats, smooth_timed
@@ -41,6 +45,8 @@ VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow
             for extra in (False, True)] + [("point_mass_3d", "spheres3d", False), ("point_mass_3d", "spheres3d", True)]
 BATCH = 25
 LENGTH = 64
+FALLBACK = FallbackSettings()  # how the service's fallback finishes an RRT-Connect path
+STOCH_GPMP_QUERIES = 10  # ~1.5-3 s a query: the first queries of each variant
 
 
 @dataclass
@@ -148,7 +154,13 @@ def run_flowmp(client, robot, scene, extra_obstacles, queries, options: dict, la
 
 def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) -> Row:
     """25 bent straight lines + the same polish, in-process (no network at all)."""
-    sampler = BentLines(bend=bend)
+    return run_baseline(robot, obstacles, queries, BentLines(bend=bend), polish_iterations,
+                        f"bent lines (bend {bend}) + polish {polish_iterations}")
+
+
+def run_baseline(robot, obstacles, queries, sampler, polish_iterations: int, label: str) -> Row:
+    """A baseline sampler's batch through the service's finish (fit, polish, smoothing,
+    retiming, checks, ranking), in-process."""
     successes, fractions, latencies, jerks = [], [], [], []
     motion = MotionStats(resolve_limits(robot, Limits()))
     for i, q in enumerate(queries):
@@ -162,8 +174,8 @@ def run_control(robot, obstacles, queries, polish_iterations: int, bend: float) 
         jerks.append(rms_jerk(best.t, best.qdd) if best.valid else np.nan)
         if best.valid:
             motion.add(best.t, best.q, best.qddd)
-    return _summary(robot.name, "", False, f"bent lines (bend {bend}) + polish {polish_iterations}", successes,
-                    fractions, latencies, jerks, motion, note="in-process, no network")
+    return _summary(robot.name, "", False, label, successes, fractions, latencies, jerks, motion,
+                    note="in-process, no network")
 
 
 def smooth_path(robot, path: np.ndarray, limits: DynamicLimits, n_via: int = 12):
@@ -173,20 +185,32 @@ def smooth_path(robot, path: np.ndarray, limits: DynamicLimits, n_via: int = 12)
     return smooth_timed(path, limits, n_via)[:3]
 
 
-def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, Row]:
+def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, Row, Row]:
     checker = CollisionChecker(robot, obstacles)
     limits = resolve_limits(robot, Limits())
     raw_ok, smooth_ok, latencies, jerks = [], [], [], []
-    motion = MotionStats(limits)
+    motion, finished_motion, finished_ok, finished_ms = MotionStats(limits), MotionStats(limits), [], []
+    tensors = ObstacleTensors.from_obstacles(obstacles, robot.dof)
     for i, q in enumerate(queries):
         t = time.perf_counter()
         path = plan_rrt_connect(robot, obstacles, q.start, q.goal, time_limit=time_limit, simplify=True, seed=i)
         latencies.append((time.perf_counter() - t) * 1e3)
         if path is None:
-            raw_ok.append(False); smooth_ok.append(False); jerks.append(np.nan)
+            raw_ok.append(False); smooth_ok.append(False); finished_ok.append(False); jerks.append(np.nan)
+            finished_ms.append(latencies[-1])
             continue
         dense = resample_path(path, 512)
         raw_ok.append(bool(checker.check(dense[None]).collision_free[0]))
+        t_finish = time.perf_counter()
+        finished, _ = finish(path_channels([path], FALLBACK.path_horizon),
+                             FinishInputs(robot, checker, fit_for_horizon(FALLBACK.path_horizon, FALLBACK.path_control_points),
+                                          tensors, limits, q.start, q.goal, LENGTH,
+                                          PolishConfig(iterations=FALLBACK.polish_iterations)))
+        finished_ms.append(latencies[-1] + (time.perf_counter() - t_finish) * 1e3)
+        best = finished.trajectories[0]
+        finished_ok.append(best.valid)
+        if best.valid:
+            finished_motion.add(best.t, best.q, best.qddd)
         ts, qs, qdds, qddds = smooth_timed(path, limits)
         smooth_ok.append(bool(checker.check(qs[None]).collision_free[0]) and bool(np.all(np.abs(qs) <= 1)))
         jerks.append(rms_jerk(ts, qdds))
@@ -201,7 +225,13 @@ def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, R
                  fraction_valid=float(np.mean(smooth_ok)), mean_jerk=float(np.nanmean(jerks)) if np.isfinite(jerks).any() else float("nan"),
                  note=motion.note("jerk of the smoothed, timed path; success = smoothed path still collision-free"),
                  **motion.fields(), **base)
-    return raw, smooth
+    finished = Row(method="OMPL + simplify + the service's finish", success=float(np.mean(finished_ok)),
+                   fraction_valid=float(np.mean(finished_ok)), mean_jerk=float("nan"),
+                   note=finished_motion.note("the fallback's treatment of a path: fit at 64 control points, polish, "
+                                             "smoothing, retiming, checks; latency = RRT-Connect + that finish"),
+                   **{**finished_motion.fields(), **base, "p50_ms": float(np.percentile(finished_ms, 50)),
+                      "p95_ms": float(np.percentile(finished_ms, 95))})
+    return raw, smooth, finished
 
 
 def machine_description() -> str:
@@ -224,6 +254,7 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
     # 30 RK4 steps cost 120 network evaluations per request (~1-2 s on this CPU): the paper's
     # setting is measured on the first `paper_queries` of the same queries.
     paper_queries = min(n, paper_queries or n)
+    stoch_queries = min(n, STOCH_GPMP_QUERIES)
     out_dir.mkdir(parents=True, exist_ok=True)
     registry = ModelRegistry.from_directory(device="cpu")
     variants = [v for v in VARIANTS if not scenes or v[1] in scenes]
@@ -250,7 +281,10 @@ def run_benchmark(quick: bool, out_dir: Path, queries: int | None, seed: int, sc
                    # the control gets at least the paper's polish
                    *(run_control(robot, obstacles, qs, max(UNCALIBRATED.polish_iterations, rec.polish_iterations),
                                  bend) for bend in (0.1, 0.3)),
-                   *run_ompl(robot, obstacles, qs)]
+                   *run_ompl(robot, obstacles, qs),
+                   # the smoothest baseline of the paper tables, on the first queries (~1.5 s each)
+                   run_baseline(robot, obstacles, qs[:stoch_queries], StochGPMP(iterations=100), rec.polish_iterations,
+                                f"Stoch-GPMP 100 it + polish {rec.polish_iterations}")]
             for r in new:
                 r.scene, r.extra = scene_name, bool(extra)
             rows.extend(new)

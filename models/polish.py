@@ -20,6 +20,7 @@ class PolishConfig:
     learning_rate: float = 0.01
     dense: int = 128
     margin: float = 0.02
+    done_margin: float = 0.02  # a trajectory whose every point is this clear (and inside the limits) is done
     jerk_weight: float = 0.05
     early_stop: bool = True
 
@@ -66,9 +67,10 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, r
         outside = (points > upper).to(points.dtype) - (points < lower).to(points.dtype)
         if obstacles.count:
             sdf, direction = signed_distance_with_gradient(points, obstacles)
-            hinge = (config.margin - (sdf - radius)) > 0  # (n, L)
+            clearance = sdf - radius
+            hinge = (config.margin - clearance) > 0  # (n, L)
             d_points = -direction * hinge[..., None].to(points.dtype)
-            busy = hinge.any(dim=1) | outside.abs().amax(dim=(1, 2)).bool()
+            busy = (clearance < config.done_margin).any(dim=1) | outside.abs().amax(dim=(1, 2)).bool()
         else:
             d_points = torch.zeros_like(points)
             busy = outside.abs().amax(dim=(1, 2)).bool()
