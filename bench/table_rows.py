@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from flowmp.models.metrics import homotopy_classes, integration_error, mean_squared_jerk, path_length, smoothness, waypoint_variance
+from flowmp.models.metrics import (homotopy_classes, integration_error, mean_squared_jerk, normalised_jerk, path_length,
+                                  smoothness, waypoint_variance)
 from flowmp.models.finish import Verified
 from flowmp.models.requests import StageTimings
 
@@ -35,6 +36,7 @@ class TableRow:
     homotopy_classes: float = float("nan")
     evaluations: int = 0
     note: str = ""
+    normalised_jerk: float = float("nan")  # median over the valid trajectories (models.metrics)
 
 
 @dataclass
@@ -52,6 +54,7 @@ class RowAccumulator:
     err_final: list = field(default_factory=list)
     variance: list = field(default_factory=list)
     classes: list = field(default_factory=list)
+    normalised: list = field(default_factory=list)
 
     def add_verified(self, verified: Verified, timing: StageTimings, centres: np.ndarray):
         valid = [t for t in verified.trajectories if t.valid]
@@ -68,6 +71,8 @@ class RowAccumulator:
             self.length.append(path_length(q).mean())
             self.smooth.append(smoothness(qd).mean())
             self.jerk.append(mean_squared_jerk(ts, qdd).mean())
+            if all(t.qddd is not None for t in valid):
+                self.normalised.append(float(np.median(normalised_jerk(ts, q, np.stack([t.qddd for t in valid])))))
             self.variance.append(waypoint_variance(q))
             if q.shape[-1] == 2:  # winding numbers are planar
                 self.classes.append(homotopy_classes(q, centres))
@@ -79,4 +84,5 @@ class RowAccumulator:
         return TableRow(scene, method, length, len(self.success), mean(self.success), mean(self.fraction),
                         mean(self.total_ms), float(np.std(self.total_ms)) if self.total_ms else float("nan"),
                         mean(self.sampling_ms), mean(self.length), mean(self.smooth), mean(self.jerk),
-                        vec(self.err_raw), vec(self.err_final), mean(self.variance), mean(self.classes), evaluations, note)
+                        vec(self.err_raw), vec(self.err_final), mean(self.variance), mean(self.classes), evaluations, note,
+                        float(np.median(self.normalised)) if self.normalised else float("nan"))

@@ -46,6 +46,10 @@ def previous_rows(out_dir: Path, keep: set[str]) -> tuple[list[TableRow], list[T
     return _read_rows(out_dir / "tables.csv", keep), _read_rows(out_dir / "lengths.csv", keep), nfe
 
 
+def _fmt_jerk(v: float) -> str:
+    return "n/a" if v != v else f"{v:.1f}"
+
+
 def _fmt_err(v: list[float]) -> str:
     return " / ".join(f"{x:.1e}" for x in v) if v else "-"
 
@@ -124,7 +128,9 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
              "best; exact endpoints); time = mean +- std wall time per query (sampling + fit + "
              "polish + timing + verification); path length, smoothness (total variation of the velocity, "
              "sum |qd_k+1 - qd_k|, m/s) and mean squared jerk ((1/T) int |q'''|^2 dt) are means over the valid "
-             "trajectories; integration error = per axis |romb(velocity) - displacement| (m), on the raw sampler "
+             "trajectories, normalised jerk (sqrt(T^5 / (2 D^2) int |q'''|^2 dt), D the path length: free of the "
+             "duration and size of the motion, ~19 for a minimum-jerk line) their median (n/a: rows of runs "
+             "before it was measured); integration error = per axis |romb(velocity) - displacement| (m), on the raw sampler "
              "output (phase units, before the final fit) and on the final timed trajectory; diversity = mean "
              "per-waypoint variance across the valid trajectories (m^2) and, in 2-D, the number of homotopy "
              "classes (winding numbers around every obstacle centre). Stoch-GPMP 700 it (the paper's setting, "
@@ -133,12 +139,14 @@ def write_tables(out_dir: Path, rows: list[TableRow], length_rows: list[TableRow
                  f"{m.id} ({m.card.objective}, path {m.path}, H={m.horizon}, "
                  f"{m.card.training.best_step} steps)" for m in studies) or "none"), "",
              "| scene | method | queries | success | fraction valid | time ms (mean +- std) | NFE | path length | "
-             "smoothness | mean sq. jerk | int. error raw (per axis) | int. error final | waypoint var. | homotopy classes |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "smoothness | mean sq. jerk | normalised jerk | int. error raw (per axis) | int. error final | waypoint var. | "
+             "homotopy classes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.scene} | {r.method} | {r.queries} | {100 * r.success:.0f}% | {r.fraction_valid:.2f} | "
                      f"{r.time_mean_ms:.0f} +- {r.time_std_ms:.0f} | {r.evaluations or '-'} | {r.path_length:.2f} | "
-                     f"{r.smoothness:.2f} | {r.mean_squared_jerk:.3g} | {_fmt_err(r.integration_error_raw)} | "
+                     f"{r.smoothness:.2f} | {r.mean_squared_jerk:.3g} | {_fmt_jerk(r.normalised_jerk)} | "
+                     f"{_fmt_err(r.integration_error_raw)} | "
                      f"{_fmt_err(r.integration_error_final)} | {r.waypoint_variance:.3f} | {r.homotopy_classes:.1f} |")
     lines += ["", "## Speed ratios (baseline time / time of FlowMP at its card's settings, same queries, batch and L)", "",
               "| scene | baseline | ratio | success FlowMP vs baseline |", "|---|---|---|---|", *speed_ratios(rows)]
