@@ -39,6 +39,7 @@ from flowmp.models.scenes import ObstacleTensors, load_scene
 
 from .csv_rows import merge_previous, write_rows
 from .motion_quality import MotionStats, smooth_timed
+from .targets import target_lines
 from .stage_table import StageRecorder, StageRow, stage_table_lines
 
 VARIANTS = [("point_mass_2d", s, extra) for s in ("simple2d", "dense2d", "narrow_passage2d", "maze2d")
@@ -348,6 +349,7 @@ def _write(out_dir: Path, rows: list[Row], registry: ModelRegistry, n: int, seed
                      f"{r.fraction_valid:.2f} | {share} | {r.p50_ms:.0f} | {r.p95_ms:.0f} | {r.mean_jerk:.1f} | "
                      f"{num(r.duration_s, '.2f')} | {num(r.duration_ratio, '.2f')} | {num(r.normalised_jerk, '.1f')} |")
     lines += ["", *stage_table_lines(stage_rows)]
+    lines += ["", "## Against the targets of \"every solvable request answered\"", "", *target_lines(rows)]
     lines += ["", "## Against the targets of the point-mass slice", "", *target_summary(rows)]
     lines += ["", "## Solver choice (from each card's calibration, `flowmp calibrate`)", ""]
     for m in registry.models.values():

@@ -157,3 +157,23 @@ def test_rows_keep_the_new_fields_through_results_csv_and_old_files_read_with_na
     assert len(merge_previous(tmp_path / "results-stages.csv", StageRow, [], {("maze2d", False)}, order)) == 1
     with open(tmp_path / "results.csv") as f:
         assert {"duration_s", "duration_ratio", "normalised_jerk"} <= set(next(csv.reader(f)))
+
+
+def test_target_lines_name_each_miss():
+    from flowmp.bench.service_benchmark import Row
+    from flowmp.bench.targets import target_lines
+
+    def row(method, success=1.0, p50=80.0, ratio=1.2, jerk=30.0):
+        return Row("point_mass_2d", "maze2d", False, method, 100, success, 0.5, p50, p50 * 2, 1.0,
+                   duration_s=2.0, duration_ratio=ratio, normalised_jerk=jerk)
+
+    good = [row("FlowMP euler-4 (recommended)"), row("FlowMP euler-4 + fallback"),
+            row("OMPL + simplify + quintic smoothing", jerk=400.0), row("Stoch-GPMP 100 it + polish 15", jerk=25.0)]
+    assert target_lines(good)[-1].endswith("| met |")
+    bad = [row("FlowMP euler-4 (recommended)", success=0.9, ratio=1.4), row("FlowMP euler-4 + fallback", p50=130.0,
+                                                                           jerk=50.0),
+           row("OMPL + simplify + quintic smoothing", jerk=40.0), row("Stoch-GPMP 100 it + polish 15", jerk=25.0)]
+    verdict = target_lines(bad)[-1]
+    for miss in ("field alone 5 points short", "p50 30 ms over", "duration ratio over 1.3",
+                 "jerkier than OMPL + quintic smoothing", "over 1.5x Stoch-GPMP's jerk"):
+        assert miss in verdict
