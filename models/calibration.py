@@ -29,9 +29,20 @@ REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
 SWEEP_POLISH = UNCALIBRATED.polish_iterations
 
 
+EXTRA_EVERY = 2  # every second calibration query also has obstacles the model never saw
+
+
+def unseen_obstacles(dim: int, rng: np.random.Generator) -> tuple:
+    """Two to four spheres and boxes (as `random_scene` draws them): the obstacles a user adds
+    to a scene. A solver or weight chosen on the scene alone can be one that finds a single
+    path (too little diversity to go around something new)."""
+    return random_scene(dim, rng, n_min=2, n_max=4).obstacles
+
+
 def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanRequest]:
-    """Held-out queries in the card's scene; for the scene-agnostic prior, each query in its
-    own random obstacle field (passed as request obstacles)."""
+    """Held-out queries in the card's scene, every EXTRA_EVERY-th with unseen obstacles added;
+    for the scene-agnostic prior, each query in its own random obstacle field (passed as
+    request obstacles)."""
     robot = get_robot(card.robot)
     rng = np.random.default_rng(seed)
     requests = []
@@ -43,9 +54,11 @@ def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanR
                                         obstacles=scene.obstacles))
     else:
         scene = load_scene(card.scene)
-        for query in sample_queries(robot, scene.obstacles, queries, seed=seed):
+        for i in range(queries):
+            extra = unseen_obstacles(robot.dof, rng) if i % EXTRA_EVERY == EXTRA_EVERY - 1 else ()
+            (query,) = sample_queries(robot, tuple(scene.obstacles) + tuple(extra), 1, seed=seed + i)
             requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
-                                        scene=scene.name))
+                                        scene=scene.name, obstacles=tuple(extra)))
     return requests
 
 
@@ -118,7 +131,8 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     recommended = Recommendation(
         solver=solver, steps=steps, polish_iterations=polish_choice["polish_iterations"],
         guidance=replace(card.recommended.guidance, collision=best_guidance["collision"]),  # as measured
-        chosen_by=(f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}): fewest network "
+        chosen_by=(f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}; in a named scene one in "
+                   f"{EXTRA_EVERY} with 2-4 unseen obstacles added): fewest network "
                    f"evaluations within 1 point of the success of {REFERENCE[1]} {REFERENCE[0].value.upper()} steps "
                    f"(both unguided, polish {SWEEP_POLISH}), then the collision guidance "
                    f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from .collision import CollisionChecker
+from .distance_grid import ClearanceField
 from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
 from .metrics import normalised_jerk, path_length
@@ -172,7 +173,7 @@ class FinishInputs:
     robot: Robot
     checker: CollisionChecker
     fit: QuinticFit
-    obstacles: ObstacleTensors
+    obstacles: ObstacleTensors | ClearanceField
     limits: DynamicLimits
     start: np.ndarray
     goal: np.ndarray

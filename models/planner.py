@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from .collision import CollisionChecker
+from .distance_grid import clearance_field
 from .fallback import run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
@@ -50,8 +51,10 @@ def model_info(model: LoadedModel) -> ModelInfo:
 
 def finish_inputs(request: ResolvedRequest, checker: CollisionChecker) -> FinishInputs:
     """The finish's inputs for a request: the same for the field's samples and the fallback's."""
-    return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon),
-                        ObstacleTensors.from_obstacles(request.obstacles, request.robot.dof), request.limits,
+    split = request.scene_obstacles
+    field = clearance_field(request.obstacles[:split], request.obstacles[split:], request.robot.dof,
+                            tuple(request.robot.lower), tuple(request.robot.upper))
+    return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
                         request.duration, ranking=request.ranking)
 

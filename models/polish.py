@@ -8,7 +8,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .scenes import ObstacleTensors, signed_distance, signed_distance_with_gradient
+from .distance_grid import ClearanceField
+from .scenes import ObstacleTensors
 from .splines import QuinticFit
 
 FIXED = 3  # control points at each end that pin position, velocity and acceleration
@@ -25,14 +26,15 @@ class PolishConfig:
     early_stop: bool = True
 
 
-def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors, radius: float, margin: float) -> torch.Tensor:
+def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors | ClearanceField, radius: float,
+                    margin: float) -> torch.Tensor:
     """Sum over points of relu(margin - clearance), per trajectory: points (N, L, d) -> (N,)."""
     if not obstacles.count:
         return points.new_zeros(points.shape[0])
-    return torch.relu(margin - (signed_distance(points, obstacles) - radius)).sum(dim=1)
+    return torch.relu(margin - (obstacles.distance(points) - radius)).sum(dim=1)
 
 
-def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, radius: float,
+def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
            lower: torch.Tensor, upper: torch.Tensor, config: PolishConfig) -> torch.Tensor:
     """Return polished control points (N, n_ctrl, d). A trajectory stops being polished once
     none of its points is inside the margin and all are inside the limits (the jerk term
@@ -66,7 +68,7 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, r
         points = torch.einsum("lc,ncd->nld", b0, ctrl)
         outside = (points > upper).to(points.dtype) - (points < lower).to(points.dtype)
         if obstacles.count:
-            sdf, direction = signed_distance_with_gradient(points, obstacles)
+            sdf, direction = obstacles.distance_with_gradient(points)
             clearance = sdf - radius
             hinge = (config.margin - clearance) > 0  # (n, L)
             d_points = -direction * hinge[..., None].to(points.dtype)

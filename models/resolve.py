@@ -63,6 +63,7 @@ class ResolvedRequest:
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
     ranking: RankingWeights = RankingWeights()
+    scene_obstacles: int = 0  # the first this many of `obstacles` are the scene's (fixed per scene)
 
 
 def workspace_dim(robot: Robot) -> int:
@@ -103,7 +104,8 @@ def _configuration(values, name: str, robot: Robot) -> np.ndarray:
     return array
 
 
-def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
+def _obstacles(request: PlanRequest, robot: Robot) -> tuple[tuple[Obstacle, ...], int]:
+    """The scene's obstacles, then the request's; and how many are the scene's."""
     dim = workspace_dim(robot)
     scene = load_scene(request.scene) if request.scene is not None else None  # a name, never a path
     if scene is not None and scene.dim != dim:
@@ -112,7 +114,8 @@ def _obstacles(request: PlanRequest, robot: Robot) -> tuple[Obstacle, ...]:
     for i, o in enumerate(request.obstacles):
         for name, reason in o.dimension_errors(dim):
             raise PlanInputError(f"obstacles[{i}].{name}", f"{reason} (robot {robot.name})")
-    return (tuple(scene.obstacles) if scene else ()) + tuple(request.obstacles)
+    fixed = tuple(scene.obstacles) if scene else ()
+    return fixed + tuple(request.obstacles), len(fixed)
 
 
 def _check_ranges(request: PlanRequest) -> None:
@@ -145,7 +148,7 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
     start = _configuration(request.start, "start", robot)
     goal = _configuration(request.goal, "goal", robot)
-    obstacles = _obstacles(request, robot)
+    obstacles, scene_obstacles = _obstacles(request, robot)
     limits = resolve_limits(robot, request.limits)
     recommended = model.card.recommended
     seed = request.seed if request.seed is not None else int.from_bytes(os.urandom(4), "little")
@@ -160,4 +163,5 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
         deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
-        min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking)
+        min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking,
+        scene_obstacles=scene_obstacles)

@@ -212,6 +212,13 @@ class ObstacleTensors:
     def count(self) -> int:
         return self.sphere_radii.shape[0] + self.box_centers.shape[0]
 
+    # the interface the polish and the smoothing read (models.distance_grid.ClearanceField too)
+    def distance(self, points: torch.Tensor) -> torch.Tensor:
+        return signed_distance(points, self)
+
+    def distance_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return signed_distance_with_gradient(points, self)
+
 
 def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
     """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).

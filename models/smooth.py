@@ -23,7 +23,8 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from .scenes import ObstacleTensors, signed_distance
+from .distance_grid import ClearanceField
+from .scenes import ObstacleTensors
 from .splines import QuinticFit, basis_matrix
 
 FIXED = 3
@@ -59,7 +60,7 @@ def _support(knots: tuple[float, ...], n_ctrl: int, dense: int) -> np.ndarray:
     return (basis_matrix(knots, dense, 0)[:, FIXED:n_ctrl - FIXED] > 1e-9).T
 
 
-def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors, radius: float,
+def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
                     lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig()) -> torch.Tensor:
     """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring."""
     if not config.enabled or control.shape[1] <= 2 * FIXED + 1:
@@ -75,7 +76,7 @@ def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleT
         if not obstacles.count:
             gap = torch.full(points.shape[:2], float("inf"), dtype=torch.float64)
         else:
-            gap = signed_distance(points.to(obstacles.sphere_centers.dtype), obstacles).double() - radius
+            gap = obstacles.distance(points.float()).double() - radius
         gap = torch.where(((points >= lo) & (points <= hi)).all(dim=2), gap, torch.full_like(gap, -float("inf")))
         return gap, gap.amin(dim=1)
 

@@ -1,8 +1,14 @@
 """`flowmp calibrate` on a tiny random checkpoint: every grid is measured and the card's
 recommendation is one of the measured rows, chosen by the documented rule."""
 import json
+from pathlib import Path
 
-from flowmp.models.calibration import GUIDANCE_GRID, POLISH_GRID, SOLVER_GRID, calibrate_card
+import torch
+
+from flowmp.models.calibration import (EXTRA_EVERY, GUIDANCE_GRID, POLISH_GRID, SOLVER_GRID, calibrate_card,
+                                       calibration_requests)
+from flowmp.models.card import read_card
+from flowmp.models.scenes import ObstacleTensors, load_scene, signed_distance
 
 from .conftest import write_tiny_checkpoint
 
@@ -38,3 +44,15 @@ def test_calibration_measures_the_field_alone(tiny_checkpoints, monkeypatch):
                                polish_iterations=0)
     assert len(seen) == 2 and {f.value for f in seen} == {"never"}
     assert 0.0 <= rows["success"] <= 1.0
+
+
+def test_calibration_queries_include_unseen_obstacles():
+    card = read_card(Path(__file__).parents[1] / "models" / "checkpoints" / "point_mass_2d-dense2d.json")
+    requests = calibration_requests(card, 6, seed=7)
+    with_extra = [r for r in requests if r.obstacles]
+    assert len(with_extra) == 6 // EXTRA_EVERY and all(r.scene == "dense2d" for r in requests)
+    scene = load_scene("dense2d")
+    for r in with_extra:  # start and goal are free of the added obstacles too
+        points = torch.tensor([r.start, r.goal], dtype=torch.float64)
+        tensors = ObstacleTensors.from_obstacles(tuple(scene.obstacles) + r.obstacles, 2, dtype=torch.float64)
+        assert torch.all(signed_distance(points, tensors) > 0)
