@@ -6,6 +6,8 @@ function taking the robot as its first argument (Pinocchio's model/data split).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable
 
 import numpy as np
 
@@ -20,7 +22,8 @@ class Robot:
 
     lower, upper:                 (dof,) position limits (m or rad)
     max_velocity/acceleration/jerk: (dof,) default dynamic limits per axis
-    collision_radius:             radius of the point robot's collision sphere (m)
+    collision_radius:             radius of the point robot's collision sphere (m); 0 for an arm,
+                                  whose collision geometry is its links' (models.panda)
     check_step:                   largest travel of any robot point between two collision checks
     """
 
@@ -58,15 +61,42 @@ def _point_mass(dim: int) -> Robot:
     )
 
 
-_ROBOTS: dict[str, Robot] = {r.name: r for r in (_point_mass(2), _point_mass(3))}
+def _panda() -> Robot:
+    """The Franka Panda arm: 7 joints, URDF position limits, Franka's dynamic limits (ARCHITECTURE.md §6)."""
+    from .panda import panda_model  # Pinocchio and the meshes load only when the arm is asked for
+
+    panda = panda_model()
+    return Robot(
+        name="panda",
+        dof=panda.dof,
+        lower=panda.lower.copy(),
+        upper=panda.upper.copy(),
+        max_velocity=panda.max_velocity.copy(),
+        max_acceleration=panda.max_acceleration.copy(),
+        max_jerk=panda.max_jerk.copy(),
+        collision_radius=0.0,
+        check_step=0.01,
+    )
+
+
+# name -> builder; each robot is built once, on first use (get_robot caches it).
+_ROBOTS: dict[str, Callable[[], Robot]] = {
+    "point_mass_2d": lambda: _point_mass(2),
+    "point_mass_3d": lambda: _point_mass(3),
+    "panda": _panda,
+}
 
 
 def robot_names() -> list[str]:
     return sorted(_ROBOTS)
 
 
+@lru_cache(maxsize=None)
+def _built(name: str) -> Robot:
+    return _ROBOTS[name]()
+
+
 def get_robot(name: str) -> Robot:
-    try:
-        return _ROBOTS[name]
-    except KeyError:
-        raise UnknownRobotError(f"unknown robot {name!r}; known: {', '.join(robot_names())}") from None
+    if not isinstance(name, str) or name not in _ROBOTS:
+        raise UnknownRobotError(f"unknown robot {name!r}; known: {', '.join(robot_names())}")
+    return _built(name)
