@@ -1,0 +1,181 @@
+"""Differentiable, batched forward kinematics of the Panda in torch, and its collision spheres
+(ARCHITECTURE.md §6).
+
+Everything is read from the Pinocchio model of `models.panda` (joint placements, axes, the
+link frames' placements), not copied: tests hold the link poses to Pinocchio's
+`forwardKinematics` + `updateFramePlacements` and the spheres to the collision meshes.
+
+The spheres (`models/data/panda_collision_spheres.yaml`, [x, y, z, radius] in each link's
+frame) cover every vertex of every link's collision geometry, fingers and hand included.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+import pinocchio as pin
+import torch
+
+from .panda import PandaModel, panda_model
+
+__all__ = ["PandaKinematics", "panda_kinematics", "link_poses", "sphere_centers", "sphere_radii",
+           "read_sphere_file"]
+
+SPHERE_FILE = "panda_collision_spheres.yaml"
+
+
+def read_sphere_file(text: str) -> dict[str, np.ndarray]:
+    """{link: (n, 4) [x, y, z, radius]} from the sphere file's YAML subset: `link:` lines, each
+    followed by `- [x, y, z, r]` rows; `#` starts a comment (a commented row is disabled)."""
+    spheres: dict[str, list[list[float]]] = {}
+    link = None
+    for number, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if line.endswith(":"):
+            link = line[:-1].strip()
+            spheres.setdefault(link, [])
+        elif line.startswith("- [") and line.endswith("]") and link is not None:
+            row = [float(x) for x in line[3:-1].split(",")]
+            if len(row) != 4 or not row[3] > 0:
+                raise ValueError(f"line {number}: expected [x, y, z, radius > 0], got {raw!r}")
+            spheres[link].append(row)
+        else:
+            raise ValueError(f"line {number}: cannot read {raw!r}")
+    return {name: np.array(rows, dtype=np.float64).reshape(-1, 4) for name, rows in spheres.items() if rows}
+
+
+@dataclass(frozen=True, eq=False)
+class PandaKinematics:
+    """The kinematic tree as float64 tensors (index 0 is the base, joints are 1..7).
+
+    joint_parent:      (8,) parent joint of each joint (the base's is -1)
+    joint_rotation / joint_translation: (8, 3, 3) / (8, 3) joint placement in the parent's frame
+    joint_axis_skew:   (8, 3, 3) [a]x of each joint's unit axis in its own frame (0 for the base)
+    link_names:        the K link frames (Pinocchio's BODY frames), in model order
+    link_joint, link_rotation, link_translation: (K,), (K, 3, 3), (K, 3) frame placement on its joint
+    sphere_link:       (S,) link name of each sphere
+    sphere_joint, sphere_local: (S,), (S, 3) centre in its joint's frame
+    radii:             (S,)
+    """
+
+    joint_parent: tuple[int, ...]
+    joint_rotation: torch.Tensor
+    joint_translation: torch.Tensor
+    joint_axis_skew: torch.Tensor
+    link_names: tuple[str, ...]
+    link_joint: torch.Tensor
+    link_rotation: torch.Tensor
+    link_translation: torch.Tensor
+    sphere_link: tuple[str, ...]
+    sphere_joint: torch.Tensor
+    sphere_local: torch.Tensor
+    radii: torch.Tensor
+
+    @property
+    def dof(self) -> int:
+        return len(self.joint_parent) - 1
+
+    @staticmethod
+    def build(panda: PandaModel, spheres: dict[str, np.ndarray]) -> "PandaKinematics":
+        model = panda.model
+        rotations, translations, skews, parents = [np.eye(3)], [np.zeros(3)], [np.zeros((3, 3))], [-1]
+        for j in range(1, model.njoints):
+            joint = model.joints[j]
+            jdata = joint.createData()
+            joint.calc(jdata, np.zeros(joint.nq))
+            motion = np.asarray(jdata.S).reshape(6, -1)       # [linear; angular] motion subspace
+            if joint.nq != 1 or motion.shape[1] != 1 or np.abs(motion[:3]).max() > 0:
+                raise NotImplementedError(f"joint {model.names[j]!r} is not revolute")
+            a = motion[3:, 0] / np.linalg.norm(motion[3:, 0])
+            placement = model.jointPlacements[j]
+            rotations.append(placement.rotation.copy())
+            translations.append(placement.translation.copy())
+            skews.append(np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]]))
+            parents.append(int(model.parents[j]))
+        frames = [f for f in model.frames if f.type == pin.FrameType.BODY]
+        index = {f.name: i for i, f in enumerate(model.frames)}
+        s_link, s_joint, s_local, s_radius = [], [], [], []
+        for link, rows in spheres.items():
+            if link not in index:
+                raise ValueError(f"sphere file names unknown link {link!r}")
+            frame = model.frames[index[link]]
+            for x, y, z, r in rows:
+                s_link.append(link)
+                s_joint.append(int(frame.parentJoint))
+                s_local.append(frame.placement.rotation @ np.array([x, y, z]) + frame.placement.translation)
+                s_radius.append(r)
+        f64 = dict(dtype=torch.float64)
+        return PandaKinematics(
+            joint_parent=tuple(parents),
+            joint_rotation=torch.tensor(np.array(rotations), **f64),
+            joint_translation=torch.tensor(np.array(translations), **f64),
+            joint_axis_skew=torch.tensor(np.array(skews), **f64),
+            link_names=tuple(f.name for f in frames),
+            link_joint=torch.tensor([int(f.parentJoint) for f in frames]),
+            link_rotation=torch.tensor(np.array([f.placement.rotation for f in frames]), **f64),
+            link_translation=torch.tensor(np.array([f.placement.translation for f in frames]), **f64),
+            sphere_link=tuple(s_link),
+            sphere_joint=torch.tensor(s_joint, dtype=torch.long),
+            sphere_local=torch.tensor(np.array(s_local), **f64).reshape(-1, 3),
+            radii=torch.tensor(s_radius, **f64))
+
+
+@lru_cache(maxsize=1)
+def panda_kinematics() -> PandaKinematics:
+    text = (resources.files("flowmp.models") / "data" / SPHERE_FILE).read_text()
+    return PandaKinematics.build(panda_model(), read_sphere_file(text))
+
+
+def _joint_poses(kin: PandaKinematics, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """World poses of the base and every joint frame for q (B, 7): (B, 8, 3, 3), (B, 8, 3)."""
+    if q.ndim != 2 or q.shape[-1] != kin.dof:
+        raise ValueError(f"expected configurations of shape (B, {kin.dof}), got {tuple(q.shape)}")
+    like = dict(dtype=q.dtype, device=q.device)
+    placement_r, placement_t = kin.joint_rotation.to(**like), kin.joint_translation.to(**like)
+    skew = kin.joint_axis_skew.to(**like)
+    batch = q.shape[0]
+    eye = torch.eye(3, **like)
+    rotations = [eye.expand(batch, 3, 3)]
+    translations = [torch.zeros(batch, 3, **like)]
+    for j in range(1, kin.dof + 1):
+        parent = kin.joint_parent[j]
+        r_parent, t_parent = rotations[parent], translations[parent]
+        theta = q[:, j - 1].reshape(batch, 1, 1)
+        k = skew[j]
+        # Rodrigues: rotation by theta about the joint's axis
+        motion = eye + torch.sin(theta) * k + (1 - torch.cos(theta)) * (k @ k)
+        rotations.append(r_parent @ placement_r[j] @ motion)
+        translations.append(t_parent + r_parent @ placement_t[j])
+    return torch.stack(rotations, dim=1), torch.stack(translations, dim=1)
+
+
+def link_poses(q: torch.Tensor, kin: PandaKinematics | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every link frame's world pose for q (B, 7): rotations (B, K, 3, 3), translations (B, K, 3),
+    in q's dtype and device (float32 or float64), differentiable in q."""
+    kin = kin or panda_kinematics()
+    r_joint, t_joint = _joint_poses(kin, q)
+    like = dict(dtype=q.dtype, device=q.device)
+    idx = kin.link_joint.to(q.device)
+    r_of, t_of = r_joint[:, idx], t_joint[:, idx]                      # (B, K, 3, 3), (B, K, 3)
+    rotations = r_of @ kin.link_rotation.to(**like)
+    translations = t_of + (r_of @ kin.link_translation.to(**like).unsqueeze(-1)).squeeze(-1)
+    return rotations, translations
+
+
+def sphere_centers(q: torch.Tensor, kin: PandaKinematics | None = None) -> torch.Tensor:
+    """World centres (B, S, 3) of the collision spheres for q (B, 7); radii: `sphere_radii`."""
+    kin = kin or panda_kinematics()
+    r_joint, t_joint = _joint_poses(kin, q)
+    idx = kin.sphere_joint.to(q.device)
+    local = kin.sphere_local.to(dtype=q.dtype, device=q.device)
+    return t_joint[:, idx] + (r_joint[:, idx] @ local.unsqueeze(-1)).squeeze(-1)
+
+
+def sphere_radii(dtype=torch.float32, device="cpu", kin: PandaKinematics | None = None) -> torch.Tensor:
+    """(S,) radii of the collision spheres, in the order of `sphere_centers`."""
+    kin = kin or panda_kinematics()
+    return kin.radii.to(dtype=dtype, device=device)
