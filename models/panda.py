@@ -7,6 +7,9 @@ built once from example-robot-data's URDF and SRDF and shared read-only.
   the two finger boxes touch.
 - Self-collision pairs: every pair of the reduced collision model (Pinocchio skips geometries on
   the same joint), minus those the SRDF disables (`pinocchio.removeCollisionPairs`).
+- The link meshes are convex (each encloses its convex hull's volume), so `solid_model` holds
+  them as coal.Convex: the same vertices, checked as solids (GJK), with signed distances. As
+  triangle meshes, Coal would see surfaces only and miss an object wholly inside a link.
 - Joint position limits are the URDF's; velocity, acceleration and jerk limits are Franka's
   published ones (the URDF has velocities only).
 
@@ -25,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 from example_robot_data import getModelPath
 
-__all__ = ["PandaModel", "panda_model", "geometry_vertices", "link_vertices",
+__all__ = ["PandaModel", "panda_model", "joint_axis", "geometry_vertices", "link_vertices",
            "ARM_JOINTS", "FINGER_OPENING", "READY", "MAX_VELOCITY", "MAX_ACCELERATION", "MAX_JERK"]
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
@@ -56,6 +59,7 @@ class PandaModel:
     model:            Pinocchio model of the 7 arm joints (nq = nv = 7), base at the origin
     collision_model:  the links' collision geometry (meshes; the fingers are boxes), with the
                       SRDF-filtered self-collision pairs
+    solid_model:      the same, each mesh replaced by its convex hull (coal.Convex), same pairs
     lower, upper:     (7,) URDF position limits (rad)
     max_velocity / max_acceleration / max_jerk: (7,) Franka's limits
     link_names:       the link frames that carry collision geometry, base to fingers
@@ -64,6 +68,7 @@ class PandaModel:
 
     model: pin.Model
     collision_model: pin.GeometryModel
+    solid_model: pin.GeometryModel
     lower: np.ndarray
     upper: np.ndarray
     max_velocity: np.ndarray
@@ -101,7 +106,7 @@ def _description_root() -> Path:
 
 @lru_cache(maxsize=1)
 def panda_model() -> PandaModel:
-    """Build the reduced Panda once (~15 ms: the URDF, the collision meshes, the SRDF)."""
+    """Build the reduced Panda once (~20 ms: the URDF, the collision meshes and their hulls, the SRDF)."""
     root = _description_root()
     urdf, srdf = root / _URDF, root / _SRDF
     full = pin.buildModelFromUrdf(str(urdf))
@@ -121,15 +126,32 @@ def panda_model() -> PandaModel:
     geometry.addAllCollisionPairs()
     pin.removeCollisionPairs(model, geometry, str(srdf))
     links = []
+    solid = geometry.copy()
+    for obj in solid.geometryObjects:
+        if isinstance(obj.geometry, coal.BVHModelBase):
+            mesh = obj.geometry.clone()
+            mesh.buildConvexRepresentation(False)   # the hull of the mesh's vertices
+            obj.geometry = mesh.convex
     for obj in geometry.geometryObjects:
         name = model.frames[obj.parentFrame].name
         if name not in links:
             links.append(name)
     return PandaModel(
-        model=model, collision_model=geometry,
+        model=model, collision_model=geometry, solid_model=solid,
         lower=_frozen(model.lowerPositionLimit), upper=_frozen(model.upperPositionLimit),
         max_velocity=_frozen(MAX_VELOCITY), max_acceleration=_frozen(MAX_ACCELERATION),
         max_jerk=_frozen(MAX_JERK), link_names=tuple(links), urdf_path=str(urdf), srdf_path=str(srdf))
+
+
+def joint_axis(model: pin.Model, joint: int) -> np.ndarray:
+    """The unit axis (3,) of a revolute joint in its own frame, read from its motion subspace."""
+    model_joint = model.joints[joint]
+    jdata = model_joint.createData()
+    model_joint.calc(jdata, np.zeros(model_joint.nq))
+    motion = np.asarray(jdata.S).reshape(6, -1)       # [linear; angular]
+    if model_joint.nq != 1 or motion.shape[1] != 1 or np.abs(motion[:3]).max() > 0:
+        raise NotImplementedError(f"joint {model.names[joint]!r} is not revolute")
+    return motion[3:, 0] / np.linalg.norm(motion[3:, 0])
 
 
 def geometry_vertices(geometry) -> np.ndarray:
@@ -139,8 +161,10 @@ def geometry_vertices(geometry) -> np.ndarray:
     if isinstance(geometry, coal.Box):
         half = np.asarray(geometry.halfSide, dtype=np.float64)
         return np.array(list(itertools.product(*[(-h, h) for h in half])))
+    if isinstance(geometry, coal.ConvexBase):
+        return np.array(geometry.points(), dtype=np.float64).reshape(-1, 3)
     if hasattr(geometry, "vertices"):
-        return np.asarray(geometry.vertices(), dtype=np.float64).reshape(-1, 3)
+        return np.array(geometry.vertices(), dtype=np.float64).reshape(-1, 3)
     raise NotImplementedError(f"no vertices for {type(geometry).__name__}")
 
 

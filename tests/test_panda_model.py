@@ -6,10 +6,12 @@ from __future__ import annotations
 import itertools
 import xml.etree.ElementTree as ET
 
+import coal
 import numpy as np
 import pinocchio as pin
+import pytest
 
-from flowmp.models.panda import ARM_JOINTS, FINGER_OPENING, READY, panda_model
+from flowmp.models.panda import ARM_JOINTS, FINGER_OPENING, READY, geometry_vertices, panda_model
 from flowmp.models.robots import get_robot, robot_names
 
 
@@ -87,3 +89,22 @@ def test_panda_is_a_registered_robot_beside_the_point_robots():
         point = get_robot(name)
         assert point.is_point and point.collision_radius == 0.01 and point.check_step == 0.005
         assert point.within_limits(np.zeros(point.dof))
+
+
+def test_the_solid_model_is_each_mesh_as_its_own_convex_hull():
+    panda = panda_model()
+    meshes, solids = panda.collision_model.geometryObjects, panda.solid_model.geometryObjects
+    assert [o.name for o in meshes] == [o.name for o in solids]
+    assert len(panda.solid_model.collisionPairs) == len(panda.collision_model.collisionPairs)
+    for mesh, solid in zip(meshes, solids):
+        if isinstance(mesh.geometry, coal.Box):
+            assert isinstance(solid.geometry, coal.Box)
+            continue
+        assert isinstance(solid.geometry, coal.ConvexBase)
+        v, hull = geometry_vertices(mesh.geometry), geometry_vertices(solid.geometry)
+        # the hull keeps every vertex: none of the mesh lies inside it, so the mesh is convex
+        assert len(hull) == len(v)
+        assert np.abs(np.sort(hull, axis=0) - np.sort(v, axis=0)).max() < 1e-12
+        tri = np.array([[mesh.geometry.tri_indices(i)[k] for k in range(3)] for i in range(mesh.geometry.num_tris)])
+        volume = abs(np.einsum("ij,ij->i", v[tri[:, 0]], np.cross(v[tri[:, 1]], v[tri[:, 2]])).sum()) / 6
+        assert volume == pytest.approx(solid.geometry.computeVolume(), rel=1e-3), mesh.name
