@@ -1,0 +1,312 @@
+"""Exact collision checking of Panda joint trajectories with Coal through Pinocchio
+(ARCHITECTURE.md §6), split like models/collision.py:
+
+- `PandaCollisionChecker` is immutable, built once per set of world objects: one Pinocchio
+  GeometryModel holding the arm's collision geometry (its convex meshes as solids, the
+  fingers' boxes: `PandaModel.solid_model`) and the world objects on the base, with the SRDF-filtered self-collision pairs and every
+  (arm geometry, world object) pair. It can be shared by threads.
+- `PandaCollisionScratch` holds what a query writes: Pinocchio's Data and GeometryData and a
+  broadphase manager over them (Pinocchio's, on coal.DynamicAABBTreeCollisionManager). Every
+  `check` makes its own (~2 ms).
+
+Each checked configuration is one C++ call (forward kinematics, geometry placements, the
+broadphase update, then narrow phase only for active pairs whose AABBs overlap): about 25 us.
+
+Between waypoints the path is linear in joint space and is checked at sub-steps dense enough
+that no point of the arm moves more than `check_step` between two checks. The bound: while
+joint i turns by dq_i, a point moves at most |dq_i| * (its distance from joint i's axis), so
+a segment moves any point by at most sum_i |dq_i| r_i, where r_i bounds the axis distance of
+every point carried by joint i, in every configuration (`joint_reach`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from .arrays import batched_paths
+from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
+from .scenes import Box, Obstacle, Sphere
+
+__all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_objects", "joint_reach",
+           "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
+
+CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
+IDENTITY = (0.0, 0.0, 0.0, 1.0)
+
+
+def _placement(center, orientation=IDENTITY) -> pin.SE3:
+    x, y, z, w = (float(c) for c in orientation)    # ROS order [x, y, z, w]
+    quaternion = pin.Quaternion(w, x, y, z)
+    if not quaternion.norm() > 1e-9:
+        raise ValueError(f"orientation {orientation} is no rotation")
+    quaternion.normalize()
+    return pin.SE3(quaternion.matrix(), np.asarray(center, dtype=np.float64).reshape(3))
+
+
+@dataclass(frozen=True)
+class WorldSphere:
+    center: tuple[float, float, float]
+    radius: float
+
+    def geometry(self):
+        return coal.Sphere(float(self.radius))
+
+    def placement(self) -> pin.SE3:
+        return _placement(self.center)
+
+
+@dataclass(frozen=True)
+class WorldBox:
+    """`size`: full edge lengths along the box's own axes; `orientation`: unit quaternion
+    [x, y, z, w] (ROS order) of those axes in the world."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    orientation: tuple[float, float, float, float] = IDENTITY
+
+    def geometry(self):
+        return coal.Box(*(float(s) for s in self.size))
+
+    def placement(self) -> pin.SE3:
+        return _placement(self.center, self.orientation)
+
+
+@dataclass(frozen=True)
+class WorldCylinder:
+    """A solid cylinder along its own z axis, `length` long, centred at `center`."""
+
+    center: tuple[float, float, float]
+    radius: float
+    length: float
+    orientation: tuple[float, float, float, float] = IDENTITY
+
+    def geometry(self):
+        return coal.Cylinder(float(self.radius), float(self.length))
+
+    def placement(self) -> pin.SE3:
+        return _placement(self.center, self.orientation)
+
+
+WorldObject = WorldSphere | WorldBox | WorldCylinder
+
+
+def world_objects(obstacles: Sequence[Obstacle]) -> tuple[WorldObject, ...]:
+    """3-D scene obstacles (models.scenes: spheres, axis-aligned boxes) as world objects."""
+    out: list[WorldObject] = []
+    for o in obstacles:
+        if len(o.center) != 3:
+            raise ValueError(f"the Panda's world is 3-D, got {o!r}")
+        if isinstance(o, Sphere):
+            out.append(WorldSphere(tuple(o.center), float(o.radius)))
+        elif isinstance(o, Box):
+            out.append(WorldBox(tuple(o.center), tuple(o.size)))
+        else:
+            raise TypeError(f"no world object for {type(o).__name__}")
+    return tuple(out)
+
+
+def joint_reach(panda: PandaModel) -> np.ndarray:
+    """r (7,): an upper bound, over all configurations, on the distance from joint i's axis of any
+    point of the collision geometry that joint i moves (its link and every link after it).
+
+    Geometry on joint i sits fixed in joint i's frame, so its axis distance is exact. Geometry
+    further out lies within R_(i+1) of joint i+1's origin, R_j being the largest distance from
+    joint j's origin of any point on joints j..7 (the triangle inequality along the chain:
+    R_j = max(own vertices, |o_(j+1)| + R_(j+1)), each term constant in joint j's frame).
+    Distances are convex, so over a mesh or a box they peak at a vertex."""
+    model, geometry = panda.model, panda.collision_model
+    n = model.njoints - 1
+    if any(model.parents[j] != j - 1 for j in range(1, n + 1)):
+        raise NotImplementedError("joint_reach expects a serial chain")
+    points: list[list[np.ndarray]] = [[] for _ in range(n + 1)]
+    for obj in geometry.geometryObjects:
+        v = geometry_vertices(obj.geometry)
+        # GeometryObject.placement is the geometry's pose in its parent joint's frame
+        points[obj.parentJoint].append(v @ obj.placement.rotation.T + obj.placement.translation)
+    own = [np.concatenate(p) if p else np.zeros((0, 3)) for p in points]
+    radius = np.zeros(n + 2)                    # R_j; R_(n+1) = 0 stands for nothing beyond
+    for j in range(n, 0, -1):
+        beyond = np.linalg.norm(model.jointPlacements[j + 1].translation) + radius[j + 1] if j < n else 0.0
+        radius[j] = max(np.linalg.norm(own[j], axis=1).max(initial=0.0), beyond)
+    reach = np.zeros(n)
+    for i in range(1, n + 1):
+        a = joint_axis(model, i)
+
+        def axis_distance(p):
+            return np.linalg.norm(p - np.outer(p @ a, a), axis=-1)
+
+        child = axis_distance(model.jointPlacements[i + 1].translation[None])[0] + radius[i + 1] if i < n else 0.0
+        reach[i - 1] = max(axis_distance(own[i]).max(initial=0.0), child)
+    return reach
+
+
+@dataclass(frozen=True)
+class PandaCollisionReport:
+    """Batched result, one entry per trajectory.
+
+    collision_free:  (N,) no checked configuration collides
+    first_collision: (N,) first segment k (waypoint k -> k+1) with a colliding configuration,
+                     -1 if free; waypoint k >= 1 counts to segment k - 1 (models.collision's rule)
+    first_at:        (N,) where along the path: waypoint index plus the fraction of the segment
+                     (12.25: a quarter of the way from waypoint 12 to 13), NaN if free
+    pairs:           per trajectory, the first colliding pair's geometry names (an arm
+                     geometry and another, or "world_<k>_<kind>"), None if free or non-finite
+    checked:         (N,) configurations checked (up to the first collision)
+    """
+
+    collision_free: np.ndarray
+    first_collision: np.ndarray
+    first_at: np.ndarray
+    pairs: tuple[tuple[str, str] | None, ...]
+    checked: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PandaCollisionChecker:
+    """The immutable, shareable part: the arm and world objects in one Pinocchio GeometryModel
+    with their collision pairs, the names of the pairs and the joint reach of the sub-step bound."""
+
+    objects: Sequence[WorldObject] = ()
+    check_step: float = CHECK_STEP
+    panda: PandaModel = field(default_factory=panda_model, repr=False)
+    _geometry: pin.GeometryModel = field(init=False, repr=False)
+    _pair_names: tuple[tuple[str, str], ...] = field(init=False, repr=False)
+    _reach: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        if not self.check_step > 0:
+            raise ValueError(f"check_step must be > 0, got {self.check_step}")
+        objects = tuple(self.objects)
+        geometry = self.panda.solid_model.copy()   # keeps the SRDF-filtered self pairs
+        arm = range(geometry.ngeoms)
+        for k, o in enumerate(objects):
+            kind = type(o).__name__.removeprefix("World").lower()
+            obj = pin.GeometryObject(f"world_{k}_{kind}", 0, 0, o.placement(), o.geometry())
+            index = geometry.addGeometryObject(obj)
+            for g in arm:
+                geometry.addCollisionPair(pin.CollisionPair(g, index))
+        names = tuple((geometry.geometryObjects[p.first].name, geometry.geometryObjects[p.second].name)
+                      for p in geometry.collisionPairs)
+        reach = joint_reach(self.panda)
+        reach.setflags(write=False)
+        set_ = object.__setattr__  # frozen: the derived parts are set once, here
+        set_(self, "objects", objects)
+        set_(self, "check_step", float(self.check_step))
+        set_(self, "_geometry", geometry)
+        set_(self, "_pair_names", names)
+        set_(self, "_reach", reach)
+
+    @property
+    def reach(self) -> np.ndarray:
+        """(7,) joint_reach of the arm: metres a point may move per radian of each joint."""
+        return self._reach
+
+    def pair_names(self, pair_index: int) -> tuple[str, str]:
+        return self._pair_names[pair_index]
+
+    # -- single configurations -----------------------------------------------------------------
+    def configurations_in_collision(self, q) -> np.ndarray:
+        """(M, 7) -> (M,) bool: Coal's verdict (self-collision or a world object) per configuration."""
+        q = np.ascontiguousarray(np.asarray(q, dtype=np.float64).reshape(-1, self.panda.dof))
+        scratch = PandaCollisionScratch(self)
+        return np.array([scratch.hit(row) for row in q], dtype=bool)
+
+    def colliding_pair(self, q) -> tuple[str, str] | None:
+        """The first colliding pair Coal finds at configuration q (7,), None when free."""
+        scratch = PandaCollisionScratch(self)
+        return self._pair_names[scratch.pair_index()] if scratch.hit(np.asarray(q, dtype=np.float64)) else None
+
+    # -- trajectories --------------------------------------------------------------------------
+    def substeps(self, q) -> np.ndarray:
+        """(N, L - 1) configurations checked per segment: ceil(sum_i |dq_i| r_i / check_step), >= 1.
+        Non-finite segments get 1 (their configuration is reported in collision)."""
+        q = batched_paths(q)
+        travel = np.abs(np.diff(q, axis=1)) @ self._reach                     # (N, L - 1) metres
+        with np.errstate(invalid="ignore"):
+            steps = np.ceil(np.nan_to_num(travel, nan=0.0, posinf=0.0) / self.check_step)
+        return np.maximum(steps, 1).astype(np.int64)
+
+    def dense_configurations(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Waypoints and sub-steps of (N, L, 7) trajectories in path order: configurations (P, 7),
+        trajectory index (P,) and position along the path (P,), waypoint index + fraction.
+        Segment k gets `substeps` evenly spaced configurations from waypoint k on; the last
+        waypoint closes each trajectory."""
+        q = batched_paths(q)
+        n, length, d = q.shape
+        if length == 1:
+            return q[:, 0].copy(), np.arange(n), np.zeros(n)
+        steps = self.substeps(q)
+        count = steps.copy()
+        count[:, -1] += 1                                                      # the last waypoint
+        flat = np.repeat(np.arange(n * (length - 1)), count.reshape(-1))
+        offsets = np.cumsum(count.reshape(-1)) - count.reshape(-1)
+        j = np.arange(len(flat)) - np.repeat(offsets, count.reshape(-1))
+        frac = j / steps.reshape(-1)[flat]
+        start = q[:, :-1].reshape(-1, d)
+        delta = np.diff(q, axis=1).reshape(-1, d)
+        configs = start[flat] + frac[:, None] * delta[flat]
+        return configs, flat // (length - 1), flat % (length - 1) + frac
+
+    def check(self, q) -> PandaCollisionReport:
+        """Collision report for (N, L, 7) joint trajectories, linear between waypoints.
+
+        Every trajectory is checked in path order at its dense configurations and stops at the
+        first one in collision (a non-finite configuration counts as one). Safe to call from
+        several threads on one checker: each call has its own scratch."""
+        q = batched_paths(q)
+        n = q.shape[0]
+        if q.shape[2] != self.panda.dof:
+            raise ValueError(f"expected (N, L, {self.panda.dof}) joint trajectories, got {q.shape}")
+        configs, traj, where = self.dense_configurations(q)
+        configs = np.ascontiguousarray(configs)
+        finite = np.isfinite(configs).all(axis=1).tolist()
+        bounds = np.searchsorted(traj, np.arange(n + 1))
+        first_at = np.full(n, np.nan)
+        pairs: list[tuple[str, str] | None] = [None] * n
+        checked = np.zeros(n, dtype=np.int64)
+        scratch = PandaCollisionScratch(self)
+        for i in range(n):
+            begin, stop = int(bounds[i]), int(bounds[i + 1])
+            for p in range(begin, stop):
+                checked[i] += 1
+                if not finite[p]:
+                    first_at[i] = where[p]
+                    break
+                if scratch.hit(configs[p]):
+                    first_at[i], pairs[i] = where[p], self._pair_names[scratch.pair_index()]
+                    break
+        hit = ~np.isnan(first_at)
+        at = np.nan_to_num(first_at)
+        # a waypoint k >= 1 (a whole number) belongs to the segment that ends there
+        segment = np.where(at == np.floor(at), np.maximum(at - 1, 0), np.floor(at))
+        segment = np.where(hit, segment, -1).astype(np.int64)
+        return PandaCollisionReport(~hit, segment, first_at, tuple(pairs), checked)
+
+
+class PandaCollisionScratch:
+    """The per-call buffers of one PandaCollisionChecker query (Pinocchio's Data to its Model):
+    kinematics data, geometry data and the broadphase manager over them. One thread at a
+    time; never shared."""
+
+    __slots__ = ("_model", "_data", "_geometry_data", "_manager", "_callback")
+
+    def __init__(self, checker: PandaCollisionChecker):
+        self._model = checker.panda.model
+        self._data = self._model.createData()
+        self._geometry_data = checker._geometry.createData()
+        self._manager = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(
+            self._model, checker._geometry, self._geometry_data)
+        # stops at the first colliding pair and remembers it (Coal's collide re-inits it each call)
+        self._callback = pin.CollisionCallBackDefault(checker._geometry, self._geometry_data, True)
+
+    def hit(self, q: np.ndarray) -> bool:
+        """Coal's verdict at configuration q (7,), stopping at the first colliding pair."""
+        return bool(pin.computeCollisions(self._model, self._data, self._manager, self._callback, q))
+
+    def pair_index(self) -> int:
+        """The colliding pair of the last `hit` that returned True."""
+        return int(self._callback.collisionPairIndex)

@@ -1,0 +1,228 @@
+"""Exact collision checking of Panda trajectories (models/panda_collision.py): self-collision on the
+SRDF pairs, world objects through a broadphase manager, sub-steps from a sound motion bound,
+and world objects held to Coal's own distance (ARCHITECTURE.md §6)."""
+from __future__ import annotations
+
+import threading
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from flowmp.models.panda import READY, geometry_vertices, panda_model
+from flowmp.models.panda_collision import (PandaCollisionChecker, WorldBox, WorldCylinder, WorldSphere,
+                                           joint_reach, world_objects)
+from flowmp.models.scenes import Box, Sphere
+
+# Found by sampling within the limits: the hand comes down onto the base.
+HAND_ON_BASE = (0.794, -0.812, -2.66, -3.022, 1.815, 3.424, 0.618)
+# What joint 7 carries: link 7, the hand and the open fingers.
+ON_JOINT_7 = {"panda_link7_0", "panda_hand_0"} | {f"panda_{side}finger_{k}" for side in ("left", "right") for k in range(4)}
+
+
+def sweep(amplitude: float) -> np.ndarray:
+    """Two waypoints, the ready posture with joint 1 at -amplitude and +amplitude: the hand
+    swings across the plane y = 0."""
+    a, b = np.array(READY), np.array(READY)
+    a[0], b[0] = -amplitude, amplitude
+    return np.stack([a, b])[None]
+
+
+def world_geometry(q):
+    """The arm's solid geometry and placements at q, straight from Pinocchio."""
+    panda = panda_model()
+    model, geometry = panda.model, panda.solid_model
+    data, gdata = model.createData(), geometry.createData()
+    pin.updateGeometryPlacements(model, data, geometry, gdata, np.asarray(q, dtype=np.float64))
+    return geometry, gdata
+
+
+def test_ready_is_collision_free_without_objects():
+    checker = PandaCollisionChecker()
+    assert not checker.configurations_in_collision(READY)[0]
+    assert checker.colliding_pair(READY) is None
+    report = checker.check(np.array(READY)[None, None])
+    assert report.collision_free.tolist() == [True] and report.first_collision.tolist() == [-1]
+    assert np.isnan(report.first_at[0]) and report.pairs == (None,)
+
+
+def test_a_box_through_the_forearm_collides():
+    panda = panda_model()
+    data = panda.model.createData()
+    pin.forwardKinematics(panda.model, data, np.array(READY))
+    pin.updateFramePlacements(panda.model, data)
+    forearm = data.oMf[panda.model.getFrameId("panda_link5")].act(np.array([0.0, 0.0, -0.15]))
+    rod = WorldBox(tuple(forearm), (0.02, 0.4, 0.02))          # a thin rod across the forearm
+    checker = PandaCollisionChecker([rod])
+    assert checker.colliding_pair(READY) == ("panda_link5_0", "world_0_box")
+    report = checker.check(np.stack([np.array(READY)] * 3)[None])
+    assert report.collision_free.tolist() == [False] and report.first_at[0] == 0.0
+    assert report.first_collision[0] == 0 and report.pairs[0] == ("panda_link5_0", "world_0_box")
+    moved = PandaCollisionChecker([WorldBox(tuple(forearm + [0, 0, 0.3]), (0.02, 0.4, 0.02))])
+    assert moved.colliding_pair(READY) is None
+
+
+def test_sub_steps_catch_a_thin_box_swept_between_two_free_waypoints():
+    wall = WorldBox((0.307, 0.0, 0.56), (0.08, 0.004, 0.08))   # 4 mm thick, where the hand is at ready
+    checker = PandaCollisionChecker([wall])
+    q = sweep(0.6)
+    assert not checker.configurations_in_collision(q[0]).any(), "both waypoints are free"
+    assert checker.configurations_in_collision(READY)[0]
+    report = checker.check(q)
+    assert report.collision_free.tolist() == [False]
+    assert report.first_collision[0] == 0 and 0 < report.first_at[0] < 0.5
+    assert report.pairs[0][1] == "world_0_box" and report.pairs[0][0] in ON_JOINT_7
+    assert report.checked[0] > 2
+    waypoints_only = PandaCollisionChecker([wall], check_step=10.0)
+    assert waypoints_only.check(q).collision_free.tolist() == [True]
+
+
+def test_first_collision_follows_the_path_and_marks_waypoints_like_models_collision():
+    wall = WorldBox((0.307, 0.0, 0.56), (0.08, 0.004, 0.08))
+    free, ready = sweep(0.6)[0, 0], np.array(READY)          # ready: the hand in the wall
+    q = np.stack([np.stack([free, free, ready, free]), np.stack([ready, free, free, free]), np.stack([free] * 4)])
+    report = PandaCollisionChecker([wall]).check(q)
+    assert report.collision_free.tolist() == [False, False, True]
+    assert 1.0 < report.first_at[0] < 2.0 and report.first_at[1] == 0.0 and np.isnan(report.first_at[2])
+    assert report.first_collision.tolist() == [1, 0, -1]
+    assert report.checked[1] == 1 and report.checked[2] == 4   # zero-length segments: one check each
+    # Checked at the waypoints only, waypoint 2 is the first hit: it counts to segment 1, the
+    # segment that ends there.
+    coarse = PandaCollisionChecker([wall], check_step=10.0).check(q[:1])
+    assert coarse.first_at.tolist() == [2.0] and coarse.first_collision.tolist() == [1]
+
+
+def test_the_hand_on_the_base_is_a_self_collision():
+    panda = panda_model()
+    q = np.array(HAND_ON_BASE)
+    assert np.all((panda.lower <= q) & (q <= panda.upper))
+    assert ("panda_link0_0", "panda_hand_0") in panda.self_collisions(q)   # Pinocchio, every pair
+    checker = PandaCollisionChecker([WorldSphere((2.0, 2.0, 2.0), 0.1)])
+    pair = checker.colliding_pair(q)
+    assert pair is not None and pair[0] == "panda_link0_0" and pair[1] in ON_JOINT_7
+    report = checker.check(np.stack([np.array(READY), q])[None])
+    assert report.collision_free.tolist() == [False] and report.pairs[0][0] == "panda_link0_0"
+
+
+def _rotation_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rotation_x(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _coal_distance(shape, rotation: np.ndarray, center: np.ndarray, q) -> float:
+    """Smallest Coal distance from the object (built here, independently) to any arm geometry."""
+    geometry, gdata = world_geometry(q)
+    tf = coal.Transform3s(rotation, center)
+    best = np.inf
+    for k, obj in enumerate(geometry.geometryObjects):
+        arm = coal.Transform3s(gdata.oMg[k].rotation, gdata.oMg[k].translation)
+        best = min(best, coal.distance(obj.geometry, arm, shape, tf, coal.DistanceRequest(), coal.DistanceResult()))
+    return best
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder"])
+def test_oriented_objects_agree_with_coal_distance_near_the_hand(kind):
+    geometry, gdata = world_geometry(READY)
+    hand = geometry.getGeometryId("panda_hand_0")
+    placement = gdata.oMg[hand]
+    vertices = geometry_vertices(geometry.geometryObjects[hand].geometry) @ placement.rotation.T + placement.translation
+    middle = vertices.mean(axis=0)
+    if kind == "box":   # a thin plate, turned 45 degrees about z
+        angle = np.pi / 4
+        obj = lambda c: WorldBox(tuple(c), (0.12, 0.008, 0.03), (0.0, 0.0, np.sin(angle / 2), np.cos(angle / 2)))
+        shape, rotation = coal.Box(0.12, 0.008, 0.03), _rotation_z(angle)
+        unturned = lambda c: WorldBox(tuple(c), (0.12, 0.008, 0.03))
+    else:               # a thin rod along its local z, laid along the world's y by 90 degrees about x
+        angle = np.pi / 2
+        obj = lambda c: WorldCylinder(tuple(c), 0.006, 0.12, (np.sin(angle / 2), 0.0, 0.0, np.cos(angle / 2)))
+        shape, rotation = coal.Cylinder(0.006, 0.12), _rotation_x(angle)
+        unturned = lambda c: WorldCylinder(tuple(c), 0.006, 0.12)
+    signs, disagreements_unturned = [], 0
+    for v in vertices[::9]:
+        outward = (v - middle) / np.linalg.norm(v - middle)
+        for offset in (-0.004, 0.006, 0.015, 0.03):
+            center = v + offset * outward
+            distance = _coal_distance(shape, rotation, center, READY)
+            if abs(distance) < 1e-3:
+                continue                      # too close to call either way
+            hit = PandaCollisionChecker([obj(center)]).configurations_in_collision(READY)[0]
+            assert hit == (distance < 0), (kind, center, distance)
+            signs.append(distance < 0)
+            disagreements_unturned += PandaCollisionChecker([unturned(center)]).configurations_in_collision(READY)[0] != hit
+    assert any(signs) and not all(signs), "both colliding and free placements were sampled"
+    assert disagreements_unturned > 0, "the orientation changes verdicts, so it was applied"
+
+
+def test_no_point_moves_more_than_check_step_between_sub_steps():
+    panda = panda_model()
+    checker = PandaCollisionChecker(check_step=0.01)
+    model, geometry = panda.model, panda.solid_model
+    data, gdata = model.createData(), geometry.createData()
+    local = [geometry_vertices(o.geometry) for o in geometry.geometryObjects]
+
+    def points(q):
+        pin.updateGeometryPlacements(model, data, geometry, gdata, q)
+        return np.concatenate([v @ gdata.oMg[k].rotation.T + gdata.oMg[k].translation for k, v in enumerate(local)])
+
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(12):
+        a = rng.uniform(panda.lower, panda.upper)
+        b = np.clip(a + rng.uniform(-0.4, 0.4, size=7), panda.lower, panda.upper)
+        steps = int(checker.substeps(np.stack([a, b])[None])[0, 0])
+        fine = np.linspace(0.0, 1.0, 8 * steps + 1)           # 8 looks between two checks
+        p = np.stack([points(a + t * (b - a)) for t in fine])
+        for s in range(steps):
+            window = p[8 * s: 8 * s + 9]
+            worst = max(worst, float(np.linalg.norm(window - window[0], axis=-1).max()))
+    assert worst <= checker.check_step
+    assert worst > 0.3 * checker.check_step, "the bound is not absurdly loose"
+    reach = joint_reach(panda)
+    assert reach.shape == (7,) and np.all(reach > 0) and np.all(np.diff(reach) <= 1e-12)
+
+
+def test_non_finite_configurations_are_reported_in_collision():
+    q = np.stack([np.array(READY)] * 3)[None].copy()
+    q[0, 1, 2] = np.nan
+    report = PandaCollisionChecker().check(q)
+    assert report.collision_free.tolist() == [False] and report.pairs == (None,)
+    assert report.first_collision[0] == 0
+
+
+def test_scene_obstacles_map_to_world_objects_and_bad_input_is_refused():
+    objects = world_objects([Sphere((0.5, 0.0, 0.5), 0.1), Box((0.0, 0.5, 0.2), (0.1, 0.2, 0.3))])
+    assert objects == (WorldSphere((0.5, 0.0, 0.5), 0.1), WorldBox((0.0, 0.5, 0.2), (0.1, 0.2, 0.3)))
+    with pytest.raises(ValueError):
+        world_objects([Sphere((0.5, 0.0), 0.1)])
+    with pytest.raises(ValueError):
+        PandaCollisionChecker([WorldBox((0, 0, 0), (1, 1, 1), (0.0, 0.0, 0.0, 0.0))])
+    with pytest.raises(ValueError):
+        PandaCollisionChecker().check(np.zeros((1, 2, 3)))
+
+
+def test_one_checker_is_shared_by_threads():
+    rng = np.random.default_rng(1)
+    panda = panda_model()
+    checker = PandaCollisionChecker([WorldSphere((0.4, 0.0, 0.4), 0.15), WorldBox((0.0, 0.4, 0.3), (0.2, 0.2, 0.6))])
+    start = rng.uniform(panda.lower, panda.upper, size=(6, 7))
+    q = start[:, None] + np.linspace(0, 1, 8)[None, :, None] * rng.uniform(-0.3, 0.3, size=(6, 1, 7))
+    expected = checker.check(q)
+    results = [None] * 3
+
+    def run(i):
+        results[i] = checker.check(q)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for r in results:
+        np.testing.assert_array_equal(r.first_collision, expected.first_collision)
+        assert r.pairs == expected.pairs
