@@ -3,14 +3,17 @@
 
 - `PandaCollisionChecker` is immutable, built once per set of world objects: one Pinocchio
   GeometryModel holding the arm's collision geometry (its convex meshes as solids, the
-  fingers' boxes: `PandaModel.solid_model`) and the world objects on the base, with the SRDF-filtered self-collision pairs and every
-  (arm geometry, world object) pair. It can be shared by threads.
-- `PandaCollisionScratch` holds what a query writes: Pinocchio's Data and GeometryData and a
-  broadphase manager over them (Pinocchio's, on coal.DynamicAABBTreeCollisionManager). Every
-  `check` makes its own (~2 ms).
+  fingers' boxes: `PandaModel.solid_model`) and the world objects on the base, with the
+  SRDF-filtered self-collision pairs and every (arm geometry, world object) pair. It can be
+  shared by threads.
+- What a query writes is its own: a broadphase pool of one (Pinocchio's, over
+  coal.DynamicAABBTreeCollisionManager, ~2 ms to make) for the batched verdicts, and a
+  `PandaCollisionScratch` (Data, GeometryData, manager, callback) to name a colliding pair.
 
-Each checked configuration is one C++ call (forward kinematics, geometry placements, the
-broadphase update, then narrow phase only for active pairs whose AABBs overlap): about 25 us.
+Per configuration Pinocchio runs forward kinematics, the geometry placements and the broadphase
+update, then the narrow phase only for active pairs whose AABBs overlap: about 9 us in C++,
+so 25 trajectories x 64 waypoints with their sub-steps (~4800 configurations, 20 objects)
+take ~45 ms on the 2-core dev CPU (bench/panda_collision_timing.py).
 
 Between waypoints the path is linear in joint space and is checked at sub-steps dense enough
 that no point of the arm moves more than `check_step` between two checks. The bound: while
@@ -208,12 +211,17 @@ class PandaCollisionChecker:
     def pair_names(self, pair_index: int) -> tuple[str, str]:
         return self._pair_names[pair_index]
 
-    # -- single configurations -----------------------------------------------------------------
+    # -- configurations -----------------------------------------------------------------------
     def configurations_in_collision(self, q) -> np.ndarray:
-        """(M, 7) -> (M,) bool: Coal's verdict (self-collision or a world object) per configuration."""
-        q = np.ascontiguousarray(np.asarray(q, dtype=np.float64).reshape(-1, self.panda.dof))
-        scratch = PandaCollisionScratch(self)
-        return np.array([scratch.hit(row) for row in q], dtype=bool)
+        """(M, 7) -> (M,) bool: Coal's verdict (self-collision or a world object) per configuration,
+        in one C++ call; a non-finite configuration counts as colliding."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1, self.panda.dof)
+        out = ~np.isfinite(q).all(axis=1)
+        if not out.all():
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, 1)
+            out[~out] = np.asarray(pin.computeCollisionsInParallel(1, pool, np.asfortranarray(q[~out].T), True, False),
+                                   dtype=bool)
+        return out
 
     def colliding_pair(self, q) -> tuple[str, str] | None:
         """The first colliding pair Coal finds at configuration q (7,), None when free."""
@@ -255,36 +263,47 @@ class PandaCollisionChecker:
         """Collision report for (N, L, 7) joint trajectories, linear between waypoints.
 
         Every trajectory is checked in path order at its dense configurations and stops at the
-        first one in collision (a non-finite configuration counts as one). Safe to call from
-        several threads on one checker: each call has its own scratch."""
+        first one in collision (a non-finite configuration counts as one, unchecked). All
+        trajectories go to Coal in one C++ call (Pinocchio's computeCollisionsInParallel on one
+        thread, over a broadphase pool of one made for this call): a call per configuration
+        from Python cost 1.6x as much. Only a trajectory that collides is checked again, at
+        its first colliding configuration, for the pair. Safe to call from several threads on
+        one checker: each call has its own pool and scratch."""
         q = batched_paths(q)
         n = q.shape[0]
         if q.shape[2] != self.panda.dof:
             raise ValueError(f"expected (N, L, {self.panda.dof}) joint trajectories, got {q.shape}")
         configs, traj, where = self.dense_configurations(q)
-        configs = np.ascontiguousarray(configs)
-        finite = np.isfinite(configs).all(axis=1).tolist()
         bounds = np.searchsorted(traj, np.arange(n + 1))
+        finite = np.isfinite(configs).all(axis=1)
+        # each trajectory up to (not including) its first non-finite configuration
+        ends = bounds[1:].copy()
+        for i in np.flatnonzero(np.add.reduceat(~finite, bounds[:-1]) > 0):
+            ends[i] = bounds[i] + int(np.argmin(finite[bounds[i]:bounds[i + 1]]))
         first_at = np.full(n, np.nan)
         pairs: list[tuple[str, str] | None] = [None] * n
-        checked = np.zeros(n, dtype=np.int64)
-        scratch = PandaCollisionScratch(self)
-        for i in range(n):
-            begin, stop = int(bounds[i]), int(bounds[i + 1])
-            for p in range(begin, stop):
-                checked[i] += 1
-                if not finite[p]:
-                    first_at[i] = where[p]
-                    break
-                if scratch.hit(configs[p]):
-                    first_at[i], pairs[i] = where[p], self._pair_names[scratch.pair_index()]
-                    break
+        checked = ends - bounds[:-1]
+        todo = [i for i in range(n) if ends[i] > bounds[i]]
+        if todo:
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, 1)
+            batches = [np.asfortranarray(configs[bounds[i]:ends[i]].T) for i in todo]
+            verdicts = pin.computeCollisionsInParallel(1, pool, batches, True)
+            scratch = None
+            for i, verdict in zip(todo, verdicts):
+                hits = np.flatnonzero(np.asarray(verdict, dtype=bool))
+                if len(hits):
+                    p = int(bounds[i]) + int(hits[0])
+                    scratch = scratch or PandaCollisionScratch(self)
+                    scratch.hit(configs[p])
+                    first_at[i], pairs[i], checked[i] = where[p], self._pair_names[scratch.pair_index()], hits[0] + 1
+        for i in np.flatnonzero(np.isnan(first_at) & (ends < bounds[1:])):
+            first_at[i], checked[i] = where[ends[i]], ends[i] - bounds[i] + 1
         hit = ~np.isnan(first_at)
         at = np.nan_to_num(first_at)
         # a waypoint k >= 1 (a whole number) belongs to the segment that ends there
         segment = np.where(at == np.floor(at), np.maximum(at - 1, 0), np.floor(at))
         segment = np.where(hit, segment, -1).astype(np.int64)
-        return PandaCollisionReport(~hit, segment, first_at, tuple(pairs), checked)
+        return PandaCollisionReport(~hit, segment, first_at, tuple(pairs), checked.astype(np.int64))
 
 
 class PandaCollisionScratch:

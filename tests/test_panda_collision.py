@@ -226,3 +226,30 @@ def test_one_checker_is_shared_by_threads():
     for r in results:
         np.testing.assert_array_equal(r.first_collision, expected.first_collision)
         assert r.pairs == expected.pairs
+
+
+def test_check_agrees_with_every_pair_checked_at_every_dense_configuration():
+    """The broadphase and the batched call miss nothing: the reference is Pinocchio's plain loop
+    over every collision pair, narrow phase each, at every dense configuration."""
+    panda = panda_model()
+    rng = np.random.default_rng(2)
+    objects = [WorldSphere(tuple(rng.uniform([-0.6, -0.6, 0.1], [0.6, 0.6, 0.9])), 0.08) for _ in range(3)]
+    objects += [WorldBox(tuple(rng.uniform([-0.6, -0.6, 0.1], [0.6, 0.6, 0.9])), (0.1, 0.3, 0.05),
+                         (0.0, 0.0, np.sin(0.4), np.cos(0.4))) for _ in range(3)]
+    objects += [WorldCylinder(tuple(rng.uniform([-0.6, -0.6, 0.1], [0.6, 0.6, 0.9])), 0.04, 0.4) for _ in range(2)]
+    checker = PandaCollisionChecker(objects)
+    start = rng.uniform(panda.lower, panda.upper, size=(8, 7))
+    goal = np.clip(start + rng.uniform(-0.5, 0.5, size=(8, 7)), panda.lower, panda.upper)
+    q = start[:, None] + np.linspace(0, 1, 5)[None, :, None] * (goal - start)[:, None]
+    report = checker.check(q)
+    configs, traj, where = checker.dense_configurations(q)
+    geometry = checker._geometry
+    data, gdata = panda.model.createData(), geometry.createData()
+    expected = np.full(len(q), np.nan)
+    for c, t, w in zip(configs, traj, where):
+        if np.isnan(expected[t]) and pin.computeCollisions(panda.model, data, geometry, gdata, c, False):
+            expected[t] = w
+    np.testing.assert_array_equal(report.first_at, expected)
+    assert 0 < np.isnan(expected).sum() < len(q), "some trajectories collide, some do not"
+    np.testing.assert_array_equal(checker.configurations_in_collision(configs),
+                                  [pin.computeCollisions(panda.model, data, geometry, gdata, c, True) for c in configs])
