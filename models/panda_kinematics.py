@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-from .panda import PandaModel, panda_model
+from .panda import PandaModel, joint_axis, panda_model
 
 __all__ = ["PandaKinematics", "panda_kinematics", "link_poses", "sphere_centers", "sphere_radii",
            "read_sphere_file"]
@@ -84,13 +84,7 @@ class PandaKinematics:
         model = panda.model
         rotations, translations, skews, parents = [np.eye(3)], [np.zeros(3)], [np.zeros((3, 3))], [-1]
         for j in range(1, model.njoints):
-            joint = model.joints[j]
-            jdata = joint.createData()
-            joint.calc(jdata, np.zeros(joint.nq))
-            motion = np.asarray(jdata.S).reshape(6, -1)       # [linear; angular] motion subspace
-            if joint.nq != 1 or motion.shape[1] != 1 or np.abs(motion[:3]).max() > 0:
-                raise NotImplementedError(f"joint {model.names[j]!r} is not revolute")
-            a = motion[3:, 0] / np.linalg.norm(motion[3:, 0])
+            a = joint_axis(model, j)
             placement = model.jointPlacements[j]
             rotations.append(placement.rotation.copy())
             translations.append(placement.translation.copy())
