@@ -38,8 +38,9 @@ def test_example_runs(script: Path, tmp_path):
         assert counts and 1 <= int(counts[1]) <= int(counts[2]) and int(counts[2]) >= 25, out
         assert "best:" in out and "t =" in out
     elif script.name.startswith("02_"):
-        assert re.search(r"SUCCESS with point_mass_2d-dense2d: \d+/16 valid", out)
-        assert len(re.findall(r"^\s+#\s*\d+ ", out, flags=re.M)) == 16
+        # 16 from the field, and the fallback's paths when the field gave none
+        found = re.search(r"SUCCESS with point_mass_2d-dense2d: [1-9]\d*/(16|20) valid", out)
+        assert found and len(re.findall(r"^\s+#\s*\d+ ", out, flags=re.M)) == int(found.group(1))
     elif script.name.startswith("03_"):
         valid = dict(re.findall(r"^(FlowMP \(recommended\)|bent_lines)\s+(\d+)/25 valid", out, flags=re.M))
         assert set(valid) == {"FlowMP (recommended)", "bent_lines"}, out
