@@ -22,7 +22,8 @@ Coal notes (coal 3.0 on this machine):
   tree and the registered objects (its one mutable member, the tested-pair set, serves
   manager-vs-manager queries), so the manager belongs to the shared part.
 - `coal.distance` is signed for sphere/sphere and sphere/box: negative penetration depth,
-  exact for both (a test holds it to the torch distance).
+  exact for both, oriented boxes too (tests hold it to the torch distance). Inside a cylinder
+  it reports the radial depth, not the distance to the nearer cap; outside it is exact.
 """
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ def _embed3(points: np.ndarray) -> np.ndarray:
 
 def coal_geometry(obstacle: Obstacle, dim: int):
     """Coal geometry (the obstacle's own `coal_shape`) and its centre in 3-D for a 2-D or 3-D
-    obstacle."""
+    obstacle; its full placement, rotation included, is `obstacle.coal_placement(dim)`."""
     center = _embed3(np.asarray(obstacle.center, dtype=np.float64)[None])[0]
     return obstacle.coal_shape(dim), center
 
@@ -113,13 +114,13 @@ class CollisionChecker:
             raise NotImplementedError(f"CollisionChecker handles 2-D / 3-D point robots, not {robot.name!r}")
         obstacles = tuple(self.obstacles)
         for o in obstacles:
-            if len(o.center) != robot.dof:
-                raise ValueError(f"obstacle {o!r} is not {robot.dof}-D")
+            for name, reason in o.dimension_errors(robot.dof):
+                raise ValueError(f"obstacle {o!r}: {name} {reason}")
         objects = []
         manager = coal.DynamicAABBTreeCollisionManager()
         for o in obstacles:
-            geom, center = coal_geometry(o, robot.dof)
-            obj = coal.CollisionObject(geom, _coal_transform(center))
+            geom = o.coal_shape(robot.dof)
+            obj = coal.CollisionObject(geom, o.coal_placement(robot.dof))
             objects.append((geom, obj))
             manager.registerObject(obj)
         manager.setup()

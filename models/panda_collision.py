@@ -32,6 +32,7 @@ import pinocchio as pin
 
 from .arrays import batched_paths
 from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
+from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
 __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_objects", "joint_reach",
@@ -98,7 +99,7 @@ WorldObject = WorldSphere | WorldBox | WorldCylinder
 
 
 def world_objects(obstacles: Sequence[Obstacle]) -> tuple[WorldObject, ...]:
-    """3-D scene obstacles (models.scenes: spheres, axis-aligned boxes) as world objects."""
+    """3-D scene obstacles (models.scenes: spheres, boxes, cylinders; orientations kept) as world objects."""
     out: list[WorldObject] = []
     for o in obstacles:
         if len(o.center) != 3:
@@ -106,7 +107,9 @@ def world_objects(obstacles: Sequence[Obstacle]) -> tuple[WorldObject, ...]:
         if isinstance(o, Sphere):
             out.append(WorldSphere(tuple(o.center), float(o.radius)))
         elif isinstance(o, Box):
-            out.append(WorldBox(tuple(o.center), tuple(o.size)))
+            out.append(WorldBox(tuple(o.center), tuple(o.size), tuple(o.orientation or IDENTITY)))
+        elif isinstance(o, Cylinder):
+            out.append(WorldCylinder(tuple(o.center), float(o.radius), float(o.length), tuple(o.orientation or IDENTITY)))
         else:
             raise TypeError(f"no world object for {type(o).__name__}")
     return tuple(out)

@@ -1,6 +1,6 @@
-"""Scenes: obstacles (spheres and axis-aligned boxes), the shipped benchmark scenes, random
-obstacle fields, and a batched analytic signed distance in torch (used for guidance,
-polish and as a prefilter; the collision verdict is Coal's, see `verify`)."""
+"""Scenes: obstacles (spheres, boxes, optionally oriented, and cylinders: `models.oriented`), the
+shipped benchmark scenes, random obstacle fields, and a batched analytic signed distance in torch
+(used for guidance, polish and as a prefilter; the collision verdict is Coal's, see `verify`)."""
 from __future__ import annotations
 
 import json
@@ -14,6 +14,9 @@ import coal
 import numpy as np
 import torch
 
+from .oriented import Cylinder, SolidTensors, aabb_half_extents, coal_placement, is_identity, orientation_errors
+from .oriented import quaternion_matrix, unit_quaternion
+
 
 class UnknownSceneError(KeyError):
     """Raised for a scene name that is not shipped."""
@@ -24,7 +27,8 @@ class SceneFormatError(ValueError):
 
 
 # An obstacle type knows what only it can say: its JSON, its vector fields' dimensions, its
-# Coal shape and its rounded-box form (centre, half size, radius: the experts' cost field).
+# Coal shape and placement, and its rounded-box form (centre, half size, radius: the experts'
+# cost field; `exact_rounded_box` False where that form only holds the obstacle).
 # The batched torch signed distance below packs each type for speed (ARCHITECTURE.md §11).
 
 @dataclass(frozen=True)
@@ -42,25 +46,43 @@ class Sphere:
     def coal_shape(self, dim: int):
         return coal.Sphere(float(self.radius))
 
+    def coal_placement(self, dim: int) -> coal.Transform3s:
+        return coal_placement(self.center)
+
+    exact_rounded_box = True
+
     def rounded_box(self) -> tuple[tuple[float, ...], tuple[float, ...], float]:
         return tuple(self.center), (0.0,) * len(self.center), float(self.radius)
 
 
 @dataclass(frozen=True)
 class Box:
-    """Axis-aligned box; `size` holds the full edge lengths."""
+    """A box; `size` holds the full edge lengths along its own axes, `orientation` (3-D only) is
+    the unit quaternion [x, y, z, w] of those axes in the world (None: axis-aligned)."""
 
     center: tuple[float, ...]
     size: tuple[float, ...]
+    orientation: tuple[float, float, float, float] | None = None
 
     def to_dict(self) -> dict:
-        return {"type": "box", "center": list(self.center), "size": list(self.size)}
+        d = {"type": "box", "center": list(self.center), "size": list(self.size)}
+        if self.orientation is not None:
+            d["orientation"] = list(self.orientation)
+        return d
 
     def dimension_errors(self, dim: int) -> list[tuple[str, str]]:
         errors = [] if len(self.center) == dim else [("center", f"needs {dim} coordinates, got {len(self.center)}")]
         if len(self.size) != dim:
             errors.append(("size", f"needs {dim} edge lengths, got {len(self.size)}"))
-        return errors
+        return orientation_errors(self.orientation, dim) + errors
+
+    @property
+    def axis_aligned(self) -> bool:
+        """No orientation, or the identity: the fast axis-aligned path of the signed distance."""
+        return is_identity(self.orientation)
+
+    def rotation(self) -> np.ndarray:
+        return quaternion_matrix(self.orientation)
 
     def coal_shape(self, dim: int):
         """A 2-D box gets a z edge of max(1, largest edge), so that a point at z = 0 is never
@@ -69,11 +91,23 @@ class Box:
         size = [float(s) for s in self.size]
         return coal.Box(*(size + [max(1.0, max(size))] if dim == 2 else size))
 
+    def coal_placement(self, dim: int) -> coal.Transform3s:
+        return coal_placement(self.center, None if self.axis_aligned else self.orientation)
+
+    @property
+    def exact_rounded_box(self) -> bool:
+        return self.axis_aligned
+
     def rounded_box(self) -> tuple[tuple[float, ...], tuple[float, ...], float]:
-        return tuple(self.center), tuple(0.5 * s for s in self.size), 0.0
+        """Exact when axis-aligned. An oriented box's form is the world axis-aligned box holding
+        it, a conservative bound rather than a cost term of its own: the experts' cost never
+        meets one (shipped and random scenes are axis-aligned), and OMPL's state checker uses
+        the bound only to skip far obstacles and measures the exact distance near one."""
+        half = tuple(0.5 * s for s in self.size)
+        return tuple(self.center), half if self.axis_aligned else aabb_half_extents(self.rotation(), half), 0.0
 
 
-Obstacle = Sphere | Box
+Obstacle = Sphere | Box | Cylinder
 
 
 def obstacle_from_dict(d: dict, dim: int) -> Obstacle:
@@ -86,12 +120,29 @@ def obstacle_from_dict(d: dict, dim: int) -> Obstacle:
         if not radius > 0:
             raise SceneFormatError("sphere radius must be > 0")
         return Sphere(center, radius)
+    orientation = _orientation(d.get("orientation"), dim)
     if kind == "box":
         size = tuple(float(s) for s in d["size"])
         if len(size) != dim or not all(s > 0 for s in size):
             raise SceneFormatError(f"box size must be {dim} positive edge lengths")
-        return Box(center, size)
-    raise SceneFormatError(f"unknown obstacle type {kind!r} (expected 'sphere' or 'box')")
+        return Box(center, size, orientation)
+    if kind == "cylinder":
+        radius, length = float(d["radius"]), float(d["length"])
+        if dim != 3 or not (radius > 0 and length > 0):
+            raise SceneFormatError("a cylinder is 3-D, with radius and length > 0")
+        return Cylinder(center, radius, length, orientation)
+    raise SceneFormatError(f"unknown obstacle type {kind!r} (expected 'sphere', 'box' or 'cylinder')")
+
+
+def _orientation(values, dim: int) -> tuple[float, float, float, float] | None:
+    if values is None:
+        return None
+    if dim != 3:
+        raise SceneFormatError("orientations are 3-D only")
+    try:
+        return unit_quaternion(values)
+    except ValueError as exc:
+        raise SceneFormatError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -188,29 +239,36 @@ def random_scene(dim: int, rng: np.random.Generator, n_min: int = 4, n_max: int 
 class ObstacleTensors:
     """Obstacles packed for batched signed distance.
 
-    sphere_centers (S, d), sphere_radii (S,), box_centers (B, d), box_half_sizes (B, d)
+    sphere_centers (S, d), sphere_radii (S,), box_centers (B, d), box_half_sizes (B, d) for the
+    axis-aligned boxes; `solids` the oriented boxes and cylinders (3-D only, `models.oriented`).
     """
 
     sphere_centers: torch.Tensor
     sphere_radii: torch.Tensor
     box_centers: torch.Tensor
     box_half_sizes: torch.Tensor
+    solids: SolidTensors | None = None
 
     @staticmethod
     def from_obstacles(obstacles: Sequence[Obstacle], dim: int, device="cpu", dtype=torch.float32) -> "ObstacleTensors":
         spheres = [o for o in obstacles if isinstance(o, Sphere)]
-        boxes = [o for o in obstacles if isinstance(o, Box)]
+        boxes = [o for o in obstacles if isinstance(o, Box) and o.axis_aligned]
+        oriented = [o for o in obstacles if isinstance(o, Box) and not o.axis_aligned]
+        cylinders = [o for o in obstacles if isinstance(o, Cylinder)]
+        if (oriented or cylinders) and dim != 3:
+            raise ValueError(f"oriented boxes and cylinders are 3-D only, not {dim}-D")
         kw = dict(device=device, dtype=dtype)
         return ObstacleTensors(
             sphere_centers=torch.tensor([s.center for s in spheres], **kw).reshape(-1, dim),
             sphere_radii=torch.tensor([s.radius for s in spheres], **kw).reshape(-1),
             box_centers=torch.tensor([b.center for b in boxes], **kw).reshape(-1, dim),
             box_half_sizes=torch.tensor([b.size for b in boxes], **kw).reshape(-1, dim) * 0.5,
+            solids=SolidTensors.pack(oriented, cylinders, device, dtype) if oriented or cylinders else None,
         )
 
     @property
     def count(self) -> int:
-        return self.sphere_radii.shape[0] + self.box_centers.shape[0]
+        return self.sphere_radii.shape[0] + self.box_centers.shape[0] + (self.solids.count if self.solids else 0)
 
     # the interface the polish and the smoothing read (models.distance_grid.ClearanceField too)
     def distance(self, points: torch.Tensor) -> torch.Tensor:
@@ -223,8 +281,8 @@ class ObstacleTensors:
 def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
     """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).
 
-    Negative inside an obstacle. +inf when there are no obstacles. Exact for spheres and
-    axis-aligned boxes (a test holds it to Coal). Computed one axis at a time on contiguous
+    Negative inside an obstacle. +inf when there are no obstacles. Exact for spheres, boxes and
+    cylinders (tests hold it to Coal). Computed one axis at a time on contiguous
     coordinates: broadcasting over a trailing axis of size d, or reading a transposed view,
     made this 3-5x slower, and it sits in every guidance and polish step.
     """
@@ -243,13 +301,15 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
         # sqrt of a clamped square keeps the gradient finite at the surface and inside
         outside = torch.where(outside_sq > 0, outside_sq.clamp(min=1e-24).sqrt(), torch.zeros_like(outside_sq))
         best = torch.minimum(best, (outside + inside).min(dim=-1).values)
+    if obstacles.solids is not None:
+        best = torch.minimum(best, obstacles.solids.distance(points.reshape(-1, points.shape[-1])).reshape(best.shape))
     return best
 
 
 def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTensors) -> tuple[torch.Tensor, torch.Tensor]:
     """`signed_distance(points)` (...,) and its gradient w.r.t. the points (..., d), analytic:
     the unit direction away from the nearest obstacle (for a box, from its nearest surface
-    point outside, along the axis of the nearest face inside). The polish and the guidance
+    point outside, along the axis of the nearest face inside; oriented ones in their frame). The polish and the guidance
     call this in every step; autograd through `signed_distance` cost twice the forward.
     Gradient 0 where there are no obstacles."""
     shape, d = points.shape[:-1], points.shape[-1]
@@ -281,4 +341,9 @@ def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTenso
         closer = d_box < best
         grad = torch.where(closer[:, None], g_box, grad)
         best = torch.where(closer, d_box, best)
+    if obstacles.solids is not None:
+        d_solid, g_solid = obstacles.solids.distance_with_gradient(flat)
+        closer = d_solid < best
+        grad = torch.where(closer[:, None], g_solid, grad)
+        best = torch.where(closer, d_solid, best)
     return best.reshape(shape), grad.reshape(*shape, d)

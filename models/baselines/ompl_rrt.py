@@ -28,6 +28,7 @@ from typing import Sequence
 import numpy as np
 
 from ..robots import Robot
+from ..oriented import SolidArrays
 from ..scenes import Obstacle, Scene
 
 __all__ = ["plan_rrt_connect", "resample_path", "path_length", "StateChecker", "rng_started"]
@@ -46,18 +47,27 @@ def rng_started() -> bool:
 class StateChecker:
     """Validity of single states: within limits and analytic sdf > radius + margin. Every
     obstacle is held in its rounded-box form (centre c, half size h, radius r; a sphere has
-    h = 0, a box r = 0): sdf = |max(|p - c| - h, 0)| + min(max_i(|p - c| - h)_i, 0) - r."""
+    h = 0, a box r = 0): sdf = |max(|p - c| - h, 0)| + min(max_i(|p - c| - h)_i, 0) - r.
+    For an oriented box or a cylinder that form is a box holding it (`exact_rounded_box`
+    False), a lower bound on its distance: where the bound is near, its exact distance
+    (`models.oriented.SolidArrays`) replaces it."""
 
     def __init__(self, robot: Robot, obstacles: Sequence[Obstacle], margin: float = DEFAULT_MARGIN):
         self.dim = robot.dof
         self.lower = np.asarray(robot.lower, dtype=np.float64)
         self.upper = np.asarray(robot.upper, dtype=np.float64)
         self.threshold = float(robot.collision_radius) + float(margin)
+        obstacles = tuple(obstacles)
         forms = [o.rounded_box() for o in obstacles]
         self.centers = np.array([c for c, _, _ in forms], dtype=np.float64).reshape(-1, self.dim)
         self.half = np.array([h for _, h, _ in forms], dtype=np.float64).reshape(-1, self.dim)
         self.radii = np.array([r for _, _, r in forms], dtype=np.float64)
         self._rounded = bool(np.any(self.radii))  # all boxes (a maze): skip the radius arithmetic
+        inexact = [i for i, o in enumerate(obstacles) if not o.exact_rounded_box]
+        self._inexact = np.zeros(len(forms), dtype=bool)
+        self._inexact[inexact] = True
+        self._solids = SolidArrays.pack([obstacles[i] for i in inexact]) if inexact else None
+        self._solid_index = np.cumsum(self._inexact) - 1   # obstacle -> its row in _solids
         self._lower, self._upper = self.lower.tolist(), self.upper.tolist()
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
@@ -67,7 +77,11 @@ class StateChecker:
             return np.full(p.shape[:-1], np.inf)
         q = np.abs(p[..., None, :] - self.centers) - self.half
         outside = np.sqrt(np.square(np.maximum(q, 0.0)).sum(axis=-1))
-        return (outside + np.minimum(q.max(axis=-1), 0.0) - self.radii).min(axis=-1)
+        dist = outside + np.minimum(q.max(axis=-1), 0.0) - self.radii
+        if self._solids is not None:
+            flat = dist.reshape(-1, len(self.radii))
+            flat[:, self._inexact] = self._solids.distances(p.reshape(-1, self.dim))
+        return dist.min(axis=-1)
 
     def valid_point(self, p) -> bool:
         """Within limits and sdf(p) > threshold, for one point (d,). Called once per OMPL
@@ -92,6 +106,11 @@ class StateChecker:
         dist = np.sqrt(np.einsum("ij,ij->i", outside, outside)) + np.minimum(q_max[near], 0.0)
         if self._rounded:
             dist -= self.radii[near]
+        if self._solids is not None and dist.min() <= thr:
+            solid = self._inexact[near]
+            if solid.any():
+                rows = self._solid_index[np.flatnonzero(near)[solid]]
+                dist[solid] = self._solids.distances(np.array([p]), rows)[0]
         return bool(dist.min() > thr)
 
     def __call__(self, state) -> bool:

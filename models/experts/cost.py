@@ -23,7 +23,8 @@ class CappedField:
     The hot loop of the optimiser, so it is built for few torch operations:
     - spheres and boxes are one shape, a rounded box (centre c, half size h, radius r):
       sdf = |max(|p - c| - h, 0)| + min(max_i(|p - c| - h)_i, 0) - r (a sphere has h = 0,
-      a box r = 0);
+      a box r = 0; an oriented box or a cylinder enters as the axis-aligned box holding it,
+      conservative, and no shipped or random scene has one: `exact_rounded_box`);
     - a cell list: each point is tested only against the obstacles that can come within
       `cap` of its cell of a uniform grid (the sdf is 1-Lipschitz, so an obstacle whose
       distance from the cell centre is >= cap + half the cell diagonal cannot matter in the
