@@ -13,11 +13,12 @@ import math
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from flowmp.models.card import ModelCard, card_to_json
 from flowmp.models.requests import (FallbackMode, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, RankingWeights, ReturnMode, Solver,
                                     StageTimings, TrajectoryResult)
+from flowmp.models.oriented import Cylinder, unit_quaternion
 from flowmp.models.scenes import Box, Obstacle, Sphere
 
 MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
@@ -38,6 +39,10 @@ Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_COORDINATE, le=
 Extent = Annotated[float, Field(allow_inf_nan=False, gt=0, le=MAX_COORDINATE)]
 Configuration = Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)]
 PerAxis = Annotated[list[Positive], Field(min_length=1, max_length=MAX_DOF)]
+Center = Annotated[list[Coordinate], Field(min_length=1, max_length=MAX_DOF)]
+# [x, y, z, w] (ROS order), normalised when its norm is within 1e-3 of 1, refused otherwise;
+# 3-D only, which models.resolve checks (the workspace's dimension comes with the robot)
+Quaternion = Annotated[list[Finite], Field(min_length=4, max_length=4), AfterValidator(lambda q: list(unit_quaternion(q)))]
 
 
 class _Wire(BaseModel):
@@ -48,16 +53,18 @@ class _Wire(BaseModel):
 
 class SphereIn(_Wire):
     type: Literal["sphere"]
-    center: Annotated[list[Coordinate], Field(min_length=1, max_length=MAX_DOF)]
+    center: Center
     radius: Extent
 
 
 class BoxIn(_Wire):
-    """Axis-aligned box; `size` holds the full edge lengths."""
+    """A box; `size` holds the full edge lengths along its own axes, `orientation` (3-D only)
+    the unit quaternion [x, y, z, w] of those axes (default: axis-aligned)."""
 
     type: Literal["box"]
-    center: Annotated[list[Coordinate], Field(min_length=1, max_length=MAX_DOF)]
+    center: Center
     size: Annotated[list[Extent], Field(min_length=1, max_length=MAX_DOF)]
+    orientation: Quaternion | None = None
 
     @model_validator(mode="after")
     def _same_dimension(self) -> "BoxIn":
@@ -67,7 +74,18 @@ class BoxIn(_Wire):
         return self
 
 
-ObstacleIn = Annotated[Union[SphereIn, BoxIn], Field(discriminator="type")]
+class CylinderIn(_Wire):
+    """A solid cylinder (3-D only) along its own z axis, as ROS's SolidPrimitive CYLINDER:
+    `length` long, centred at `center`; `orientation` [x, y, z, w] (default: along world z)."""
+
+    type: Literal["cylinder"]
+    center: Center
+    radius: Extent
+    length: Extent
+    orientation: Quaternion | None = None
+
+
+ObstacleIn = Annotated[Union[SphereIn, BoxIn, CylinderIn], Field(discriminator="type")]
 
 
 class GuidanceIn(_Wire):
@@ -253,10 +271,16 @@ class ErrorResponse(_Out):
 
 # --- mapping: wire <-> core (the only place) ---------------------------------------------
 
-def _obstacle(o: SphereIn | BoxIn) -> Obstacle:
+def _quaternion(values: list[float] | None) -> tuple[float, float, float, float] | None:
+    return None if values is None else tuple(values)
+
+
+def _obstacle(o: SphereIn | BoxIn | CylinderIn) -> Obstacle:
     if isinstance(o, SphereIn):
         return Sphere(tuple(o.center), o.radius)
-    return Box(tuple(o.center), tuple(o.size))
+    if isinstance(o, CylinderIn):
+        return Cylinder(tuple(o.center), o.radius, o.length, _quaternion(o.orientation))
+    return Box(tuple(o.center), tuple(o.size), _quaternion(o.orientation))
 
 
 def _tuple_or_none(values: list[float] | None) -> tuple[float, ...] | None:
@@ -366,7 +390,7 @@ def internal_error_item(request_id: str | None) -> dict[str, Any]:
             "type": "internal"}
 
 
-_UNION_TAGS = {"sphere", "box"}
+_UNION_TAGS = {"sphere", "box", "cylinder"}
 
 
 def readable_field(loc: tuple | list) -> str:

@@ -233,6 +233,10 @@ def test_health_stays_responsive_while_planning(http, base_url):
 
 # --- bad input -------------------------------------------------------------------------
 
+_SPHERE = {"type": "sphere", "center": [0.5, 0.0], "radius": 0.05}
+_BOX = {"type": "box", "center": [0.0, 0.5], "size": [0.1, 0.1]}
+_CYLINDER = {"type": "cylinder", "center": [0.0, 0.0, 0.0], "radius": 0.1, "length": 0.2}
+
 BAD_INPUTS = [  # (body change, status, field the answer must name)
     ({"start": [0.0, 0.0, 0.0]}, 422, "start"),
     ({"goal": [0.5]}, 422, "goal"),
@@ -277,6 +281,18 @@ BAD_INPUTS = [  # (body change, status, field the answer must name)
     ({"obstacles": [{"type": "box", "center": [0.0, 0.0], "size": [0.1]}]}, 422, "obstacles[0]"),
     ({"obstacles": [{"type": "cube", "center": [0.0, 0.0], "size": [0.1, 0.1]}]}, 422, "obstacles[0]"),
     ({"obstacles": [{"type": "sphere", "center": [0.0, 0.0]}]}, 422, "obstacles[0].radius"),
+    # orientations and cylinders: the wire checks their form, resolve that they are 3-D (the robot's workspace)
+    ({"obstacles": [_SPHERE, _BOX, {**_BOX, "orientation": [0.0, 0.0, 0.0, 1.0]}]}, 422, "obstacles[2].orientation"),
+    ({"obstacles": [{**_CYLINDER, "center": [0.0, 0.0]}]}, 422, "obstacles[0].type"),
+    ({"obstacles": [_CYLINDER]}, 422, "obstacles[0].type"),
+    ({"obstacles": [{**_CYLINDER, "radius": -0.1}]}, 422, "obstacles[0].radius"),
+    ({"obstacles": [{**_CYLINDER, "length": 0.0}]}, 422, "obstacles[0].length"),
+    ({"obstacles": [{k: v for k, v in _CYLINDER.items() if k != "length"}]}, 422, "obstacles[0].length"),
+    ({"obstacles": [{**_CYLINDER, "orientation": [0.0, 0.0, 1.0]}]}, 422, "obstacles[0].orientation"),
+    ({"obstacles": [{**_BOX, "orientation": [0.0, 0.0, 0.0, 0.0]}]}, 422, "obstacles[0].orientation"),
+    ({"obstacles": [{**_BOX, "orientation": [0.0, 0.0, 0.0, 1.01]}]}, 422, "obstacles[0].orientation"),
+    ({"obstacles": [{**_BOX, "orientation": [0.0, 0.0, 0.0, "1"]}]}, 422, "obstacles[0].orientation[3]"),
+    ({"obstacles": [{**_SPHERE, "orientation": [0.0, 0.0, 0.0, 1.0]}]}, 422, "obstacles[0].orientation"),
 ]
 
 
@@ -297,6 +313,7 @@ def test_bad_input_names_field_and_reason(http, change, status, field):
     {"guidance": {"collision": 100.0, "smoothness": 100.0, "prior": 100.0, "start_fraction": 1e300}},
     {"guidance": {"collision": 0.0, "smoothness": 0.0, "prior": 0.0, "start_fraction": 0.0}},
     {"obstacles": [{"type": "sphere", "center": [1e6, -1e6], "radius": 1e6}]},
+    {"obstacles": [{"type": "box", "center": [0.0, 0.5], "size": [0.1, 0.1], "orientation": None}]},
     {"limits": {"max_velocity": [1e-300, 1e300], "max_acceleration": [1e300, 1e300], "max_jerk": [1e-300, 1.0]}},
     {"start": [0.5, 0.5], "goal": [0.5, 0.5], "scene": None},
     {"seed": 2**64 - 1, "num_trajectories": 1, "length": 8, "steps": 1, "polish_iterations": 0},
@@ -307,6 +324,24 @@ def test_legal_extremes_never_5xx(http, change):
     assert response.status_code < 500, response.text
     if response.status_code == 200:
         assert response.json()["status"] in {s.value for s in PlanStatus}
+
+
+def test_oriented_obstacles_map_onto_the_core():
+    from flowmp.models.oriented import Cylinder
+    from flowmp.models.scenes import Box
+    from flowmp.service.schemas import PlanRequestIn, to_plan_request
+    turned = [0.0, 0.0, 0.6, 0.8005]  # norm 1.0004: normalised
+    body = {"robot": "point_mass_3d", "start": [0.0, 0.0, 0.0], "goal": [0.5, 0.5, 0.5], "obstacles": [
+        {"type": "box", "center": [0.1, 0.2, 0.3], "size": [0.1, 0.2, 0.3], "orientation": turned},
+        {"type": "box", "center": [0.1, 0.2, 0.3], "size": [0.1, 0.2, 0.3], "orientation": None},
+        {"type": "cylinder", "center": [0.0, 0.1, 0.2], "radius": 0.05, "length": 0.4, "orientation": turned},
+        {"type": "cylinder", "center": [0.0, 0.1, 0.2], "radius": 0.05, "length": 0.4}]}
+    box, plain, cylinder, upright = to_plan_request(PlanRequestIn.model_validate_json(json.dumps(body))).obstacles
+    assert isinstance(box, Box) and plain == Box((0.1, 0.2, 0.3), (0.1, 0.2, 0.3)) and plain.axis_aligned
+    assert isinstance(cylinder, Cylinder) and upright == Cylinder((0.0, 0.1, 0.2), 0.05, 0.4)
+    for o in (box, cylinder):
+        np.testing.assert_allclose(o.orientation, np.array(turned) / np.linalg.norm(turned), atol=1e-15)
+        assert not o.dimension_errors(3)
 
 
 def test_missing_required_fields(http):
