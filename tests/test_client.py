@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 import flowmp_client
-from flowmp_client import (APIError, AsyncFlowMPClient, Box, FlowMPClient, FlowMPError, FlowMPTimeout,
+from flowmp_client import (APIError, AsyncFlowMPClient, Box, Cylinder, FlowMPClient, FlowMPError, FlowMPTimeout,
                            NotFoundError, PayloadTooLargeError, PlanResult, PlanStatus, ProtocolError, RejectedError,
                            Rejection, ServerError, ServiceUnavailableError, Sphere, Trajectory, TransportError,
-                           build_plan_body)
+                           build_plan_body, obstacles_from_planning_scene)
 from flowmp.service.app import create_app
 
 from .conftest import ROOT, TINY_MODEL_ID, tiny_settings
@@ -34,7 +34,7 @@ def client(base_url):
 def test_public_names():
     assert set(flowmp_client.__all__) == {
         "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
-        "WireObstacle", "Sphere", "Box", "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+        "obstacles_from_planning_scene", "WireObstacle", "Sphere", "Box", "Cylinder", "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
         "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
         "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
     for name in flowmp_client.__all__:
@@ -92,6 +92,110 @@ def test_obstacle_helpers_and_return_modes(client):
     assert len(best.trajectories) == min(1, best.num_valid)
     if best.best is not None:
         assert best.best == everything.trajectories[0]
+
+
+# --- MoveIt planning scenes ----------------------------------------------------------------
+
+S8, C8 = float(np.sin(np.pi / 8)), float(np.cos(np.pi / 8))    # 45 degrees about z
+S4 = float(np.sin(np.pi / 4))                                   # 90 degrees about x: local z -> world -y
+PLANNING_SCENE = {  # a moveit_msgs/PlanningScene as read from YAML
+    "name": "table_top", "robot_model_name": "panda", "is_diff": False,
+    "world": {"collision_objects": [
+        {"id": "table", "header": {"frame_id": "panda_link0"},
+         "pose": {"position": {"x": 0.5, "y": 0.0, "z": 0.2}, "orientation": {"x": 0.0, "y": 0.0, "z": S8, "w": C8}},
+         "primitives": [{"type": "BOX", "dimensions": [0.8, 0.4, 0.02]}, {"type": 3, "dimensions": [0.2, 0.03]}],
+         "primitive_poses": [{"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}},
+                             # a message's default quaternion (all zeros) is the identity
+                             {"position": {"x": 0.3, "y": 0.1, "z": -0.1}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 0}}],
+         "operation": 0},
+        {"id": "ball", "header": {"frame_id": "world"}, "primitives": [{"type": "SPHERE", "dimensions": [0.05]}],
+         "primitive_poses": [{"position": {"x": 0.3, "y": -0.3, "z": 0.5}}], "operation": "ADD"},
+        {"id": "bottle", "header": {"frame_id": ""}, "primitives": [{"type": "cylinder", "dimensions": [0.3, 0.04]}],
+         "primitive_poses": [{"position": {"x": 0.6, "y": 0.3, "z": 0.15},
+                              "orientation": {"x": S4, "y": 0.0, "z": 0.0, "w": S4}}]},
+        {"id": "gone", "header": {"frame_id": "world"}, "operation": "REMOVE"},
+    ]}}
+
+
+def test_obstacle_helpers_write_their_wire_form():
+    assert Box((0.0, 0.0), (0.1, 0.2)).to_dict() == {"type": "box", "center": [0.0, 0.0], "size": [0.1, 0.2]}
+    assert Box((0, 0, 0), (1, 2, 3), np.array([0, 0, S4, S4])).to_dict()["orientation"] == [0.0, 0.0, S4, S4]
+    assert Cylinder((0, 0, 1), 0.1, 0.5).to_dict() == {"type": "cylinder", "center": [0.0, 0.0, 1.0], "radius": 0.1,
+                                                      "length": 0.5}
+    body = build_plan_body(robot="point_mass_3d", start=[0, 0, 0], goal=[1, 1, 1],
+                           obstacles=[Cylinder((0, 0, 1), 0.1, 0.5, (0, 0, 0, 1))])
+    assert body["obstacles"][0]["orientation"] == [0.0, 0.0, 0.0, 1.0]
+
+
+def test_planning_scene_becomes_obstacles():
+    import torch
+
+    from flowmp.models.scenes import ObstacleTensors, signed_distance
+    from flowmp.service.schemas import PlanRequestIn, to_plan_request
+
+    obstacles = obstacles_from_planning_scene(PLANNING_SCENE)
+    assert [type(o) for o in obstacles] == [Box, Cylinder, Sphere, Cylinder]
+    top, leg, ball, bottle = obstacles
+    np.testing.assert_allclose(top.center, [0.5, 0.0, 0.2])
+    np.testing.assert_allclose(top.orientation, [0, 0, S8, C8])
+    assert list(top.size) == [0.8, 0.4, 0.02]
+    # pose * primitive_pose: the leg's offset turns with the table
+    np.testing.assert_allclose(leg.center, [0.5 + 0.2 * S4, 0.4 * S4, 0.1], atol=1e-12)
+    assert (leg.radius, leg.length) == (0.03, 0.2)                      # CYLINDER: [height, radius]
+    np.testing.assert_allclose(leg.orientation, [0, 0, S8, C8], atol=1e-12)
+    assert list(ball.center) == [0.3, -0.3, 0.5] and ball.radius == 0.05
+    assert bottle.length == 0.3 and bottle.radius == 0.04
+    # the service reads them as MoveIt means them: the lying bottle's axis runs along world y
+    body = build_plan_body(robot="point_mass_3d", start=[0, 0, 0], goal=[1, 1, 1], obstacles=obstacles)
+    core = to_plan_request(PlanRequestIn.model_validate_json(json.dumps(body))).obstacles
+    probes = [[0.6, 0.44, 0.15], [0.6, 0.3, 0.25],      # in the bottle along y; above it (in it, were it upright)
+              [0.5 + 0.39 * S4, 0.39 * S4, 0.2], [0.5 - 0.19 * S4, 0.19 * S4, 0.2],  # in the turned top
+              [0.5 + 0.25 * S4, -0.25 * S4, 0.2]]         # beside it (in the top were it not turned)
+    sdf = signed_distance(torch.tensor(probes, dtype=torch.float64),
+                          ObstacleTensors.from_obstacles(core, 3, dtype=torch.float64)).numpy()
+    assert (sdf < 0).tolist() == [True, False, True, True, False]
+
+    # the same scene as JSON text, the numeric codes
+    text = json.dumps({"world": {"collision_objects": [
+        {"id": "crate", "header": {"frame_id": "world"}, "primitives": [{"type": 1, "dimensions": [0.1, 0.2, 0.3]}],
+         "primitive_poses": [{"position": {"x": 0.1, "y": 0.2, "z": 0.3}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}],
+         "operation": 0},
+        {"id": "crate", "header": {"frame_id": "world"}, "operation": 1}]}})
+    assert obstacles_from_planning_scene(json.loads(text)) == [Box([0.1, 0.2, 0.3], [0.1, 0.2, 0.3], None)]
+    assert obstacles_from_planning_scene({}) == [] and obstacles_from_planning_scene({"world": {}}) == []
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"primitives": [{"type": "CONE", "dimensions": [0.1, 0.05]}]}, "'lamp': CONE primitives are not supported"),
+    ({"primitives": [{"type": 4, "dimensions": [0.1, 0.05]}]}, "'lamp': CONE"),
+    ({"primitives": [{"type": 9, "dimensions": [0.1]}]}, "'lamp': unknown primitive type 9"),
+    ({"meshes": [{"triangles": [], "vertices": []}], "mesh_poses": [{}]}, "'lamp': meshes are not supported"),
+    ({"header": {"frame_id": "camera_link"}}, "'lamp': frame 'camera_link' is not the planning frame"),
+    ({"primitive_poses": []}, "'lamp': 1 primitives but 0 primitive_poses"),
+    ({"primitives": [{"type": "CYLINDER", "dimensions": [0.1]}]}, "'lamp': a CYLINDER needs 2 positive dimensions"),
+    ({"primitives": [{"type": "BOX", "dimensions": [0.1, -0.2, 0.3]}]}, "'lamp': a BOX needs 3 positive"),
+    ({"pose": {"orientation": {"x": 0, "y": 0, "z": 0, "w": 2}}}, "'lamp': orientation"),
+    ({"operation": "MOVE"}, "'lamp': MOVE"),
+])
+def test_planning_scene_refusals_name_the_object(change, message):
+    lamp = {"id": "lamp", "header": {"frame_id": "world"}, "primitives": [{"type": "SPHERE", "dimensions": [0.1]}],
+            "primitive_poses": [{"position": {"x": 0.1, "y": 0.0, "z": 0.0}}], **change}
+    with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+        obstacles_from_planning_scene({"world": {"collision_objects": [lamp]}})
+
+
+def test_planning_frames_are_an_argument(client):
+    scene = {"world": {"collision_objects": [
+        {"id": "cup", "header": {"frame_id": "/table"}, "primitives": [{"type": 2, "dimensions": [0.04]}],
+         "primitive_poses": [{"position": {"x": 0.0, "y": 0.5}}]}]}}
+    with pytest.raises(ValueError, match="'cup'"):
+        obstacles_from_planning_scene(scene)
+    cup = obstacles_from_planning_scene(scene, accepted_frames=("table",))  # ROS 1's leading slash is dropped
+    assert cup == [Sphere([0.0, 0.5, 0.0], 0.04)]
+    # a 3-D scene sent to a 2-D robot: the service names the obstacle's field
+    with pytest.raises(RejectedError) as info:
+        client.plan(**PLAN, obstacles=obstacles_from_planning_scene(PLANNING_SCENE))
+    assert info.value.field == "obstacles[0].orientation"
 
 
 def test_rejected_by_comes_through_with_return_all(client):

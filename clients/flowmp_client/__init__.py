@@ -10,7 +10,8 @@ numpy; never torch, and nothing from the service's own packages).
             q = result.best.q          # (L, 2) positions, numpy
             t = result.best.t          # (L,) seconds
 
-`AsyncFlowMPClient` is the asyncio twin. The exception tree is documented in
+`AsyncFlowMPClient` is the asyncio twin. `obstacles_from_planning_scene` turns a MoveIt
+PlanningScene (a dict from YAML or JSON) into obstacles. The exception tree is documented in
 `flowmp_client.errors`.
 """
 from __future__ import annotations
@@ -21,12 +22,13 @@ from ._protocol import DEFAULT_BASE_URL, build_plan_body  # noqa: E402
 from .client import AsyncFlowMPClient, FlowMPClient  # noqa: E402
 from .errors import (APIError, FlowMPError, FlowMPTimeout, NotFoundError, PayloadTooLargeError,  # noqa: E402
                      ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError)
+from .planning_scene import obstacles_from_planning_scene  # noqa: E402
 from . import records  # noqa: E402
 from .records import *  # noqa: E402,F401,F403 - the obstacle helpers and answer records, as records.__all__ lists them
 
 __all__ = [
     "__version__", "DEFAULT_BASE_URL",
-    "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
+    "FlowMPClient", "AsyncFlowMPClient", "build_plan_body", "obstacles_from_planning_scene",
     *records.__all__,
     "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
     "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",

@@ -41,10 +41,11 @@ def _jsonable(value: Any, name: str) -> Any:
 
 
 def _obstacle(o: Any, i: int) -> dict[str, Any]:
-    if isinstance(o, WireObstacle):  # the obstacle helpers of records (Sphere, Box, ...)
+    if isinstance(o, WireObstacle):  # the obstacle helpers of records (Sphere, Box, Cylinder, ...)
         o = o.to_dict()
     if not isinstance(o, Mapping):
-        raise TypeError(f"obstacles[{i}]: expected an obstacle helper (Sphere, Box) or a dict, got {type(o).__name__}")
+        raise TypeError(f"obstacles[{i}]: expected an obstacle helper (Sphere, Box, Cylinder) or a dict, "
+                        f"got {type(o).__name__}")
     return _jsonable(o, f"obstacles[{i}]")
 
 

@@ -15,7 +15,7 @@ from typing import Annotated, Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
-__all__ = ["WireObstacle", "Sphere", "Box", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+__all__ = ["WireObstacle", "Sphere", "Box", "Cylinder", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
 
 
 @runtime_checkable
@@ -37,15 +37,39 @@ class Sphere:
         return {"type": "sphere", "center": [float(c) for c in self.center], "radius": float(self.radius)}
 
 
+def _orientation(d: dict[str, Any], orientation: Sequence[float] | None) -> dict[str, Any]:
+    if orientation is not None:
+        d["orientation"] = [float(v) for v in orientation]
+    return d
+
+
 @dataclass(frozen=True)
 class Box:
-    """An axis-aligned box obstacle: `size` holds the full edge lengths."""
+    """A box obstacle: `size` holds the full edge lengths along its own axes; `orientation`
+    (3-D only) is the unit quaternion [x, y, z, w] (ROS order) of those axes, None: axis-aligned."""
 
     center: Sequence[float]
     size: Sequence[float]
+    orientation: Sequence[float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"type": "box", "center": [float(c) for c in self.center], "size": [float(s) for s in self.size]}
+        return _orientation({"type": "box", "center": [float(c) for c in self.center],
+                             "size": [float(s) for s in self.size]}, self.orientation)
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A solid cylinder obstacle (3-D only) along its own z axis, as ROS's SolidPrimitive
+    CYLINDER: `length` long, centred at `center`; `orientation` [x, y, z, w], None: along z."""
+
+    center: Sequence[float]
+    radius: float
+    length: float
+    orientation: Sequence[float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return _orientation({"type": "cylinder", "center": [float(c) for c in self.center],
+                             "radius": float(self.radius), "length": float(self.length)}, self.orientation)
 
 
 class PlanStatus(str, Enum):
