@@ -1,0 +1,200 @@
+"""Batched damped-least-squares inverse kinematics of the Panda hand (ARCHITECTURE.md §6).
+
+`solve_ik` drives many seeds at once (random ones within the joint limits, plus any given,
+such as the start configuration) towards a `panda_hand` pose: position (3,) in the base frame
+and orientation quaternion [x, y, z, w] (ROS order). Each iteration, per active seed:
+
+- error e = [p* - p; log3(R* R^T)], world-aligned: the position error in metres and the
+  rotation (axis times angle, radians) that takes the hand onto the target orientation;
+- Jacobian J of the hand frame, LOCAL_WORLD_ALIGNED (Pinocchio's `computeJointJacobians` +
+  `getFrameJacobian`; the same as `computeFrameJacobian`), so J dq predicts the change of e;
+- the damped step dq = J^T (J J^T + damping^2 I)^-1 e, its largest joint move capped at
+  `max_step`, then q clamped to the joint limits.
+
+A seed stops once within the tolerance (position metres and orientation radians both). Why
+Pinocchio and not a batched torch version on models/panda_kinematics.py: the 6 x 6 solves are
+batched over seeds in numpy, and the kinematics of one seed cost ~3 us in Pinocchio's C++
+(Jacobians, frame, log3), so 64 seeds x 100 iterations take ~30 ms on the 2-core dev CPU,
+while torch's forward kinematics and solve alone took ~90 ms (small tensors: per-op overhead
+dominates), and converged seeds leave the Pinocchio loop for free.
+
+The converged seeds are re-measured, checked with Coal (`PandaCollisionChecker`: self-collision
+and the world objects), deduplicated (two solutions whose joints all differ by less than
+`duplicate_within` are one) and ranked by Euclidean joint distance from a reference (default:
+the first given seed, else the ready posture). When none survives, the result is empty (the
+service's NO_IK_SOLUTION); nothing raises for an unreachable or blocked target.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from .panda import READY, PandaModel, panda_model
+from .panda_collision import PandaCollisionChecker, WorldObject, world_objects
+from .scenes import Box, Obstacle, Sphere
+
+__all__ = ["IKResult", "solve_ik", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
+
+HAND_FRAME = "panda_hand"
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Solutions of one IK call, best first (K may be 0: no solution).
+
+    solutions:          (K, 7) collision-free, distinct configurations within the tolerance
+    position_errors:    (K,) metres from the target position (Pinocchio's forward kinematics)
+    orientation_errors: (K,) radians, angle of the rotation from the hand to the target
+    distances:          (K,) Euclidean joint distance from the reference (the ranking key)
+    seeds:              seeds tried (random plus given)
+    iterations:         iterations run (the most any seed took)
+    converged:          seeds that reached the tolerance, before the collision check and dedup
+    in_collision:       of those, how many Coal found in collision
+    time_s:             wall time of the call
+    """
+
+    solutions: np.ndarray
+    position_errors: np.ndarray
+    orientation_errors: np.ndarray
+    distances: np.ndarray
+    seeds: int
+    iterations: int
+    converged: int
+    in_collision: int
+    time_s: float
+
+    @property
+    def found(self) -> bool:
+        return len(self.solutions) > 0
+
+
+def _rotation(orientation) -> np.ndarray:
+    x, y, z, w = (float(c) for c in orientation)    # ROS order [x, y, z, w]
+    quaternion = pin.Quaternion(w, x, y, z)
+    if not quaternion.norm() > 1e-9:
+        raise ValueError(f"orientation {orientation} is no rotation")
+    quaternion.normalize()
+    return quaternion.matrix()
+
+
+def hand_poses(q, panda: PandaModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Hand positions (N, 3) and orientations (N, 4) [x, y, z, w] for configurations (N, 7)."""
+    panda = panda or panda_model()
+    model, data = panda.model, panda.model.createData()
+    frame = model.getFrameId(HAND_FRAME)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, panda.dof)
+    positions, orientations = np.empty((len(q), 3)), np.empty((len(q), 4))
+    for i, qi in enumerate(q):
+        pin.forwardKinematics(model, data, qi)
+        placement = pin.updateFramePlacement(model, data, frame)
+        positions[i] = placement.translation
+        orientations[i] = pin.Quaternion(placement.rotation).coeffs()   # Eigen's order: x, y, z, w
+    return positions, orientations
+
+
+def hand_pose(q, panda: PandaModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The hand's position (3,) and orientation (4,) [x, y, z, w] at configuration q (7,)."""
+    positions, orientations = hand_poses(np.asarray(q)[None], panda)
+    return positions[0], orientations[0]
+
+
+def pose_errors(q, position, orientation, panda: PandaModel | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) position errors (m) and (N,) orientation errors (rad) of configurations (N, 7)."""
+    positions, orientations = hand_poses(q, panda)
+    target = _rotation(orientation)
+    angles = np.array([np.linalg.norm(pin.log3(_rotation(o).T @ target)) for o in orientations])
+    return np.linalg.norm(positions - np.asarray(position, dtype=np.float64), axis=1), angles
+
+
+def _checker(obstacles: Sequence[Obstacle | WorldObject], checker: PandaCollisionChecker | None,
+             panda: PandaModel) -> PandaCollisionChecker:
+    if checker is not None:
+        return checker
+    objects = [world_objects([o])[0] if isinstance(o, (Sphere, Box)) else o for o in obstacles]
+    return PandaCollisionChecker(objects, panda=panda)
+
+
+def _dedup(candidates: np.ndarray, within: float) -> np.ndarray:
+    """Indices of candidates (in their order) kept when each one closer than `within` (max joint
+    difference) to an earlier kept one is dropped."""
+    kept: list[int] = []
+    for i, c in enumerate(candidates):
+        if not kept or np.abs(candidates[kept] - c).max(axis=1).min() >= within:
+            kept.append(i)
+    return np.array(kept, dtype=np.int64)
+
+
+def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
+             rng: np.random.Generator | int | None = 0,
+             obstacles: Sequence[Obstacle | WorldObject] = (), checker: PandaCollisionChecker | None = None,
+             position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
+             max_iterations: int = 100, damping: float = 0.05, max_step: float = 0.5,
+             duplicate_within: float = 0.05, reference=None, panda: PandaModel | None = None) -> IKResult:
+    """Collision-free configurations that put the hand at `position` (3,) with `orientation`
+    [x, y, z, w], within `position_tolerance` (m) and `orientation_tolerance` (rad).
+
+    seeds:         (S, 7) given seeds, tried first (clamped to the limits); `random_seeds` more
+                   are drawn uniformly within the joint limits from `rng` (a Generator or a
+                   seed: the same seed gives the same result)
+    obstacles / checker: the world (scene obstacles or world objects, or a built checker);
+                   self-collision is always checked
+    reference:     (7,) the ranking's reference; default the first given seed, else READY
+    """
+    start = time.perf_counter()
+    panda = panda or panda_model()
+    model, data = panda.model, panda.model.createData()
+    frame = model.getFrameId(HAND_FRAME)
+    lower, upper = panda.lower, panda.upper
+    target_p = np.asarray(position, dtype=np.float64).reshape(3)
+    target_r = _rotation(orientation)
+    given = np.zeros((0, panda.dof)) if seeds is None else np.asarray(seeds, dtype=np.float64).reshape(-1, panda.dof)
+    generator = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    q = np.concatenate([np.clip(given, lower, upper),
+                        generator.uniform(lower, upper, size=(random_seeds, panda.dof))])
+    n = len(q)
+    done = np.zeros(n, dtype=bool)
+    damping_sq = damping * damping * np.eye(6)
+    jacobians, errors = np.empty((n, 6, panda.dof)), np.empty((n, 6))
+    iterations = 0
+    for iteration in range(max_iterations + 1):
+        active = np.flatnonzero(~done)
+        if not len(active):
+            break
+        for i in active:
+            pin.computeJointJacobians(model, data, q[i])
+            hand = pin.updateFramePlacement(model, data, frame)
+            errors[i, :3] = target_p - hand.translation
+            errors[i, 3:] = pin.log3(target_r @ hand.rotation.T)
+            jacobians[i] = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+        e = errors[active]
+        done[active] = ((np.linalg.norm(e[:, :3], axis=1) <= position_tolerance)
+                        & (np.linalg.norm(e[:, 3:], axis=1) <= orientation_tolerance))
+        active = active[~done[active]]
+        if iteration == max_iterations or not len(active):
+            break
+        iterations = iteration + 1
+        J = jacobians[active]
+        y = np.linalg.solve(J @ J.transpose(0, 2, 1) + damping_sq, errors[active][..., None])
+        dq = (J.transpose(0, 2, 1) @ y)[..., 0]
+        largest = np.abs(dq).max(axis=1, keepdims=True)
+        dq *= np.minimum(1.0, max_step / np.maximum(largest, 1e-12))
+        q[active] = np.clip(q[active] + dq, lower, upper)
+    candidates = q[done]
+    collides = _checker(obstacles, checker, panda).configurations_in_collision(candidates) if len(candidates) \
+        else np.zeros(0, dtype=bool)
+    free = candidates[~collides]
+    if reference is None:
+        reference = given[0] if len(given) else np.array(READY)
+    distances = np.linalg.norm(free - np.asarray(reference, dtype=np.float64).reshape(1, panda.dof), axis=1)
+    order = np.argsort(distances, kind="stable")
+    keep = order[_dedup(free[order], duplicate_within)] if len(free) else np.zeros(0, dtype=np.int64)
+    solutions = free[keep]
+    position_errors, orientation_errors = pose_errors(solutions, target_p, orientation, panda) if len(solutions) \
+        else (np.zeros(0), np.zeros(0))
+    return IKResult(solutions=solutions, position_errors=position_errors, orientation_errors=orientation_errors,
+                    distances=distances[keep], seeds=n, iterations=iterations, converged=int(done.sum()),
+                    in_collision=int(collides.sum()), time_s=time.perf_counter() - start)
