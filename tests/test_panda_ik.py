@@ -55,7 +55,8 @@ def test_ik_recovers_the_hand_pose_of_random_valid_configurations(checker):
         for solution, p_err, r_err in zip(result.solutions, result.position_errors, result.orientation_errors):
             position_error, orientation_error = errors_to(solution, target)
             assert position_error <= 1e-3 and orientation_error <= 1e-2
-            assert p_err == pytest.approx(position_error, abs=1e-9) and r_err == pytest.approx(orientation_error, abs=1e-7)
+            assert p_err == pytest.approx(position_error, abs=1e-9)
+            assert r_err == pytest.approx(orientation_error, abs=1e-7)
         assert not checker.configurations_in_collision(result.solutions).any()
 
 
