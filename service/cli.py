@@ -133,6 +133,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     out = Path(args.out)
+    if args.latency_only:
+        from flowmp.bench.latency_check import run_latency
+
+        print(run_latency(out, args.queries or 30, args.seed, args.scenes).read_text())
+        return 0
     if not args.tables_only:
         run_benchmark(quick=args.quick, out_dir=out, queries=args.queries, seed=args.seed,
                       scenes=args.scenes, paper_queries=args.paper_queries)
@@ -216,6 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="queries per scene for the paper tables (default 20, --quick 3)")
     p.add_argument("--tables-only", action="store_true", help="only the paper tables (bench/tables.md)")
     p.add_argument("--no-tables", action="store_true", help="only the service benchmark (bench/RESULTS.md)")
+    p.add_argument("--latency-only", action="store_true",
+                   help="only the FlowMP rows' latency and stage table (bench/LATENCY.md; --queries default 30)")
     p.add_argument("--table-parts", nargs="+", default=["main", "lengths", "nfe"], choices=("main", "lengths", "nfe"),
                    help="which parts of the paper tables to run; the others keep the previous run's rows")
     p.set_defaults(func=_cmd_bench)
