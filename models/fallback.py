@@ -29,7 +29,7 @@ from .finish import FinishInputs, Verified, finish, fit_for_horizon
 from .requests import Channels, Source, StageTimings
 from .resolve import ResolvedRequest
 from .sampler import sample_flow
-from .scenes import ObstacleTensors
+from .worlds import guidance_field
 
 __all__ = ["FallbackSettings", "path_channels", "run_fallback"]
 
@@ -86,7 +86,7 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
     repeat = lambda c: c.repeat_interleave(copies, dim=0)
     steps = max(1, round(request.steps * (1.0 - t0)))
     flow = sample_flow(model, request.start, request.goal, channels.q.shape[0] * copies,
-                       ObstacleTensors.from_obstacles(request.obstacles, robot.dof, model.device),
+                       guidance_field(robot, request.obstacles, model.device),
                        robot.collision_radius, request.guidance, steps, request.solver,
                        torch.Generator().manual_seed(seed), refine=Channels(*map(repeat, (channels.q, channels.qd,
                                                                                            channels.qdd))),

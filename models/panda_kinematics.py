@@ -21,7 +21,7 @@ import torch
 from .panda import PandaModel, joint_axis, panda_model
 
 __all__ = ["PandaKinematics", "panda_kinematics", "link_poses", "sphere_centers", "sphere_radii",
-           "read_sphere_file"]
+           "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
 
@@ -173,3 +173,26 @@ def sphere_radii(dtype=torch.float32, device="cpu", kin: PandaKinematics | None 
     """(S,) radii of the collision spheres, in the order of `sphere_centers`."""
     kin = kin or panda_kinematics()
     return kin.radii.to(dtype=dtype, device=device)
+
+
+def sphere_jacobian(q: torch.Tensor, sphere: torch.Tensor, kin: PandaKinematics | None = None
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The centre (B, 3) of one chosen sphere per configuration (`sphere` (B,) indices into
+    `sphere_centers`' order) and its Jacobian (B, 3, 7) for q (B, 7), analytic: turning
+    revolute joint j moves a point c it carries at a_j x (c - o_j) per radian (a_j its world
+    axis, o_j its origin), and joints after the sphere's own do not move it. No autograd graph:
+    the polish and the guidance ask for it at every step."""
+    kin = kin or panda_kinematics()
+    r_joint, t_joint = _joint_poses(kin, q)                            # (B, 8, 3, 3), (B, 8, 3)
+    like = dict(dtype=q.dtype, device=q.device)
+    sphere = sphere.to(q.device)
+    joint = kin.sphere_joint.to(q.device)[sphere]                      # (B,)
+    rows = torch.arange(q.shape[0], device=q.device)
+    local = kin.sphere_local.to(**like)[sphere]
+    center = t_joint[rows, joint] + (r_joint[rows, joint] @ local.unsqueeze(-1)).squeeze(-1)
+    skew = kin.joint_axis_skew.to(**like)[1:]                          # (7, 3, 3): [a]x
+    axis_local = torch.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], dim=-1)        # (7, 3)
+    axis = (r_joint[:, 1:] @ axis_local.unsqueeze(-1)).squeeze(-1)     # (B, 7, 3) world axes
+    moves = torch.cross(axis, center[:, None] - t_joint[:, 1:], dim=-1)  # (B, 7, 3)
+    carried = torch.arange(1, kin.dof + 1, device=q.device)[None] <= joint[:, None]       # (B, 7)
+    return center, (moves * carried[..., None].to(q.dtype)).transpose(1, 2)

@@ -15,7 +15,7 @@ import torch
 from .field.checkpoint import LoadedModel
 from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Channels, GuidanceWeights, Solver
-from .scenes import ObstacleTensors, signed_distance_with_gradient
+from .scenes import ObstacleTensors
 from .splines import smoothing_operators
 
 Field = Callable[[torch.Tensor, float], torch.Tensor]
@@ -154,7 +154,9 @@ class PosteriorField:
             # d/dQn of sum relu(margin - clearance(Q)): minus the signed distance's direction
             # where the hinge is active, times dQ/dQn (half the limits' span per axis)
             q = norm.decode(x1)[0]  # (B, H, d)
-            sdf, direction = signed_distance_with_gradient(q, self.obstacles)
+            # the obstacles' own distance: ObstacleTensors for a point robot, the Panda's sphere
+            # clearance over joint configurations (models.worlds.guidance_field)
+            sdf, direction = self.obstacles.distance_with_gradient(q)
             active = (w.margin - (sdf - self.radius)) > 0
             half = 0.5 * torch.as_tensor(norm.upper - norm.lower, dtype=x1.dtype, device=x1.device)
             g = -direction * active[..., None].to(x1.dtype) * half

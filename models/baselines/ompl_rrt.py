@@ -8,7 +8,11 @@ numpy for one point: OMPL calls the checker once per state, and the torch versio
 ~30 us per call against ~5 us here (a test holds the two to each other). Motions are checked
 by OMPL's discrete motion validator at a resolution of `resolution` x the space's extent
 (0.002 x 2.83 = 5.7 mm in the 2-D unit square: maze walls are 50 mm thick, 70 mm with the
-robot's radius and the margin).
+robot's radius and the margin). The Panda plans in joint space (RealVectorStateSpace(7) within
+its joint limits) with `models.panda_world.PandaStateChecker` (Coal's verdict on one
+configuration, self-collision included, no margin), chosen by `models.worlds.state_checker`;
+its motions are checked every 0.002 x 13.0 rad = 0.026 rad, so a path may still touch between
+checks: the finish's polish and Coal's sub-stepped verdict decide (the fallback, ARCHITECTURE.md §5).
 
 OMPL 2.x notes (Python bindings, nanobind):
 - states come from `si.allocState()` and are indexed like lists; the validity callable must
@@ -30,6 +34,7 @@ import numpy as np
 from ..robots import Robot
 from ..oriented import SolidArrays
 from ..scenes import Obstacle, Scene
+from ..worlds import state_checker
 
 __all__ = ["plan_rrt_connect", "resample_path", "path_length", "StateChecker", "rng_started"]
 
@@ -144,7 +149,7 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
     d = robot.dof
     start = np.asarray(start, dtype=np.float64).reshape(d)
     goal = np.asarray(goal, dtype=np.float64).reshape(d)
-    checker = StateChecker(robot, _obstacles_of(scene_obstacles), margin)
+    checker = state_checker(robot, _obstacles_of(scene_obstacles), margin)  # the Panda's: Coal (models.worlds)
     if not (checker.valid_point(start) and checker.valid_point(goal)):
         return None
 

@@ -1,0 +1,67 @@
+"""A robot's world for each stage of the planner (ARCHITECTURE.md §5, §6, §11): the one place
+that asks which robot it is. Point robots keep their own (obstacles in configuration space:
+`collision.CollisionChecker`, `distance_grid.clearance_field`, `scenes.ObstacleTensors`,
+`baselines.ompl_rrt.StateChecker`); the Panda gets the same interfaces over joint
+configurations (`models.panda_world`), built on first use so that Pinocchio loads only for it.
+
+- `collision_checker`: `check(q)` -> CollisionReport, `points_in_collision(points)`;
+- `polish_field`: `count`, `distance`, `distance_with_gradient` (the polish and the smoothing);
+- `guidance_field`: the same interface on the model's device (the sampler's guidance);
+- `state_checker`: OMPL's validity of one state (the fallback's RRT-Connect).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .collision import CollisionChecker
+from .distance_grid import clearance_field
+from .robots import Robot
+from .scenes import Obstacle, ObstacleTensors
+
+__all__ = ["collision_checker", "polish_field", "guidance_field", "state_checker"]
+
+
+def _arm(robot: Robot) -> None:
+    if robot.name != "panda":
+        raise NotImplementedError(f"no collision model for robot {robot.name!r}")
+
+
+def collision_checker(robot: Robot, obstacles: Sequence[Obstacle]):
+    """The exact checker of a request (Coal): CollisionChecker, or the Panda's PandaChecker."""
+    if robot.is_point:
+        return CollisionChecker(robot, obstacles)
+    _arm(robot)
+    from .panda_world import PandaChecker
+    return PandaChecker(robot, obstacles)
+
+
+def polish_field(robot: Robot, scene_obstacles: Sequence[Obstacle], request_obstacles: Sequence[Obstacle]):
+    """What the polish and the smoothing measure clearance with (CPU, float32)."""
+    if robot.is_point:
+        return clearance_field(tuple(scene_obstacles), tuple(request_obstacles), robot.dof,
+                               tuple(robot.lower), tuple(robot.upper))
+    _arm(robot)
+    from .panda_world import PandaClearance
+    return PandaClearance(tuple(scene_obstacles) + tuple(request_obstacles))
+
+
+def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | torch.device = "cpu"):
+    """What the sampler's collision guidance measures, on the model's device."""
+    if robot.is_point:
+        return ObstacleTensors.from_obstacles(obstacles, robot.dof, device)
+    _arm(robot)
+    from .panda_world import PandaClearance
+    return PandaClearance(obstacles, device)
+
+
+def state_checker(robot: Robot, obstacles: Sequence[Obstacle], margin: float):
+    """OMPL's state validity: within the limits and clear (point robots: by `margin` beyond the
+    radius, analytic; the Panda: free by Coal's verdict, no margin)."""
+    if robot.is_point:
+        from .baselines.ompl_rrt import StateChecker
+        return StateChecker(robot, obstacles, margin)
+    _arm(robot)
+    from .panda_world import PandaStateChecker
+    return PandaStateChecker(robot, obstacles, margin)

@@ -1,0 +1,117 @@
+"""The Panda's world for the planner's stages (models.panda_world, models.worlds; ARCHITECTURE.md
+§5, §6): the covering spheres' clearance and its joint gradient against autograd, the checker's
+report against the exact one, OMPL's state validity against Coal, the polish moving an arm off
+an obstacle, and the point robots keeping their own world."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from flowmp.models.baselines.ompl_rrt import StateChecker
+from flowmp.models.collision import CollisionChecker
+from flowmp.models.distance_grid import ClearanceField
+from flowmp.models.fallback import path_channels
+from flowmp.models.finish import fit_for_horizon
+from flowmp.models.panda_collision import PandaCollisionChecker, world_objects
+from flowmp.models.panda_kinematics import panda_kinematics, sphere_centers, sphere_jacobian
+from flowmp.models.panda_world import PandaChecker, PandaClearance, PandaStateChecker
+from flowmp.models.polish import PolishConfig, polish
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import Box, ObstacleTensors, Sphere, signed_distance
+from flowmp.models.worlds import collision_checker, guidance_field, polish_field, state_checker
+
+PANDA = get_robot("panda")
+READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+OBSTACLES = (Box((0.5, -0.3, 0.35), (0.2, 0.1, 0.5)), Sphere((0.35, 0.25, 0.5), 0.08),
+             Box((-0.4, 0.4, 0.5), (0.15, 0.15, 0.3), (0.0, 0.0, 0.3826834, 0.9238795)))
+
+
+def random_configurations(n: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(PANDA.lower, PANDA.upper, size=(n, 7))
+
+
+def test_sphere_jacobian_is_autograds():
+    q = torch.as_tensor(random_configurations(6), dtype=torch.float64)
+    chosen = torch.tensor([0, 5, 20, 40, 60, 74])
+    center, jacobian = sphere_jacobian(q, chosen)
+    torch.testing.assert_close(center, sphere_centers(q)[torch.arange(6), chosen])
+    for b in range(6):
+        reference = torch.autograd.functional.jacobian(lambda x: sphere_centers(x[None])[0, chosen[b]], q[b])
+        torch.testing.assert_close(jacobian[b], reference, atol=1e-10, rtol=0)
+
+
+def test_clearance_and_its_gradient_are_the_nearest_spheres():
+    field = PandaClearance(OBSTACLES, dtype=torch.float64)
+    q = torch.as_tensor(random_configurations(40, seed=1).reshape(4, 10, 7), dtype=torch.float64)
+    clearance, gradient = field.distance_with_gradient(q)
+    assert clearance.shape == (4, 10) and gradient.shape == (4, 10, 7)
+    tensors = ObstacleTensors.from_obstacles(OBSTACLES, 3, dtype=torch.float64)
+    radii = panda_kinematics().radii
+
+    def direct(x):
+        return (signed_distance(sphere_centers(x.reshape(-1, 7)), tensors) - radii).amin(dim=-1)
+
+    torch.testing.assert_close(clearance.reshape(-1), direct(q))
+    torch.testing.assert_close(field.distance(q), clearance)
+    flat = q.reshape(-1, 7).clone().requires_grad_(True)
+    direct(flat).sum().backward()
+    torch.testing.assert_close(gradient.reshape(-1, 7), flat.grad, atol=1e-9, rtol=1e-6)
+    assert PandaClearance(()).count == 0 and field.count == 3
+
+
+def test_checker_reports_coal_and_the_spheres_clearance():
+    checker = PandaChecker(PANDA, OBSTACLES)
+    exact = PandaCollisionChecker(world_objects(OBSTACLES))
+    q = np.stack([np.linspace(READY, goal, 24) for goal in random_configurations(5, seed=2)])
+    report, reference = checker.check(q), exact.check(q)
+    np.testing.assert_array_equal(report.collision_free, reference.collision_free)
+    np.testing.assert_array_equal(report.first_collision, reference.first_collision)
+    spheres = PandaClearance(OBSTACLES, dtype=torch.float64).distance(torch.as_tensor(q)).numpy().min(axis=1)
+    np.testing.assert_allclose(report.min_clearance, spheres)
+    points = random_configurations(30, seed=3)
+    np.testing.assert_array_equal(checker.points_in_collision(points), exact.configurations_in_collision(points))
+    assert np.all(np.isinf(PandaChecker(PANDA, ()).check(q).min_clearance))
+
+
+def test_state_checker_is_coal_within_the_limits():
+    validity = PandaStateChecker(PANDA, OBSTACLES)
+    exact = PandaCollisionChecker(world_objects(OBSTACLES))
+    points = random_configurations(40, seed=4)
+    assert [validity.valid_point(p) for p in points] == list(~exact.configurations_in_collision(points))
+    outside = READY.copy()
+    outside[3] = PANDA.upper[3] + 0.01
+    assert validity.valid_point(READY) and not validity.valid_point(outside)
+    assert not validity.valid_point(np.full(7, np.nan))
+
+
+def test_worlds_keep_the_point_robots_own():
+    robot = get_robot("point_mass_2d")
+    obstacles = (Sphere((0.0, 0.0), 0.2),)
+    assert type(collision_checker(robot, obstacles)) is CollisionChecker
+    assert type(polish_field(robot, obstacles, ())) is ClearanceField
+    assert type(guidance_field(robot, obstacles)) is ObstacleTensors
+    assert type(state_checker(robot, obstacles, 0.005)) is StateChecker
+    assert type(collision_checker(PANDA, OBSTACLES)) is PandaChecker
+    assert type(polish_field(PANDA, OBSTACLES[:1], OBSTACLES[1:])) is PandaClearance
+    assert polish_field(PANDA, OBSTACLES[:1], OBSTACLES[1:]).count == 3
+    assert type(guidance_field(PANDA, OBSTACLES)) is PandaClearance
+    assert type(state_checker(PANDA, OBSTACLES, 0.005)) is PandaStateChecker
+
+
+def test_polish_moves_the_arm_off_an_obstacle():
+    """A straight joint-space motion whose hand sweeps through a sphere: the polish, reading the
+    spheres' clearance over configurations, pulls it clear; the ends stay exact."""
+    goal = np.array([1.2, -0.3, 0.0, -2.0, 0.0, 1.8, 0.785])
+    wall = (Sphere((0.25, 0.25, 0.55), 0.07),)
+    field = PandaClearance(wall)
+    fit = fit_for_horizon(64)
+    line = path_channels([np.stack([READY, goal])], 64)  # rest to rest along the line
+    control = fit.fit(line.q, line.qd, line.qdd).float()
+    before = field.distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, control), control)).min()
+    lower, upper = (torch.as_tensor(v, dtype=torch.float32) for v in (PANDA.lower, PANDA.upper))
+    polished = polish(control, fit, field, 0.0, lower, upper, PolishConfig(iterations=60))
+    after = field.distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, polished), polished)).min()
+    assert before < 0 and after > before + 0.02
+    torch.testing.assert_close(polished[:, :3], control[:, :3], rtol=0, atol=0)
+    torch.testing.assert_close(polished[:, -3:], control[:, -3:], rtol=0, atol=0)
