@@ -1,18 +1,18 @@
-"""The planner pipeline, no HTTP: ResolvedRequest -> check endpoints -> sample the field ->
-finish (fit -> polish -> time -> verify -> rank, models.finish) -> fallback when too few are
-valid (models.fallback) -> PlanResult. The request is validated once, before it gets here
-(models.resolve): `plan_resolved` runs the pipeline on a ResolvedRequest, `plan(model,
-request)` resolves and then plans (for in-process callers)."""
+"""The planner pipeline, no HTTP: ResolvedRequest -> check endpoints (a pose goal: its inverse
+kinematics) -> sample the field -> finish (fit -> polish -> time -> verify -> rank,
+models.finish) -> fallback when too few are valid (models.fallback) -> PlanResult. The request
+is validated once, before it gets here (models.resolve): `plan_resolved` runs the pipeline on a
+ResolvedRequest, `plan(model, request)` resolves and then plans (for in-process callers).
+What differs between robots (the checker, the clearance the polish and the guidance read) comes
+from models.worlds."""
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 
 import numpy as np
 import torch
 
-from .collision import CollisionChecker
-from .distance_grid import clearance_field
 from .fallback import run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
@@ -21,19 +21,23 @@ from .requests import FallbackMode, ModelInfo, PlanRequest, PlanResult, PlanStat
 from .resolve import ResolvedRequest, resolve_request
 from .robots import Robot
 from .sampler import sample_flow
-from .scenes import ObstacleTensors
+from .worlds import collision_checker, guidance_field, polish_field
+
+# A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7)
+IK_GOALS = 3
 
 
-def endpoint_status(robot: Robot, checker: CollisionChecker, start: np.ndarray, goal: np.ndarray) -> PlanStatus | None:
-    """Start/goal out of limits or in collision, answered before any sampling."""
+def endpoint_status(robot: Robot, checker, start: np.ndarray, goal: np.ndarray | None) -> PlanStatus | None:
+    """Start/goal out of limits or in collision, answered before any sampling. goal None: the
+    start alone (a pose goal's configurations come from IK, within the limits and free)."""
     if not robot.within_limits(start):
         return PlanStatus.START_OUT_OF_LIMITS
-    if not robot.within_limits(goal):
+    if goal is not None and not robot.within_limits(goal):
         return PlanStatus.GOAL_OUT_OF_LIMITS
-    hits = checker.points_in_collision(np.stack([start, goal]))
+    hits = checker.points_in_collision(np.stack([start] if goal is None else [start, goal]))
     if hits[0]:
         return PlanStatus.START_IN_COLLISION
-    if hits[1]:
+    if goal is not None and hits[1]:
         return PlanStatus.GOAL_IN_COLLISION
     return None
 
@@ -49,46 +53,90 @@ def model_info(model: LoadedModel) -> ModelInfo:
     return ModelInfo(model.id, model.robot, model.scene, model.sha256)
 
 
-def finish_inputs(request: ResolvedRequest, checker: CollisionChecker) -> FinishInputs:
+def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
     """The finish's inputs for a request: the same for the field's samples and the fallback's."""
     split = request.scene_obstacles
-    field = clearance_field(request.obstacles[:split], request.obstacles[split:], request.robot.dof,
-                            tuple(request.robot.lower), tuple(request.robot.upper))
+    field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
                         request.duration, ranking=request.ranking)
 
 
+def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
+    """A pose goal's configurations (K, 7), best first, at most IK_GOALS: models.panda_ik seeded
+    from the request's seed, the start a given seed (and the ranking's reference), collision-free
+    by the request's own checker."""
+    from .panda_ik import solve_ik  # Pinocchio: only for a pose goal
+
+    pose = request.goal_pose
+    result = solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=request.seed,
+                      checker=checker.exact, position_tolerance=pose.position_tolerance,
+                      orientation_tolerance=pose.orientation_tolerance)
+    return result.solutions[:IK_GOALS]
+
+
+def _shares(total: int, parts: int) -> list[int]:
+    """`total` trajectories split as evenly as possible between at most `parts` goals (the first first)."""
+    parts = min(parts, total)
+    return [total // parts + (i < total % parts) for i in range(parts)]
+
+
+def _added(a: StageTimings, b: StageTimings) -> StageTimings:
+    return StageTimings(**{f.name: getattr(a, f.name) + getattr(b, f.name) for f in fields(StageTimings)})
+
+
+def _late(request: ResolvedRequest) -> bool:
+    return request.deadline is not None and time.perf_counter() > request.deadline
+
+
 def plan_resolved(request: ResolvedRequest) -> PlanResult:
     """Run the pipeline on a resolved request (models.resolve); nothing is validated again."""
     started = time.perf_counter()
-    model, robot, start, goal = request.model, request.robot, request.start, request.goal
-    checker = CollisionChecker(robot, request.obstacles)
-    status = endpoint_status(robot, checker, start, goal)
+    model, robot, start = request.model, request.robot, request.start
+    checker = collision_checker(robot, request.obstacles)
+    status = endpoint_status(robot, checker, start, request.goal)
     if status is not None:
         return _empty_result(status, model, started)
+    stages = StageTimings()
+    if request.goal_pose is None:
+        goals = request.goal[None]
+    else:
+        t_ik = time.perf_counter()
+        goals = ik_goals(request, checker)
+        stages = StageTimings(ik=(time.perf_counter() - t_ik) * 1e3)
+        if not len(goals):
+            return _empty_result(PlanStatus.NO_IK_SOLUTION, model, started, stages)
+        if _late(request):
+            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
 
     generator = torch.Generator().manual_seed(request.seed)
-    t_sampling = time.perf_counter()
-    channels = sample_flow(model, start, goal, request.num_trajectories,
-                           ObstacleTensors.from_obstacles(request.obstacles, robot.dof, model.device),
-                           robot.collision_radius, request.guidance, request.steps, request.solver, generator).channels
-    sampled = StageTimings(sampling=(time.perf_counter() - t_sampling) * 1e3)
-    if request.deadline is not None and time.perf_counter() > request.deadline:
-        return _empty_result(PlanStatus.TIMED_OUT, model, started, sampled)
-    inputs = finish_inputs(request, checker)
-    verified, finished = finish(channels, inputs)
-    stages = replace(finished, sampling=sampled.sampling)
-    if request.deadline is not None and time.perf_counter() > request.deadline:
-        return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
+    inputs, batches = None, []
+    # one share of the batch per goal; each goal is its share's endpoint (and the verifier's)
+    for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
+        t_sampling = time.perf_counter()
+        channels = sample_flow(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
+                               robot.collision_radius, request.guidance, request.steps, request.solver,
+                               generator).channels
+        stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
+        if _late(request):
+            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
+        inputs = finish_inputs(replace(request, goal=goal), checker) if inputs is None else replace(inputs, goal=goal)
+        verified, finished = finish(channels, inputs)
+        batches.append(verified)
+        stages = _added(stages, replace(finished, total=0.0))
+        if _late(request):
+            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
+    verified = batches[0] if len(batches) == 1 else Verified.merged(batches)
     num_valid = sum(t.valid for t in verified.trajectories)
     if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid:
-        # too few from the field: sampling-based paths through the same finish (models.fallback)
-        outcome = run_fallback(request, inputs, needed=request.min_valid - num_valid)
+        # too few from the field: sampling-based paths through the same finish (models.fallback),
+        # towards the first goal (a pose goal's best IK solution)
+        first = replace(request, goal=goals[0])
+        outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid)
         verified = Verified.merged((verified, *outcome.verified))
         num_valid = sum(t.valid for t in verified.trajectories)
         stages = replace(stages, fallback=outcome.timing.fallback)
-        if request.deadline is not None and time.perf_counter() > request.deadline:
+        if _late(request):
             return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     returned, best = select_returned(verified, request.return_mode)
     timing = replace(stages, total=(time.perf_counter() - started) * 1e3)

@@ -20,6 +20,7 @@ class PlanStatus(str, Enum):
     START_OUT_OF_LIMITS = "START_OUT_OF_LIMITS"
     GOAL_OUT_OF_LIMITS = "GOAL_OUT_OF_LIMITS"
     TIMED_OUT = "TIMED_OUT"
+    NO_IK_SOLUTION = "NO_IK_SOLUTION"  # a pose goal that no collision-free configuration reaches
 
 
 class Solver(str, Enum):
@@ -101,10 +102,23 @@ class RankingWeights:
 
 
 @dataclass(frozen=True)
+class GoalPose:
+    """A goal for the Panda's hand (`panda_hand`) instead of a configuration: position (3,) in the
+    base frame, orientation [x, y, z, w] (ROS order), reached within the tolerances (m, rad)."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+    position_tolerance: float = 1e-3
+    orientation_tolerance: float = 1e-2
+
+
+@dataclass(frozen=True)
 class PlanRequest:
+    """`goal` (a configuration) or `goal_pose` (the Panda's hand pose): exactly one of them."""
+
     robot: str
     start: tuple[float, ...]
-    goal: tuple[float, ...]
+    goal: tuple[float, ...] | None = None
     scene: str | None = None
     model: str | None = None
     obstacles: tuple[Obstacle, ...] = ()
@@ -122,6 +136,7 @@ class PlanRequest:
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
     ranking: RankingWeights = field(default_factory=RankingWeights)
+    goal_pose: GoalPose | None = None
 
 
 @dataclass(frozen=True)
@@ -190,8 +205,9 @@ class StageTimings:
     polish and sanitise; smoothing: the jerk-minimising pass after the polish; verification:
     timing, Coal, Ruckig and ranking, of which `timing` (retiming along the path and the time
     scaling), `collision` (Coal) and `limits` (Ruckig); fallback: the whole fallback stage
-    (RRT-Connect, its field redraws and their finish; 0 when it did not run); total: the wall
-    time of the whole request (at least the sum: it also holds checks and set-up)."""
+    (RRT-Connect, its field redraws and their finish; 0 when it did not run); ik: the inverse
+    kinematics of a pose goal (0 for a configuration goal); total: the wall time of the whole
+    request (at least the sum: it also holds checks and set-up)."""
 
     sampling: float = 0.0
     polish: float = 0.0
@@ -202,6 +218,7 @@ class StageTimings:
     timing: float = 0.0
     collision: float = 0.0
     limits: float = 0.0
+    ik: float = 0.0
 
 
 @dataclass(frozen=True)

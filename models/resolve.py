@@ -16,7 +16,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .field.checkpoint import LoadedModel
-from .requests import FallbackMode, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode, Solver
+from .oriented import unit_quaternion
+from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode,
+                       Solver)
 from .robots import Robot, get_robot
 from .scenes import Obstacle, load_scene
 
@@ -41,13 +43,14 @@ class DynamicLimits:
 class ResolvedRequest:
     """A plan request checked against its robot, scene and model, every default filled in.
 
-    start, goal: (dof,) float64, finite. obstacles: the scene's, then the request's, each with
-    `workspace_dim(robot)` coordinates. deadline: on the time.perf_counter() clock, or None."""
+    start, goal: (dof,) float64, finite; goal is None for a pose goal (`goal_pose`, the Panda's
+    hand: the planner solves its inverse kinematics). obstacles: the scene's, then the request's,
+    each with `workspace_dim(robot)` coordinates. deadline: on the time.perf_counter() clock, or None."""
 
     model: LoadedModel
     robot: Robot
     start: np.ndarray
-    goal: np.ndarray
+    goal: np.ndarray | None
     obstacles: tuple[Obstacle, ...]
     num_trajectories: int
     length: int
@@ -64,6 +67,7 @@ class ResolvedRequest:
     fallback: FallbackMode = FallbackMode.AUTO
     ranking: RankingWeights = RankingWeights()
     scene_obstacles: int = 0  # the first this many of `obstacles` are the scene's (fixed per scene)
+    goal_pose: GoalPose | None = None
 
 
 def workspace_dim(robot: Robot) -> int:
@@ -102,6 +106,40 @@ def _configuration(values, name: str, robot: Robot) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise PlanInputError(name, "values must be finite")
     return array
+
+
+POSE_ROBOTS = ("panda",)  # robots whose hand a goal_pose places (models.panda_ik)
+
+
+def _goal_pose(pose: GoalPose, robot: Robot) -> GoalPose:
+    if robot.name not in POSE_ROBOTS:
+        raise PlanInputError("goal_pose", f"pose goals are for the panda's hand (panda_hand), not robot {robot.name}; "
+                                          "give goal, a configuration")
+    position = np.asarray(pose.position, dtype=float)
+    if position.shape != (3,) or not np.all(np.isfinite(position)):
+        raise PlanInputError("goal_pose.position", f"needs 3 finite values, got {list(pose.position)}")
+    try:
+        orientation = unit_quaternion(pose.orientation)
+    except ValueError as exc:
+        raise PlanInputError("goal_pose.orientation", str(exc)) from None
+    for name in ("position_tolerance", "orientation_tolerance"):
+        value = getattr(pose, name)
+        if not (np.isfinite(value) and value > 0):
+            raise PlanInputError(f"goal_pose.tolerance.{name.split('_')[0]}",
+                                 f"must be a finite number > 0, got {value}")
+    return GoalPose(tuple(position.tolist()), orientation, float(pose.position_tolerance),
+                    float(pose.orientation_tolerance))
+
+
+def _goal(request: PlanRequest, robot: Robot) -> tuple[np.ndarray | None, GoalPose | None]:
+    """Exactly one of a goal configuration and a pose goal."""
+    if request.goal is not None and request.goal_pose is not None:
+        raise PlanInputError("goal_pose", "give either goal (a configuration) or goal_pose, not both")
+    if request.goal_pose is not None:
+        return None, _goal_pose(request.goal_pose, robot)
+    if request.goal is None:
+        raise PlanInputError("goal", "a goal configuration is required (or goal_pose, for the panda's hand)")
+    return _configuration(request.goal, "goal", robot), None
 
 
 def _obstacles(request: PlanRequest, robot: Robot) -> tuple[tuple[Obstacle, ...], int]:
@@ -147,7 +185,7 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
     if model.robot != robot.name:
         raise PlanInputError("model", f"model {model.id!r} is for robot {model.robot!r}, not {robot.name!r}")
     start = _configuration(request.start, "start", robot)
-    goal = _configuration(request.goal, "goal", robot)
+    goal, goal_pose = _goal(request, robot)
     obstacles, scene_obstacles = _obstacles(request, robot)
     limits = resolve_limits(robot, request.limits)
     recommended = model.card.recommended
@@ -164,4 +202,4 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         # resolved when the request arrives, so time spent queued counts against it too
         deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
         min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking,
-        scene_obstacles=scene_obstacles)
+        scene_obstacles=scene_obstacles, goal_pose=goal_pose)

@@ -2,7 +2,8 @@
 
 `tiny_checkpoints` holds one random TemporalUNet (dof 2, base_channels 8) for point_mass_2d in
 simple2d, saved with the project's own save_checkpoint, so /plan is cheap but walks the whole
-pipeline (sampling, fit, polish, Coal, Ruckig). `server` serves it; `shipped_server` serves
+pipeline (sampling, fit, polish, Coal, Ruckig); `write_tiny_panda_checkpoint` writes a 7-DOF one
+for the Panda. `server` serves it; `shipped_server` serves
 models/checkpoints (tests using it skip while no card is shipped). httpx.ASGITransport would
 not run the lifespan, so these are real servers in a background thread.
 """
@@ -67,6 +68,27 @@ def write_tiny_checkpoint(directory: Path, model_id: str = TINY_MODEL_ID, seed: 
     card = tiny_card(network.config, model_id, scene="simple2d",
                      normalisation=Normalisation(lower=-ones, upper=ones.copy(), velocity_scale=ones.copy(),
                                                  acceleration_scale=ones * 5),
+                     recommended=Recommendation(solver=Solver.EULER, steps=4, polish_iterations=30,
+                                                guidance=GuidanceWeights(collision=1.0),
+                                                chosen_by="a test checkpoint"))
+    return save_checkpoint(directory, network, card)
+
+
+TINY_PANDA_ID = "tiny_panda"
+
+
+def write_tiny_panda_checkpoint(directory: Path, model_id: str = TINY_PANDA_ID, seed: int = 0) -> Path:
+    """A random 7-DOF network for the Panda (no scene: the robot's only card), normalised to its
+    joint limits: the whole Panda pipeline runs on it, whatever it samples."""
+    from flowmp.models.robots import get_robot
+
+    panda = get_robot("panda")
+    torch.manual_seed(seed)
+    network = TemporalUNet(NetworkConfig(dof=panda.dof, base_channels=8, channel_mults=(1, 2)))
+    ones = np.ones(panda.dof)
+    card = tiny_card(network.config, model_id, robot="panda", scene=None,
+                     normalisation=Normalisation(lower=panda.lower.copy(), upper=panda.upper.copy(),
+                                                 velocity_scale=ones.copy(), acceleration_scale=ones * 5),
                      recommended=Recommendation(solver=Solver.EULER, steps=4, polish_iterations=30,
                                                 guidance=GuidanceWeights(collision=1.0),
                                                 chosen_by="a test checkpoint"))

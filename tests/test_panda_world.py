@@ -1,7 +1,7 @@
 """The Panda's world for the planner's stages (models.panda_world, models.worlds; ARCHITECTURE.md
 §5, §6): the covering spheres' clearance and its joint gradient against autograd, the checker's
 report against the exact one, OMPL's state validity against Coal, the polish moving an arm off
-an obstacle, and the point robots keeping their own world."""
+an obstacle, the point robots keeping their own world, and pose goals resolved and answered."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,14 +12,20 @@ from flowmp.models.baselines.ompl_rrt import StateChecker
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.distance_grid import ClearanceField
 from flowmp.models.fallback import path_channels
+from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.finish import fit_for_horizon
 from flowmp.models.panda_collision import PandaCollisionChecker, world_objects
 from flowmp.models.panda_kinematics import panda_kinematics, sphere_centers, sphere_jacobian
 from flowmp.models.panda_world import PandaChecker, PandaClearance, PandaStateChecker
+from flowmp.models.planner import _shares, plan
 from flowmp.models.polish import PolishConfig, polish
+from flowmp.models.requests import GoalPose, PlanRequest, PlanStatus
+from flowmp.models.resolve import PlanInputError, resolve_request
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, ObstacleTensors, Sphere, signed_distance
 from flowmp.models.worlds import collision_checker, guidance_field, polish_field, state_checker
+
+from .conftest import write_tiny_checkpoint, write_tiny_panda_checkpoint
 
 PANDA = get_robot("panda")
 READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
@@ -115,3 +121,40 @@ def test_polish_moves_the_arm_off_an_obstacle():
     assert before < 0 and after > before + 0.02
     torch.testing.assert_close(polished[:, :3], control[:, :3], rtol=0, atol=0)
     torch.testing.assert_close(polished[:, -3:], control[:, -3:], rtol=0, atol=0)
+
+
+def test_shares_split_the_batch_between_the_goals():
+    assert _shares(25, 3) == [9, 8, 8] and _shares(2, 3) == [1, 1] and _shares(7, 1) == [7]
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("panda_world")
+    return load_checkpoint(write_tiny_checkpoint(directory)), load_checkpoint(write_tiny_panda_checkpoint(directory))
+
+
+POSE = GoalPose((0.4, 0.1, 0.5), (1.0, 0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("robot, change, field", [
+    ("point_mass_2d", {"goal": None, "goal_pose": POSE}, "goal_pose"),
+    ("panda", {"goal_pose": POSE}, "goal_pose"),
+    ("panda", {"goal": None}, "goal"),
+    ("panda", {"goal": None, "goal_pose": GoalPose((0.4, 0.1), (1.0, 0.0, 0.0, 0.0))}, "goal_pose.position"),
+    ("panda", {"goal": None, "goal_pose": GoalPose((0.4, 0.1, 0.5), (1.0, 0.0, 0.0, 0.5))}, "goal_pose.orientation"),
+    ("panda", {"goal": None, "goal_pose": GoalPose((0.4, 0.1, 0.5), (1.0, 0.0, 0.0, 0.0), 0.0)},
+     "goal_pose.tolerance.position"),
+])
+def test_pose_goals_are_resolved_for_the_panda_only(models, robot, change, field):
+    point, panda = models
+    model, start, goal = (point, (0.0, 0.0), (0.5, 0.5)) if robot != "panda" else (panda, tuple(READY), tuple(READY))
+    with pytest.raises(PlanInputError) as info:
+        resolve_request(PlanRequest(**{"robot": robot, "start": start, "goal": goal, **change}), model)
+    assert info.value.field == field
+
+
+def test_an_unreachable_pose_answers_no_ik_solution(models):
+    result = plan(models[1], PlanRequest(robot="panda", start=tuple(READY), goal_pose=GoalPose(
+        (1.5, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0)), obstacles=OBSTACLES, seed=0))
+    assert result.status is PlanStatus.NO_IK_SOLUTION and result.trajectories == () and result.num_sampled == 0
+    assert result.timing_ms.ik > 0 and result.timing_ms.sampling == 0
