@@ -13,11 +13,12 @@ import math
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import InitErrorDetails
 
 from flowmp.models.card import ModelCard, card_to_json
-from flowmp.models.requests import (FallbackMode, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus, RankingWeights, ReturnMode, Solver,
-                                    StageTimings, TrajectoryResult)
+from flowmp.models.requests import (FallbackMode, GoalPose, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus,
+                                    RankingWeights, ReturnMode, Solver, StageTimings, TrajectoryResult)
 from flowmp.models.oriented import Cylinder, unit_quaternion
 from flowmp.models.scenes import Box, Obstacle, Sphere
 
@@ -117,6 +118,21 @@ class RankingIn(_Wire):
     jerk: NonNegative = 0.02
 
 
+class ToleranceIn(_Wire):
+    """How near the hand must come to a goal pose: metres, and radians of rotation."""
+
+    position: Annotated[float, Field(allow_inf_nan=False, gt=0, le=1.0)] = 1e-3
+    orientation: Annotated[float, Field(allow_inf_nan=False, gt=0, le=math.pi)] = 1e-2
+
+
+class GoalPoseIn(_Wire):
+    """A goal for the Panda's hand (`panda_hand`) in the base frame, instead of `goal`."""
+
+    position: Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+    orientation: Quaternion
+    tolerance: ToleranceIn = ToleranceIn()
+
+
 class PlanRequestIn(_Wire):
     """Body of POST /plan (ARCHITECTURE.md §7)."""
 
@@ -125,9 +141,12 @@ class PlanRequestIn(_Wire):
         "obstacles": [{"type": "sphere", "center": [0.0, 0.0], "radius": 0.1}],
         "num_trajectories": 8, "seed": 0}]})
 
-    robot: Annotated[str, Field(min_length=1, max_length=64, description="a registered robot: point_mass_2d | point_mass_3d")]
+    robot: Annotated[str, Field(min_length=1, max_length=64,
+                                description="a registered robot: point_mass_2d | point_mass_3d | panda")]
     start: Configuration
-    goal: Configuration
+    goal: Configuration | None = Field(None, description="the goal configuration; required unless goal_pose is given")
+    goal_pose: GoalPoseIn | None = Field(None, description="the panda's hand pose instead of goal (the planner solves "
+                                                           "its inverse kinematics)")
     scene: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(
         None, description="a named scene: selects that scene's model and adds its obstacles")
     model: Annotated[str, Field(min_length=1, max_length=128)] | None = Field(
@@ -154,6 +173,30 @@ class PlanRequestIn(_Wire):
                             "when the field gives fewer than min_valid valid trajectories and the deadline allows; "
                             "never: the field alone")
     ranking: RankingIn = RankingIn()
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _one_goal(cls, data: Any, handler) -> "PlanRequestIn":
+        """Exactly one of goal and goal_pose: a missing goal is reported with the other field errors."""
+        both = neither = False
+        if isinstance(data, dict):
+            given = [data.get(k) is not None for k in ("goal", "goal_pose")]
+            both, neither = all(given), not any(given)
+        extra = ([InitErrorDetails(type="missing", loc=("goal",), input=data)] if neither else
+                 [InitErrorDetails(type="value_error", loc=("goal_pose",), input=data.get("goal_pose"),
+                                   ctx={"error": "give either goal (a configuration) or goal_pose, not both"})]
+                 if both else [])
+        try:
+            body = handler(data)
+        except ValidationError as exc:
+            if not extra:
+                raise
+            found = [InitErrorDetails(type=e["type"], loc=e["loc"], input=e.get("input"), ctx=e.get("ctx", {}))
+                     for e in exc.errors()]
+            raise ValidationError.from_exception_data(cls.__name__, found + extra) from None
+        if extra:
+            raise ValidationError.from_exception_data(cls.__name__, extra)
+        return body
 
 
 # --- response ----------------------------------------------------------------------------
@@ -212,15 +255,23 @@ class TimingOut(_Out):
     limits: float = Field(0.0, description="of verification: the Ruckig limit check")
     fallback: float = Field(0.0, description="the fallback stage (RRT-Connect, field redraws and their finish); "
                                              "0 when it did not run")
+    ik: float = Field(0.0, description="the inverse kinematics of a goal_pose; 0 for a goal configuration")
     total: float = Field(description="the whole request in the planner, set-up and checks included")
 
 
 PlanStatusOut = Literal["SUCCESS", "NO_VALID_TRAJECTORY", "START_IN_COLLISION", "GOAL_IN_COLLISION",
-                        "START_OUT_OF_LIMITS", "GOAL_OUT_OF_LIMITS", "TIMED_OUT"]
+                        "START_OUT_OF_LIMITS", "GOAL_OUT_OF_LIMITS", "TIMED_OUT", "NO_IK_SOLUTION"]
+# Each status as moveit_msgs/MoveItErrorCodes says it (the answer's error_code)
+MOVEIT_ERROR_CODES = {"SUCCESS": 1, "NO_VALID_TRAJECTORY": -1, "TIMED_OUT": -6, "START_IN_COLLISION": -10,
+                      "GOAL_IN_COLLISION": -12, "START_OUT_OF_LIMITS": -26, "GOAL_OUT_OF_LIMITS": -27,
+                      "NO_IK_SOLUTION": -31}
 
 
 class PlanResponse(_Out):
     status: PlanStatusOut
+    error_code: int = Field(description="the status as a moveit_msgs/MoveItErrorCodes value: SUCCESS 1, PLANNING_FAILED "
+                                        "-1, TIMED_OUT -6, START_STATE_IN_COLLISION -10, GOAL_IN_COLLISION -12, "
+                                        "START_STATE_INVALID -26, GOAL_STATE_INVALID -27, NO_IK_SOLUTION -31")
     best: int | None = Field(description="index into trajectories of the best valid one")
     trajectories: list[TrajectoryOut]
     num_sampled: int
@@ -287,12 +338,19 @@ def _tuple_or_none(values: list[float] | None) -> tuple[float, ...] | None:
     return None if values is None else tuple(values)
 
 
+def _goal_pose(pose: GoalPoseIn | None) -> GoalPose | None:
+    if pose is None:
+        return None
+    return GoalPose(tuple(pose.position), tuple(pose.orientation), pose.tolerance.position, pose.tolerance.orientation)
+
+
 def to_plan_request(body: PlanRequestIn) -> PlanRequest:
     g, lim = body.guidance, body.limits
     return PlanRequest(
         robot=body.robot,
         start=tuple(body.start),
-        goal=tuple(body.goal),
+        goal=_tuple_or_none(body.goal),
+        goal_pose=_goal_pose(body.goal_pose),
         scene=body.scene,
         model=body.model,
         obstacles=tuple(_obstacle(o) for o in body.obstacles),
@@ -353,12 +411,13 @@ def model_card_out(card: ModelCard) -> ModelCardOut:
 def timing_out(timing: StageTimings) -> TimingOut:
     return TimingOut(sampling=timing.sampling, polish=timing.polish, smoothing=timing.smoothing,
                      verification=timing.verification, timing=timing.timing, collision=timing.collision,
-                     limits=timing.limits, fallback=timing.fallback, total=timing.total)
+                     limits=timing.limits, fallback=timing.fallback, ik=timing.ik, total=timing.total)
 
 
 def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
     return PlanResponse(
         status=result.status.value,
+        error_code=MOVEIT_ERROR_CODES[result.status.value],
         best=result.best,
         trajectories=[_trajectory(t) for t in result.trajectories],
         num_sampled=result.num_sampled,

@@ -81,8 +81,8 @@ def test_docs_and_openapi(http):
     spec = http.get("/openapi.json").json()
     assert {"/plan", "/health", "/models", "/metrics"} <= set(spec["paths"])
     props = spec["components"]["schemas"]["PlanRequestIn"]["properties"]
-    assert {"robot", "start", "goal", "scene", "model", "obstacles", "num_trajectories", "length", "steps", "solver",
-            "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s",
+    assert {"robot", "start", "goal", "goal_pose", "scene", "model", "obstacles", "num_trajectories", "length", "steps",
+            "solver", "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s",
             "min_valid", "fallback", "ranking"} == set(props)
 
 
@@ -129,7 +129,8 @@ def test_request_obstacles_are_avoided_too(base_url):
 def test_timing_reports_each_stage_once(http):
     timing = post(http, {**BODY, "polish_iterations": 20}).json()["timing_ms"]
     assert set(timing) == {"sampling", "polish", "smoothing", "verification", "timing", "collision", "limits",
-                           "fallback", "total"}
+                           "fallback", "ik", "total"}
+    assert timing["ik"] == 0  # a goal configuration: no inverse kinematics
     assert timing["sampling"] > 0 and timing["polish"] > 0 and timing["verification"] > 0
     assert timing["sampling"] + timing["polish"] + timing["smoothing"] + timing["verification"] <= timing["total"]
     # the parts of verification are inside it
@@ -202,6 +203,8 @@ def test_endpoint_problems_answered_before_sampling(http, change, status):
     answer = response.json()
     assert answer["status"] == status and answer["trajectories"] == [] and answer["best"] is None
     assert answer["num_sampled"] == 0
+    assert answer["error_code"] == {"START_IN_COLLISION": -10, "GOAL_IN_COLLISION": -12, "START_OUT_OF_LIMITS": -26,
+                                    "GOAL_OUT_OF_LIMITS": -27}[status]  # moveit_msgs/MoveItErrorCodes
 
 
 def test_timeout_answers_timed_out(http):

@@ -14,7 +14,7 @@ from fastapi import Depends, Request
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.planner import plan, plan_resolved
 from flowmp.models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
-from flowmp.models.requests import PlanRequest, PlanResult
+from flowmp.models.requests import FallbackMode, PlanRequest, PlanResult
 from flowmp.models.resolve import ResolvedRequest
 from flowmp.models.robots import get_robot
 
@@ -120,14 +120,15 @@ class ServiceState:
 
 
 def warm_up(model: LoadedModel) -> None:
-    """One small plan without obstacles: first-call costs (kernels, caches) are paid here."""
+    """One small plan without obstacles, the field alone: first-call costs (kernels, caches) are
+    paid here (the fallback's RRT-Connect runs in children: nothing of it stays warm)."""
     robot = get_robot(model.robot)
     span = robot.upper - robot.lower
     start = tuple(float(x) for x in robot.lower + 0.25 * span)
     goal = tuple(float(x) for x in robot.upper - 0.25 * span)
     started = time.perf_counter()
     plan(model, PlanRequest(robot=model.robot, model=model.id, start=start, goal=goal, num_trajectories=2,
-                            length=int(model.horizon), polish_iterations=2, seed=0))
+                            length=int(model.horizon), polish_iterations=2, seed=0, fallback=FallbackMode.NEVER))
     log.info("warmed up %s in %.0f ms", model.id, (time.perf_counter() - started) * 1e3)
 
 
