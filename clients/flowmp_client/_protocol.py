@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from .errors import (APIError, FlowMPTimeout, NotFoundError, PayloadTooLargeError, ProtocolError, RejectedError,
                      ServerError, ServiceUnavailableError, TransportError)
-from .records import Health, ModelCard, PlanResult, WireObstacle
+from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
 TIMEOUT_MARGIN_S = 5.0  # the HTTP timeout of a plan with timeout_s waits this much longer than the service
@@ -49,8 +49,17 @@ def _obstacle(o: Any, i: int) -> dict[str, Any]:
     return _jsonable(o, f"obstacles[{i}]")
 
 
-def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float],
-                    obstacles: Sequence[Any] | None = None, scene: str | None = None, model: str | None = None,
+def _goal_pose(pose: Any) -> dict[str, Any]:
+    if isinstance(pose, GoalPose):
+        pose = pose.to_dict()
+    if not isinstance(pose, Mapping):
+        raise TypeError(f"goal_pose: expected a GoalPose or a dict, got {type(pose).__name__}")
+    return _jsonable(pose, "goal_pose")
+
+
+def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float] | None = None,
+                    goal_pose: GoalPose | Mapping[str, Any] | None = None, obstacles: Sequence[Any] | None = None,
+                    scene: str | None = None, model: str | None = None,
                     num_trajectories: int | None = None, length: int | None = None, steps: int | None = None,
                     solver: str | None = None, guidance: Mapping[str, float] | None = None,
                     limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
@@ -58,13 +67,19 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
                     return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
                     fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> dict[str, Any]:
     """The POST /plan body (ARCHITECTURE.md §7). Options left None are omitted: the service's (or the
-    model card's) defaults apply. `return_mode` and `return_` both name the wire's "return"."""
+    model card's) defaults apply. `return_mode` and `return_` both name the wire's "return".
+    `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its dict), one of them.
+    Arrays (start, goal, obstacles, goal_pose) may be numpy."""
     if return_ is not None and return_mode is not None and return_ != return_mode:
         raise ValueError(f"return_={return_!r} and return_mode={return_mode!r} disagree")
     mode = return_mode if return_mode is not None else return_
     if mode is not None and getattr(mode, "value", mode) not in RETURN_MODES:
         raise ValueError(f"return mode must be one of {RETURN_MODES}, got {mode!r}")
-    body: dict[str, Any] = {"robot": robot, "start": _jsonable(start, "start"), "goal": _jsonable(goal, "goal")}
+    body: dict[str, Any] = {"robot": robot, "start": _jsonable(start, "start")}
+    if goal is not None:  # the service answers a request with neither, or both, with its 422
+        body["goal"] = _jsonable(goal, "goal")
+    if goal_pose is not None:
+        body["goal_pose"] = _goal_pose(goal_pose)
     options = {"scene": scene, "model": model, "num_trajectories": num_trajectories, "length": length,
                "steps": steps, "solver": getattr(solver, "value", solver), "guidance": guidance, "limits": limits,
                "polish_iterations": polish_iterations, "duration": duration, "seed": seed,

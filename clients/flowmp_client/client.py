@@ -11,7 +11,7 @@ import httpx
 from . import __version__
 from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, plan_timeout,
                         transport_errors)
-from .records import Health, ModelCard, PlanResult, WireObstacle
+from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
 
 __all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL"]
 
@@ -43,7 +43,8 @@ class FlowMPClient:
     def base_url(self) -> str:
         return str(self._http.base_url)
 
-    def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float], obstacles: Obstacles | None = None,
+    def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float] | None = None,
+             goal_pose: GoalPose | Mapping[str, Any] | None = None, obstacles: Obstacles | None = None,
              scene: str | None = None, model: str | None = None, num_trajectories: int | None = None,
              length: int | None = None, steps: int | None = None, solver: str | None = None,
              guidance: Mapping[str, float] | None = None, limits: Mapping[str, Any] | None = None,
@@ -51,13 +52,14 @@ class FlowMPClient:
              return_mode: str | None = None, return_: str | None = None,
              timeout_s: float | None = None, min_valid: int | None = None,
              fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
-        """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
-        body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
-                               num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
-                               guidance=guidance, limits=limits, polish_iterations=polish_iterations,
-                               duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback,
-                               ranking=ranking)
+        """POST /plan to `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its
+        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
+        body = build_plan_body(robot=robot, start=start, goal=goal, goal_pose=goal_pose, obstacles=obstacles,
+                               scene=scene, model=model, num_trajectories=num_trajectories, length=length,
+                               steps=steps, solver=solver, guidance=guidance, limits=limits,
+                               polish_iterations=polish_iterations, duration=duration, seed=seed,
+                               return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
+                               fallback=fallback, ranking=ranking)
         with transport_errors():
             response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
@@ -97,21 +99,23 @@ class AsyncFlowMPClient:
     def base_url(self) -> str:
         return str(self._http.base_url)
 
-    async def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float],
-                   obstacles: Obstacles | None = None, scene: str | None = None, model: str | None = None,
+    async def plan(self, *, robot: str, start: Sequence[float], goal: Sequence[float] | None = None,
+                   goal_pose: GoalPose | Mapping[str, Any] | None = None, obstacles: Obstacles | None = None,
+                   scene: str | None = None, model: str | None = None,
                    num_trajectories: int | None = None, length: int | None = None, steps: int | None = None,
                    solver: str | None = None, guidance: Mapping[str, float] | None = None,
                    limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                    duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
                    return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
                    fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
-        """POST /plan. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
-        body = build_plan_body(robot=robot, start=start, goal=goal, obstacles=obstacles, scene=scene, model=model,
-                               num_trajectories=num_trajectories, length=length, steps=steps, solver=solver,
-                               guidance=guidance, limits=limits, polish_iterations=polish_iterations,
-                               duration=duration, seed=seed, return_mode=return_mode, return_=return_,
-                               timeout_s=timeout_s, min_valid=min_valid, fallback=fallback,
-                               ranking=ranking)
+        """POST /plan to `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its
+        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
+        body = build_plan_body(robot=robot, start=start, goal=goal, goal_pose=goal_pose, obstacles=obstacles,
+                               scene=scene, model=model, num_trajectories=num_trajectories, length=length,
+                               steps=steps, solver=solver, guidance=guidance, limits=limits,
+                               polish_iterations=polish_iterations, duration=duration, seed=seed,
+                               return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
+                               fallback=fallback, ranking=ranking)
         with transport_errors():
             response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)

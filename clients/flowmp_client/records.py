@@ -15,7 +15,8 @@ from typing import Annotated, Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
-__all__ = ["WireObstacle", "Sphere", "Box", "Cylinder", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard"]
+__all__ = ["WireObstacle", "Sphere", "Box", "Cylinder", "GoalPose", "PlanStatus", "Rejection", "Trajectory", "ModelInfo",
+           "Timing", "PlanResult", "Health", "ModelCard"]
 
 
 @runtime_checkable
@@ -72,6 +73,23 @@ class Cylinder:
                              "radius": float(self.radius), "length": float(self.length)}, self.orientation)
 
 
+@dataclass(frozen=True)
+class GoalPose:
+    """A goal for the Panda's hand (`panda_hand`) instead of a goal configuration: `position`
+    (3,) in the base frame, `orientation` a unit quaternion [x, y, z, w] (ROS order), reached
+    within `tolerance_position` metres and `tolerance_orientation` radians."""
+
+    position: Sequence[float]
+    orientation: Sequence[float]
+    tolerance_position: float = 1e-3
+    tolerance_orientation: float = 1e-2
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"position": [float(v) for v in self.position], "orientation": [float(v) for v in self.orientation],
+                "tolerance": {"position": float(self.tolerance_position),
+                              "orientation": float(self.tolerance_orientation)}}
+
+
 class PlanStatus(str, Enum):
     SUCCESS = "SUCCESS"
     NO_VALID_TRAJECTORY = "NO_VALID_TRAJECTORY"
@@ -80,6 +98,7 @@ class PlanStatus(str, Enum):
     START_OUT_OF_LIMITS = "START_OUT_OF_LIMITS"
     GOAL_OUT_OF_LIMITS = "GOAL_OUT_OF_LIMITS"
     TIMED_OUT = "TIMED_OUT"
+    NO_IK_SOLUTION = "NO_IK_SOLUTION"  # no collision-free configuration reaches the goal pose
 
 
 class Rejection(str, Enum):
@@ -169,6 +188,7 @@ class Timing(_Record):
     timing: float | None = None
     collision: float | None = None
     limits: float | None = None
+    ik: float | None = None  # the inverse kinematics of a goal pose (0 for a goal configuration)
 
 
 class PlanResult(_Record):
@@ -176,6 +196,7 @@ class PlanResult(_Record):
     `best_index` is the wire's `best`, `best` the trajectory it points at."""
 
     status: PlanStatus
+    error_code: int | None = None  # the status as a moveit_msgs/MoveItErrorCodes value (None: older servers)
     best_index: int | None = Field(alias="best")
     trajectories: list[Trajectory]
     num_sampled: int
