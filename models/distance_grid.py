@@ -7,6 +7,7 @@ obstacles stay analytic on top. Only these two heuristic stages read the grid: g
 collision prefilter and the verdict (Coal) keep the exact distance."""
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -14,9 +15,9 @@ import torch
 
 from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_with_gradient
 
-__all__ = ["DistanceGrid", "ClearanceField", "clearance_field"]
+__all__ = ["DistanceGrid", "ClearanceField", "clearance_field", "prepare_scene_field"]
 
-GRID_RESOLUTION = 512   # nodes per axis: 4 mm cells over a 2 m workspace
+GRID_RESOLUTION = 512   # nodes per axis: ~4.9 mm cells over the padded 2.5 m
 GRID_MIN_OBSTACLES = 8  # fewer: the analytic distance is as fast as the grid
 GRID_PAD = 0.25         # the grid reaches this far beyond the workspace bounds
 
@@ -88,9 +89,24 @@ class ClearanceField:
         return torch.minimum(sdf, signed_distance(points, self.rest)) if self.rest.count else sdf
 
 
+_BUILD_LOCK = threading.Lock()  # concurrent first requests of a scene build its grid once
+
+
 @lru_cache(maxsize=16)
-def _scene_grid(obstacles: tuple[Obstacle, ...], lower: tuple[float, float], upper: tuple[float, float]) -> DistanceGrid:
+def _cached_grid(obstacles: tuple[Obstacle, ...], lower: tuple[float, float], upper: tuple[float, float]) -> DistanceGrid:
     return DistanceGrid.build(ObstacleTensors.from_obstacles(obstacles, 2), lower, upper)
+
+
+def _scene_grid(obstacles: tuple[Obstacle, ...], lower: tuple[float, float], upper: tuple[float, float]) -> DistanceGrid:
+    with _BUILD_LOCK:
+        return _cached_grid(obstacles, lower, upper)
+
+
+def prepare_scene_field(scene_obstacles: tuple[Obstacle, ...], dim: int, lower: tuple[float, ...],
+                        upper: tuple[float, ...]) -> None:
+    """Build (and keep) a scene's grid ahead of its first request: the service's warm-up calls
+    this for each model's scene, so no request pays the ~0.3-1.7 s of a build."""
+    clearance_field(scene_obstacles, (), dim, lower, upper)
 
 
 def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tuple[Obstacle, ...], dim: int,
@@ -101,3 +117,4 @@ def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tu
         return ClearanceField(_scene_grid(tuple(scene_obstacles), tuple(map(float, lower)), tuple(map(float, upper))),
                               ObstacleTensors.from_obstacles(request_obstacles, dim))
     return ClearanceField(None, ObstacleTensors.from_obstacles(tuple(scene_obstacles) + tuple(request_obstacles), dim))
+

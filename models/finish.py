@@ -18,7 +18,7 @@ from .metrics import normalised_jerk, path_length
 from .requests import Channels, RankingWeights, ReturnMode, Source, StageTimings, TrajectoryResult
 from .resolve import DynamicLimits
 from .retime import RetimeConfig, retime_controls
-from .smooth import SmoothConfig, smooth_controls
+from .smooth import ClearanceGuard, SmoothConfig, smooth_controls
 from .robots import Robot
 from .scenes import ObstacleTensors
 from .splines import QuinticFit, minimum_duration
@@ -210,8 +210,11 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     t_retime = time.perf_counter()
     # retimed along the path within the limits (models.retime); the original polygon is a
     # candidate, so no motion gets longer
+    # a refit moves the path by millimetres: it must keep the clearance the smoothing kept
+    guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep)
+    required = guard.requirement(control) if inputs.retime.enabled else None
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
-                              inputs.retime)
+                              inputs.retime, acceptable=lambda c: guard.keeps(c, required))
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
     t1 = time.perf_counter()
     verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source,

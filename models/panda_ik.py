@@ -35,6 +35,7 @@ import pinocchio as pin
 
 from .panda import READY, PandaModel, panda_model
 from .panda_collision import PandaCollisionChecker, WorldObject, world_objects
+from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
 __all__ = ["IKResult", "solve_ik", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
@@ -114,7 +115,7 @@ def _checker(obstacles: Sequence[Obstacle | WorldObject], checker: PandaCollisio
              panda: PandaModel) -> PandaCollisionChecker:
     if checker is not None:
         return checker
-    objects = [world_objects([o])[0] if isinstance(o, (Sphere, Box)) else o for o in obstacles]
+    objects = [world_objects([o])[0] if isinstance(o, (Sphere, Box, Cylinder)) else o for o in obstacles]
     return PandaCollisionChecker(objects, panda=panda)
 
 

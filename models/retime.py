@@ -261,11 +261,12 @@ def _spread(values: np.ndarray, radius: int) -> np.ndarray:
     return out
 
 
-def retime_controls(fit: QuinticFit, control: torch.Tensor, limits, duration_of, config: RetimeConfig = RetimeConfig()
-) -> torch.Tensor:
+def retime_controls(fit: QuinticFit, control: torch.Tensor, limits, duration_of, config: RetimeConfig = RetimeConfig(),
+                    acceptable=None) -> torch.Tensor:
     """Per trajectory, the candidate polygon (the original among them) whose certified
     duration `duration_of(polygons) -> (N,)` is shortest. `limits`: the finish's
-    DynamicLimits."""
+    DynamicLimits. `acceptable(candidates (C, N, n, d)) -> (C, N) bool` rules refits out
+    (the finish's: no closer to the obstacles than the curve they replace, models.smooth)."""
     control = control.double()
     if not config.enabled:
         return control
@@ -283,6 +284,8 @@ def retime_controls(fit: QuinticFit, control: torch.Tensor, limits, duration_of,
     stacked = torch.stack(options)                                            # (C, N, n, d)
     durations = duration_of(stacked.flatten(0, 1)).reshape(stacked.shape[:2])  # one batched call
     finite = torch.isfinite(stacked).all(dim=(2, 3))
+    if acceptable is not None:
+        finite[1:] &= acceptable(stacked[1:])
     durations = torch.where(finite, durations, torch.full_like(durations, float("inf")))
     choice = durations.argmin(dim=0)
     chosen = stacked[choice, torch.arange(control.shape[0])]

@@ -29,7 +29,7 @@ from .splines import QuinticFit, basis_matrix
 
 FIXED = 3
 
-__all__ = ["SmoothConfig", "smooth_controls"]
+__all__ = ["ClearanceGuard", "ClearanceRequirement", "SmoothConfig", "smooth_controls"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,53 @@ def _support(knots: tuple[float, ...], n_ctrl: int, dense: int) -> np.ndarray:
     return (basis_matrix(knots, dense, 0)[:, FIXED:n_ctrl - FIXED] > 1e-9).T
 
 
+@dataclass(frozen=True)
+class ClearanceRequirement:
+    """What a replacement curve must keep: the worst clearance (N,), capped at `keep`, and
+    whether the replaced curve stayed inside the position limits (N,)."""
+
+    worst: torch.Tensor
+    inside: torch.Tensor
+
+
+@dataclass(frozen=True)
+class ClearanceGuard:
+    """The clearance of control polygons' curves on a dense grid, and the rule a replacement
+    (smoothed here, retimed in models.retime) must pass: no closer to the obstacles than the
+    curve it replaces or `keep`, whichever is less, and inside the limits where it was."""
+
+    fit: QuinticFit
+    obstacles: ObstacleTensors | ClearanceField
+    radius: float
+    lower: torch.Tensor
+    upper: torch.Tensor
+    keep: float = 0.01
+    dense: int = 128
+
+    def measure(self, polygons: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clearance per dense point (N, dense) and whether each curve is inside the limits (N,)."""
+        points = torch.einsum("lc,ncd->nld", self.fit.basis(self.dense, 0, polygons.double()), polygons.double())
+        if not self.obstacles.count:
+            gap = torch.full(points.shape[:2], float("inf"), dtype=torch.float64)
+        else:
+            gap = self.obstacles.distance(points.float()).double() - self.radius
+        inside = ((points >= self.lower.double()) & (points <= self.upper.double())).all(dim=(1, 2))
+        return gap, inside
+
+    def requirement(self, polygons: torch.Tensor) -> ClearanceRequirement:
+        gap, inside = self.measure(polygons)
+        return ClearanceRequirement(torch.clamp(gap.amin(dim=1), max=self.keep), inside)
+
+    def keeps(self, candidates: torch.Tensor, required: ClearanceRequirement) -> torch.Tensor:
+        """(..., N, n_ctrl, d) candidates for the N curves of `required` -> (..., N) bool."""
+        batch = candidates.shape[:-2]
+        flat = candidates.reshape(-1, *candidates.shape[-2:])
+        gap, inside = self.measure(flat)
+        repeat = flat.shape[0] // required.worst.shape[0]
+        ok = (gap.amin(dim=1) >= required.worst.repeat(repeat)) & (inside | ~required.inside.repeat(repeat))
+        return ok.reshape(batch)
+
+
 def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
                     lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig()) -> torch.Tensor:
     """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring."""
@@ -67,24 +114,12 @@ def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleT
         return control
     dtype = control.dtype
     c = control.double()
-    b0 = fit.basis(config.dense, 0, c)
-    lo, hi = lower.to(torch.float64), upper.to(torch.float64)
-
-    def clearance(polygons: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per dense point (N, dense) and worst (N,), -inf outside the position limits."""
-        points = torch.einsum("lc,ncd->nld", b0, polygons)
-        if not obstacles.count:
-            gap = torch.full(points.shape[:2], float("inf"), dtype=torch.float64)
-        else:
-            gap = obstacles.distance(points.float()).double() - radius
-        gap = torch.where(((points >= lo) & (points <= hi)).all(dim=2), gap, torch.full_like(gap, -float("inf")))
-        return gap, gap.amin(dim=1)
-
+    guard = ClearanceGuard(fit, obstacles, radius, lower, upper, config.keep, config.dense)
     gram, coupling, unit = (torch.as_tensor(m, dtype=torch.float64) if isinstance(m, np.ndarray) else m
                             for m in _jerk_operators(fit.knots, fit.n_ctrl, config.dense))
     support = torch.as_tensor(_support(fit.knots, fit.n_ctrl, config.dense))
-    gap, worst = clearance(c)
-    required = torch.clamp(worst, max=config.keep)
+    gap, _ = guard.measure(c)
+    required = guard.requirement(c)
     # a control point whose curve section runs close to an obstacle is held near its polished
     # place; one with room is free to straighten the curve
     local = torch.where(support[None], gap[:, None, :], torch.full_like(gap[:, None, :], float("inf"))).amin(dim=2)
@@ -100,7 +135,7 @@ def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleT
         system = gram[None] + weight[:, :, None] * eye[None]
         candidate = c.clone()
         candidate[:, FIXED:-FIXED] = torch.linalg.solve(system, weight[:, :, None] * free + rhs_fixed)
-        ok = ~settled & (clearance(candidate)[1] >= required)
+        ok = ~settled & guard.keeps(candidate, required)
         chosen[ok] = candidate[ok]
         settled |= ok
         if bool(settled.all()):

@@ -161,7 +161,12 @@ def test_planning_scene_becomes_obstacles():
          "primitive_poses": [{"position": {"x": 0.1, "y": 0.2, "z": 0.3}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}],
          "operation": 0},
         {"id": "crate", "header": {"frame_id": "world"}, "operation": 1}]}})
-    assert obstacles_from_planning_scene(json.loads(text)) == [Box([0.1, 0.2, 0.3], [0.1, 0.2, 0.3], None)]
+    assert obstacles_from_planning_scene(json.loads(text)) == []  # added, then removed
+    kept = json.loads(text)
+    kept["world"]["collision_objects"][1]["id"] = "another"
+    assert obstacles_from_planning_scene(kept) == [Box([0.1, 0.2, 0.3], [0.1, 0.2, 0.3], None)]
+    kept["world"]["collision_objects"][1]["id"] = ""  # an empty id removes everything so far
+    assert obstacles_from_planning_scene(kept) == []
     assert obstacles_from_planning_scene({}) == [] and obstacles_from_planning_scene({"world": {}}) == []
 
 

@@ -15,7 +15,7 @@ def test_grid_follows_the_exact_distance():
     points = torch.rand(4000, 2, generator=torch.Generator().manual_seed(0)) * 2.2 - 1.1
     exact, exact_grad = signed_distance_with_gradient(points, ObstacleTensors.from_obstacles(scene.obstacles, 2))
     sdf, grad = field.distance_with_gradient(points)
-    assert (sdf - exact).abs().max() < 3e-3  # 4 mm cells, bilinear
+    assert (sdf - exact).abs().max() < 3e-3  # ~4.9 mm cells, bilinear
     near = exact.abs() < 0.05  # where the polish acts, the direction is the exact one
     cos = torch.nn.functional.cosine_similarity(grad[near], exact_grad[near])
     assert near.sum() > 100 and cos.median() > 0.99

@@ -122,3 +122,13 @@ def test_ik_is_deterministic_for_a_seed(checker):
     again = solve_ik(position, orientation, rng=np.random.default_rng(4), checker=checker)
     assert first.found and np.array_equal(first.solutions, again.solutions)
     assert np.array_equal(first.position_errors, again.position_errors) and first.iterations == again.iterations
+
+
+def test_cylinders_among_the_obstacles_are_checked_not_fatal():
+    from flowmp.models.oriented import Cylinder
+    from flowmp.models.panda_ik import solve_ik
+
+    far = Cylinder((0.0, -0.8, 0.5), 0.05, 0.3, None)  # nowhere near the target
+    position, orientation = np.array([0.45, 0.0, 0.4]), np.array([1.0, 0.0, 0.0, 0.0])
+    result = solve_ik(position, orientation, obstacles=[far], rng=0)
+    assert len(result.solutions) > 0

@@ -103,18 +103,20 @@ def _primitive(primitive: Mapping, pose, object_id: str) -> WireObstacle:
 def obstacles_from_planning_scene(scene: Mapping, accepted_frames: Collection[str] = PLANNING_FRAMES) -> list[WireObstacle]:
     """The world objects of a MoveIt PlanningScene dict as obstacles for `plan(obstacles=...)`.
 
-    REMOVE operations are skipped; ADD, APPEND and a missing operation add the object's
-    primitives. ValueError, naming the object's id, for what cannot be sent as it is: a frame
+    The objects are read in order, as MoveIt applies them: ADD, APPEND and a missing operation
+    add the object's primitives; REMOVE drops what earlier entries added under its id (an
+    empty id: everything so far). ValueError, naming the object's id, for what cannot be sent as it is: a frame
     outside `accepted_frames` (the planning frame: no transforms are looked up), a CONE or other
     unsupported primitive, meshes or planes, a MOVE (it needs the object's earlier pose), a
     primitive without its pose, or malformed dimensions or quaternions.
     """
     world = scene.get("world") or {}
-    obstacles: list[WireObstacle] = []
+    placed_by: list[tuple[str, WireObstacle]] = []  # (object id, obstacle), in order
     for i, obj in enumerate(world.get("collision_objects") or ()):
         object_id = str(obj.get("id", f"collision_objects[{i}]"))
         operation = _name(obj.get("operation", 0), _OPERATIONS, "operation", object_id)
         if operation == "REMOVE":
+            placed_by = [(owner, o) for owner, o in placed_by if str(obj.get("id", "")) and owner != object_id]
             continue
         if operation == "MOVE":
             raise ValueError(f"collision object {object_id!r}: MOVE needs the object's earlier pose; "
@@ -135,5 +137,5 @@ def obstacles_from_planning_scene(scene: Mapping, accepted_frames: Collection[st
         outer = _pose(obj["pose"], object_id) if obj.get("pose") is not None else None
         for primitive, pose in zip(primitives, poses):
             placed = _pose(pose, object_id)
-            obstacles.append(_primitive(primitive, _compose(outer, placed) if outer else placed, object_id))
-    return obstacles
+            placed_by.append((object_id, _primitive(primitive, _compose(outer, placed) if outer else placed, object_id)))
+    return [o for _, o in placed_by]

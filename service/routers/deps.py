@@ -11,12 +11,14 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from flowmp.models.distance_grid import prepare_scene_field
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.planner import plan, plan_resolved
 from flowmp.models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
 from flowmp.models.requests import FallbackMode, PlanRequest, PlanResult
 from flowmp.models.resolve import ResolvedRequest
 from flowmp.models.robots import get_robot
+from flowmp.models.scenes import load_scene
 
 from ..settings import Settings
 from .metrics import Metrics
@@ -129,6 +131,10 @@ def warm_up(model: LoadedModel) -> None:
     started = time.perf_counter()
     plan(model, PlanRequest(robot=model.robot, model=model.id, start=start, goal=goal, num_trajectories=2,
                             length=int(model.horizon), polish_iterations=2, seed=0, fallback=FallbackMode.NEVER))
+    if model.scene not in (None, "random"):
+        # a dense scene's distance grid (models.distance_grid) is built here, not in a first request
+        scene = load_scene(model.scene)
+        prepare_scene_field(tuple(scene.obstacles), robot.dof, tuple(robot.lower), tuple(robot.upper))
     log.info("warmed up %s in %.0f ms", model.id, (time.perf_counter() - started) * 1e3)
 
 
