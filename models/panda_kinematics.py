@@ -20,7 +20,7 @@ import torch
 
 from .panda import PandaModel, joint_axis, panda_model
 
-__all__ = ["PandaKinematics", "panda_kinematics", "link_poses", "sphere_centers", "sphere_radii",
+__all__ = ["PandaKinematics", "panda_kinematics", "joint_poses", "link_poses", "sphere_centers", "sphere_radii",
            "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
@@ -145,6 +145,13 @@ def _joint_poses(kin: PandaKinematics, q: torch.Tensor) -> tuple[torch.Tensor, t
         rotations.append(r_parent @ placement_r[j] @ motion)
         translations.append(t_parent + r_parent @ placement_t[j])
     return torch.stack(rotations, dim=1), torch.stack(translations, dim=1)
+
+
+def joint_poses(q: torch.Tensor, kin: PandaKinematics | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """World poses of the base (index 0) and every joint frame for q (B, 7): rotations
+    (B, 8, 3, 3), translations (B, 8, 3), in q's dtype and device, differentiable in q. A
+    sphere's centre is its joint's pose applied to `kin.sphere_local` (`sphere_joint` says which)."""
+    return _joint_poses(kin or panda_kinematics(), q)
 
 
 def link_poses(q: torch.Tensor, kin: PandaKinematics | None = None) -> tuple[torch.Tensor, torch.Tensor]:
