@@ -24,10 +24,17 @@ calling process already has (then RRT-seeded contexts are not reproducible).
 Nothing crosses a process boundary as a pickle: the RRT child sends its path as `np.save`
 bytes, a generation worker its ContextResult as `np.savez` bytes (`ContextResult.to_bytes`).
 
+The Panda (robot "panda") runs the same steps in joint space (d = 7): each context is one seeded
+`sample_panda_scene` instance whose picking query is (start, goal); the cost measures the arm's
+covering spheres against the obstacles and the floor; RRT-Connect plans in joint space with Coal
+as its state validity (`models.worlds.state_checker`); Coal checks every kept trajectory at
+sub-steps of 1 cm (`experts/panda.py`).
+
 One job per module:
     dataset.py     ExpertSet (the dataset record, .npz save/load, resampling), summary
-    config.py      ExpertConfig, per-scene defaults
+    config.py      ExpertConfig, per-robot and per-scene defaults
     cost.py        the capped signed-distance field and the via-point cost of a population
+    panda.py       the Panda's contexts, covering-sphere clearance field and exact check
     solver.py      one context: draw it, CMA-ES restarts, RRT seeds (baselines.ompl_forked), noisy copies
     generation.py  generate_dataset: the forked worker pool, thread limits, metadata
 """

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-__all__ = ["ExpertConfig", "SCENE_DEFAULTS", "default_config"]
+__all__ = ["ExpertConfig", "SCENE_DEFAULTS", "ROBOT_DEFAULTS", "default_config"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,28 @@ SCENE_DEFAULTS: dict[str, dict] = {
 }
 
 
-def default_config(scene_name: str, **overrides) -> ExpertConfig:
-    return replace(ExpertConfig(), **{**SCENE_DEFAULTS.get(scene_name, {}), **overrides})
+# An arm plans in joint space (rad) while its clearances stay in metres (ARCHITECTURE.md §2).
+ROBOT_DEFAULTS: dict[str, dict] = {
+    "panda": dict(
+        n_via=6,                   # 42 CMA-ES dimensions; picking motions need few bends in joint space
+        dense=64,                  # configurations per curve in the cost (each: 70 spheres)
+        limit_margin=0.02,         # rad
+        w_smooth=2e-3,             # |Q''|^2 grows with the square of a joint-space motion of 3-5 rad
+        bend=(0.05, 0.35),         # x the joint-space distance (rad)
+        sigma0=0.3,                # rad
+        max_generations=150,
+        rrt_time=2.0,
+        rrt_resolution=0.001,      # x the joint space's extent (13 rad): 0.013 rad, <= 2.5 cm of any point
+        rrt_sigma0=0.05,           # rad
+        distinct=0.25,             # rad, max pointwise
+        noise_max=0.03,            # rad
+        noise_fraction=1.0,        # rad per metre of clearance margin (1 rad moves the arm's points ~1-2 m)
+    ),
+}
+
+
+def default_config(scene_name: str, robot: str | None = None, **overrides) -> ExpertConfig:
+    """The robot's defaults, then the scene's, then `overrides`."""
+    return replace(ExpertConfig(), **{**ROBOT_DEFAULTS.get(robot or "", {}), **SCENE_DEFAULTS.get(scene_name, {}),
+                                      **overrides})
 

@@ -3,7 +3,7 @@ the collision / limit / clearance hinges, length and smoothness of the dense cur
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -13,7 +13,7 @@ from ..scenes import Obstacle
 from ..splines import via_point_operators
 from .config import ExpertConfig
 
-__all__ = ["CappedField", "ViaPointProblem"]
+__all__ = ["CappedField", "ViaPointProblem", "hinge_level"]
 
 
 class CappedField:
@@ -93,17 +93,27 @@ class CappedField:
         return out.clamp_(max=self.cap)
 
 
+def hinge_level(robot: Robot, cfg: ExpertConfig) -> float:
+    """The distance below which the cost's hinges act: a field needs to be exact below it only."""
+    return float(robot.collision_radius + max(cfg.hinge_margin, cfg.hard_margin))
+
+
 class ViaPointProblem:
-    """One context: via-points x (P, n_via * d) -> cost (P,), and curves for checks."""
+    """One context: via-points x (P, n_via * d) -> cost (P,), and curves for checks.
+
+    field: configurations (M, d) -> distance (M,), exact below `hinge_level` (larger values may
+    be capped). None: the point robot's CappedField of the obstacles; an arm passes its own
+    (the Panda's covering spheres, `experts.panda.PandaSphereField`, radius 0)."""
 
     def __init__(self, robot: Robot, obstacles: Sequence[Obstacle], start: np.ndarray, goal: np.ndarray,
-                 cfg: ExpertConfig):
+                 cfg: ExpertConfig, field: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.robot, self.cfg = robot, cfg
         self.d, self.n = robot.dof, cfg.n_via
         self.start, self.goal = start, goal
-        self.hinge_level = float(robot.collision_radius + max(cfg.hinge_margin, cfg.hard_margin))
+        self.hinge_level = hinge_level(robot, cfg)
         self.hard_level = float(robot.collision_radius + cfg.hard_margin)
-        self.field = CappedField(obstacles, robot.dof, cap=self.hinge_level, lower=robot.lower, upper=robot.upper)
+        self.field = field if field is not None else CappedField(obstacles, robot.dof, cap=self.hinge_level,
+                                                                 lower=robot.lower, upper=robot.upper)
         a0, _, a2 = via_point_operators(cfg.n_via, cfg.dense)
         f32 = torch.float32
         self.b0 = torch.tensor(a0[:, 1:-1], dtype=f32)

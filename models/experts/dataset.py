@@ -134,6 +134,10 @@ def summary(expert_set: ExpertSet) -> str:
         lines.append(f"  time: {timing.get('seconds')} s on {timing.get('workers')} workers; per context "
                      f"{_fmt(timing.get('seconds_per_context'))} s wall in a worker, "
                      f"{_fmt(timing.get('cpu_seconds_per_context'))} s CPU")
+        if timing.get("contexts_per_second_per_core") is not None:
+            lines.append(f"  rate: {_fmt(timing['contexts_per_second_per_core'])} contexts/s per core "
+                         f"(wall, {timing.get('pool', 'local')}), {_fmt(timing.get('contexts_per_cpu_second'))} "
+                         f"contexts per CPU second")
     if m.get("code_version"):
         lines.append(f"  code {m['code_version']}, created {m.get('created')}")
     return "\n".join(lines)

@@ -22,7 +22,7 @@ from .config import ExpertConfig, default_config
 from .dataset import ExpertSet
 from .solver import ContextResult, solve_context
 
-__all__ = ["generate_dataset", "code_version"]
+__all__ = ["generate_dataset", "code_version", "scene_obstacles"]
 
 
 def _openblas_threads(count: int | None) -> int | None:
@@ -148,32 +148,47 @@ def code_version() -> str:
         return "unknown"
 
 
+def scene_obstacles(robot: Robot, scene_name: str):
+    """The obstacles every context of `scene_name` shares, or None where each context has its
+    own: a point robot's "random", every Panda scene (one `sample_panda_scene` per context)."""
+    if not robot.is_point:
+        from .panda import PANDA_SCENES
+
+        if scene_name not in PANDA_SCENES:
+            raise ValueError(f"robot {robot.name!r} plans in the Panda scenes: {', '.join(PANDA_SCENES)}; "
+                             f"got {scene_name!r}")
+        return None
+    if scene_name == "random":
+        return None
+    scene = load_scene(scene_name)
+    if scene.dim != robot.dof:
+        raise ValueError(f"scene {scene_name!r} is {scene.dim}-D, robot {robot.name!r} has {robot.dof} dof")
+    return scene.obstacles
+
+
 def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_context: int, seed: int,
                      horizon: int = 64, n_via: int | None = None, workers: int | None = None,
                      progress: bool = True, config: ExpertConfig | None = None) -> ExpertSet:
     """Expert set of `contexts` contexts in scene `scene_name` ("random": a fresh random
-    obstacle field per context), `per_context` noisy copies per distinct optimum.
+    obstacle field per context; for the Panda a scene family of models/panda_scenes.py or
+    "panda-random", every family in turn, one seeded instance per context), `per_context`
+    noisy copies per distinct optimum.
 
-    n_via None: the scene's default (8; 14 for maze2d). workers None: all cores; 1 runs in
-    this process. The result depends on (robot, scene, contexts, per_context, seed, horizon,
-    config) only, not on workers.
+    n_via None: the robot's and scene's default (8; 14 for maze2d; 6 for the Panda). workers
+    None: all cores; 1 runs in this process. The result depends on (robot, scene, contexts,
+    per_context, seed, horizon, config) only, not on workers.
     """
     if isinstance(robot, str):
         robot = get_robot(robot)
     if contexts < 0 or per_context < 1 or horizon < 2:
         raise ValueError("need contexts >= 0, per_context >= 1, horizon >= 2")
-    cfg = config or default_config(scene_name)
+    cfg = config or default_config(scene_name, robot.name)
     if n_via is not None:
         cfg = replace(cfg, n_via=int(n_via))
-    if scene_name == "random":
-        obstacles = None
-    else:
-        scene = load_scene(scene_name)
-        if scene.dim != robot.dof:
-            raise ValueError(f"scene {scene_name!r} is {scene.dim}-D, robot {robot.name!r} has {robot.dof} dof")
-        obstacles = scene.obstacles
+    obstacles = scene_obstacles(robot, scene_name)
     workers = (os.cpu_count() or 1) if workers is None else max(1, int(workers))
-    tasks = [(robot, obstacles, i, int(seed), int(per_context), int(horizon), cfg) for i in range(contexts)]
+    tasks = [(robot, obstacles, i, int(seed), int(per_context), int(horizon), cfg, scene_name)
+             for i in range(contexts)]
 
     from tqdm import tqdm
     from ..baselines import ompl_rrt
@@ -214,11 +229,13 @@ def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_con
         _solve_forked(tasks, min(workers, max(contexts, 1)), collect)
     bar.close()
     elapsed = time.perf_counter() - t0
-    return _assemble(robot, scene_name, results, per_context, int(seed), horizon, cfg, elapsed, workers)
+    cores = min(workers, max(contexts, 1))  # those that had a context to solve
+    return _assemble(robot, scene_name, results, per_context, int(seed), horizon, cfg, elapsed, workers, cores,
+                     "local")
 
 
 def _assemble(robot: Robot, scene_name: str, results: list[ContextResult], per_context: int, seed: int,
-              horizon: int, cfg: ExpertConfig, elapsed: float, workers: int) -> ExpertSet:
+              horizon: int, cfg: ExpertConfig, elapsed: float, workers: int, cores: int, pool: str) -> ExpertSet:
     d = robot.dof
     results = sorted(results, key=lambda r: r.index)
     kept = [r for r in results if r.copies_kept > 0]
@@ -264,15 +281,21 @@ def _assemble(robot: Robot, scene_name: str, results: list[ContextResult], per_c
         "clearance": {"min": float(min(clear)) if clear else None,
                       "optimum_mean": float(np.mean(opt_clear)) if opt_clear else None,
                       "optimum_min": float(np.min(opt_clear)) if opt_clear else None},
-        "timing": {"seconds": round(elapsed, 3), "workers": int(workers),
+        "timing": {"seconds": round(elapsed, 3), "workers": int(workers), "pool": pool,
                    "seconds_per_context": float(np.mean(seconds)) if seconds else None,
-                   "cpu_seconds_per_context": float(np.mean(cpu)) if cpu else None},
+                   "cpu_seconds_per_context": float(np.mean(cpu)) if cpu else None,
+                   # wall-clock throughput of the cores that had work, and of one core's CPU time
+                   "contexts_per_second_per_core": len(results) / (elapsed * cores) if elapsed > 0 else None,
+                   "contexts_per_cpu_second": len(results) / sum(cpu) if sum(cpu) > 0 else None},
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "code_version": code_version(),
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
-    if scene_name == "random":
+    if scene_name == "random" or not robot.is_point:
         metadata["context_obstacles"] = {str(r.index): list(r.obstacles) for r in results}
+    if not robot.is_point:  # each context's scene instance: sample_panda_scene(family, scene_seed)
+        metadata["context_scenes"] = {str(r.index): {"family": r.family, "scene_seed": r.scene_seed}
+                                      for r in results}
     return ExpertSet(q=q, qd=qd, qdd=qdd, start=start.astype(np.float32), goal=goal.astype(np.float32),
                      context=context, metadata=metadata)
 

@@ -1,5 +1,9 @@
 """One context of the expert dataset: draw (start, goal), optimise via-points by CMA-ES
-(restarts, then RRT seeds), keep the distinct optima Coal accepts, add checked noisy copies."""
+(restarts, then RRT seeds), keep the distinct optima Coal accepts, add checked noisy copies.
+
+A point robot draws its context in free space and measures distances as a point (CappedField,
+collision.CollisionChecker); an arm (the Panda) takes its context from a seeded scene instance
+and measures with its covering spheres and Coal (`experts/panda.py`, ARCHITECTURE.md §2)."""
 from __future__ import annotations
 
 import io
@@ -17,7 +21,7 @@ from ..robots import Robot
 from ..scenes import Obstacle, random_scene
 from ..splines import via_point_operators
 from .config import ExpertConfig
-from .cost import CappedField, ViaPointProblem
+from .cost import CappedField, ViaPointProblem, hinge_level
 from ..baselines.ompl_forked import plan_rrt_isolated
 
 __all__ = ["ContextResult", "solve_context"]
@@ -157,7 +161,9 @@ class ContextResult:
     optimum_clearance: tuple[float, ...]
     seconds: float              # wall-clock
     cpu_seconds: float          # CPU time of this process and its RRT children
-    obstacles: tuple[dict, ...] = ()   # the context's own field (scene "random")
+    obstacles: tuple[dict, ...] = ()   # the context's own field (scene "random", every Panda context)
+    family: str | None = None          # a Panda context: its scene family and instance seed
+    scene_seed: int | None = None
 
     def to_bytes(self) -> bytes:
         """np.savez bytes: the arrays as they are, everything else as one JSON string. This
@@ -202,20 +208,15 @@ def _draw_context(rng, robot: Robot, field: CappedField, cfg: ExpertConfig, atte
 
 
 def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int, seed: int,
-                  per_context: int, horizon: int, cfg: ExpertConfig) -> ContextResult:
-    """Draw context `index` of the dataset seeded `seed` and solve it. obstacles None means
-    a fresh `random_scene` for this context."""
-    from ..collision import CollisionChecker
-
+                  per_context: int, horizon: int, cfg: ExpertConfig, scene: str | None = None) -> ContextResult:
+    """Draw context `index` of the dataset seeded `seed` and solve it. A point robot: obstacles
+    None means a fresh `random_scene` for this context. The Panda: obstacles are None and
+    `scene` (a Panda scene family or 'panda-random') gives the context's scene instance, whose
+    picking query is the start and goal."""
     t0, c0 = time.perf_counter(), _cpu_time()
     ss = np.random.SeedSequence([int(seed), int(index)])
     scene_ss, ctx_ss, cma_ss, noise_ss, rrt_ss = ss.spawn(5)
-    own = ()
-    if obstacles is None:
-        obstacles = random_scene(robot.dof, np.random.default_rng(scene_ss)).obstacles
-        own = tuple(o.to_dict() for o in obstacles)
-    obstacles = tuple(obstacles)
-    field = CappedField(obstacles, robot.dof)
+    own, source = (), {}
     d = robot.dof
     empty = np.zeros((0, horizon, d), dtype=np.float32)
 
@@ -223,15 +224,45 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
                min_clear=math.inf, opt_clear=()):
         return ContextResult(index, np.asarray(start, dtype=np.float32), np.asarray(goal, dtype=np.float32),
                              q, qd, qdd, optima, solved_by, tried, kept, float(min_clear), tuple(opt_clear),
-                             time.perf_counter() - t0, _cpu_time() - c0, own)
+                             time.perf_counter() - t0, _cpu_time() - c0, own, **source)
 
-    ctx = _draw_context(np.random.default_rng(ctx_ss), robot, field, cfg)
-    if ctx is None:
-        nan = np.full(d, np.nan)
-        return result(nan, nan)
-    start, goal = ctx
-    problem = ViaPointProblem(robot, obstacles, start, goal, cfg)
-    checker = CollisionChecker(robot, obstacles)
+    if robot.is_point:
+        from ..collision import CollisionChecker
+
+        if obstacles is None:
+            obstacles = random_scene(robot.dof, np.random.default_rng(scene_ss)).obstacles
+            own = tuple(o.to_dict() for o in obstacles)
+        obstacles = tuple(obstacles)
+        field = CappedField(obstacles, robot.dof)
+        ctx = _draw_context(np.random.default_rng(ctx_ss), robot, field, cfg)
+        if ctx is None:
+            nan = np.full(d, np.nan)
+            return result(nan, nan)
+        start, goal = ctx
+        problem = ViaPointProblem(robot, obstacles, start, goal, cfg)
+        checker = CollisionChecker(robot, obstacles)
+        floor_of = lambda level: level  # noqa: E731 - contexts are drawn 0.03 clear: no end is closer
+    else:
+        from .panda import PandaExactCheck, PandaSphereField, panda_context
+
+        if obstacles is not None:
+            raise ValueError("a Panda context takes its obstacles from its scene instance: pass obstacles=None")
+        context = panda_context(scene, index, scene_ss)
+        source = {"family": context.family, "scene_seed": context.scene_seed}
+        if context.instance is None:
+            nan = np.full(d, np.nan)
+            return result(nan, nan)
+        obstacles = tuple(context.instance.obstacles)
+        own = tuple(o.to_dict() for o in obstacles)
+        start = np.asarray(context.instance.query.start, dtype=np.float64)
+        goal = np.asarray(context.instance.query.goal, dtype=np.float64)
+        field = PandaSphereField(obstacles, cap=hinge_level(robot, cfg))
+        problem = ViaPointProblem(robot, obstacles, start, goal, cfg, field=field)
+        checker = PandaExactCheck(obstacles, robot.check_step)
+        ends = float(checker.clearance(np.stack([start, goal]))[0].min())
+        # a picking goal may sit closer to an object than any threshold (the spheres overlap
+        # what the hand clears): a trajectory may come as close as its closer end, less min_clearance
+        floor_of = lambda level: min(level, ends - cfg.min_clearance)  # noqa: E731
     cma_seeds = cma_ss.generate_state(cfg.restarts + cfg.rrt_seeds)
     guess_rng = np.random.default_rng(cma_ss.spawn(1)[0])
 
@@ -241,7 +272,7 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
     solved_by = "cmaes"
     vias = np.stack([v for v, _ in candidates])
     ok, clear = _exact_ok(checker, robot, start, goal, vias, horizon, cfg.check_substeps)
-    ok &= clear >= cfg.min_clearance
+    ok &= clear >= floor_of(cfg.min_clearance)
     if not ok.any() and cfg.rrt_seeds > 0:
         from ..baselines.ompl_rrt import resample_path
 
@@ -257,7 +288,7 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
         if candidates:
             vias = np.stack([v for v, _ in candidates])
             ok, clear = _exact_ok(checker, robot, start, goal, vias, horizon, cfg.check_substeps)
-            ok &= clear >= cfg.min_clearance
+            ok &= clear >= floor_of(cfg.min_clearance)
         else:
             ok = np.zeros(0, dtype=bool)
     if not ok.any():
@@ -277,13 +308,16 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
     noise_rng = np.random.default_rng(noise_ss)
     copies = []
     for i in keep:
-        sigma = min(cfg.noise_max, cfg.noise_fraction * max(float(clear[i]), 0.0))
+        # the clearance margin a copy may spend: all of it for a point robot (its threshold is
+        # met), for the Panda what lies above its threshold (noise_fraction in rad per metre)
+        margin = float(clear[i]) if robot.is_point else float(clear[i]) - floor_of(cfg.min_clearance)
+        sigma = min(cfg.noise_max, cfg.noise_fraction * max(margin, 0.0))
         copies.append(vias[i] + sigma * noise_rng.normal(size=(per_context,) + vias[i].shape))
     copies = np.concatenate(copies) if copies else np.zeros((0, cfg.n_via, d))
     tried = len(copies)
     if tried:
         ok_c, clear_c = _exact_ok(checker, robot, start, goal, copies, horizon, cfg.check_substeps)
-        ok_c &= clear_c >= cfg.copy_min_clearance
+        ok_c &= clear_c >= floor_of(cfg.copy_min_clearance)
         copies, clear_c = copies[ok_c], clear_c[ok_c]
     else:
         clear_c = np.zeros(0)
