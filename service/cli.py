@@ -43,7 +43,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     data = generate_dataset(robot, args.scene, contexts=args.contexts, per_context=args.per_context, seed=args.seed,
-                            horizon=args.horizon, n_via=args.n_via, workers=args.workers, progress=not args.quiet)
+                            horizon=args.horizon, n_via=args.n_via, workers=args.workers, progress=not args.quiet,
+                            ray=args.ray)
     data.metadata["command"] = "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     data.metadata["generation_time_s"] = round(time.perf_counter() - started, 1)
     data.save(out)
@@ -161,13 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("generate", help="generate an expert dataset with CMA-ES via-points")
     p.add_argument("--robot", required=True)
-    p.add_argument("--scene", required=True, help="a shipped scene name, or 'random' for random obstacle fields")
+    p.add_argument("--scene", required=True,
+                   help="a shipped scene name, or 'random' for random obstacle fields; for --robot panda a Panda "
+                        "scene family (table_top, shelf, cage, spheres) or 'panda-random' (every family in turn), "
+                        "one seeded instance per context")
     p.add_argument("--contexts", type=int, default=600)
     p.add_argument("--per-context", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--horizon", type=int, default=64)
     p.add_argument("--n-via", type=int, default=None)
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None, help="forked local workers (default: all cores)")
+    p.add_argument("--ray", default=None, metavar="auto|ADDRESS|local",
+                   help="solve the contexts as Ray tasks instead: 'auto' joins this machine's Ray cluster, an "
+                        "address joins that one, 'local' starts a private instance (needs the 'ray' extra)")
     p.add_argument("--out", default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_generate)

@@ -1,6 +1,6 @@
 """The Panda's expert data (ARCHITECTURE.md §2): the covering-sphere cost, tiny joint-space
-datasets re-checked with a fresh exact Coal checker, the seeds and RRT-Connect in joint space (in
-forked children only, never in this process). Tiny settings throughout."""
+datasets re-checked with a fresh exact Coal checker, the seeds, RRT-Connect in joint space (in
+forked children only, never in this process) and the Ray pool. Tiny settings throughout."""
 from __future__ import annotations
 
 import numpy as np
@@ -155,3 +155,16 @@ def test_a_context_no_restart_solves_gets_rrt_seeds():
     assert (result.family, result.scene_seed) == (context.family, context.scene_seed)
     checker = PandaCollisionChecker(world_objects(context.instance.obstacles), check_step=0.01)
     assert checker.check(result.q.astype(np.float64)).collision_free.all()
+
+
+def test_ray_tasks_give_the_same_dataset(tiny_set):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra (pip install 'flowmp[ray]'); not installed")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        via_ray = generate_dataset(PANDA, "panda-random", contexts=2, per_context=2, seed=SEED, progress=False,
+                                   config=TINY, ray="auto")
+    finally:
+        ray.shutdown()
+    for name in ("q", "qd", "qdd", "start", "goal", "context"):
+        np.testing.assert_array_equal(getattr(via_ray, name), getattr(tiny_set, name))
+    assert via_ray.metadata["timing"]["pool"] == "ray" and via_ray.metadata["timing"]["workers"] == 1

@@ -37,6 +37,7 @@ One job per module:
     panda.py       the Panda's contexts, covering-sphere clearance field and exact check
     solver.py      one context: draw it, CMA-ES restarts, RRT seeds (baselines.ompl_forked), noisy copies
     generation.py  generate_dataset: the forked worker pool, thread limits, metadata
+    ray_pool.py    the contexts as Ray tasks (optional), bytes in and out
 """
 from .config import SCENE_DEFAULTS, ExpertConfig, default_config
 from .dataset import ExpertSet, summary

@@ -1,4 +1,5 @@
-"""generate_dataset: every context solved on its own core, assembled into an ExpertSet."""
+"""generate_dataset: every context solved on its own core (forked workers here, or Ray tasks),
+assembled into an ExpertSet."""
 from __future__ import annotations
 
 import datetime as _dt
@@ -168,15 +169,18 @@ def scene_obstacles(robot: Robot, scene_name: str):
 
 def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_context: int, seed: int,
                      horizon: int = 64, n_via: int | None = None, workers: int | None = None,
-                     progress: bool = True, config: ExpertConfig | None = None) -> ExpertSet:
+                     progress: bool = True, config: ExpertConfig | None = None,
+                     ray: str | None = None) -> ExpertSet:
     """Expert set of `contexts` contexts in scene `scene_name` ("random": a fresh random
     obstacle field per context; for the Panda a scene family of models/panda_scenes.py or
     "panda-random", every family in turn, one seeded instance per context), `per_context`
     noisy copies per distinct optimum.
 
     n_via None: the robot's and scene's default (8; 14 for maze2d; 6 for the Panda). workers
-    None: all cores; 1 runs in this process. The result depends on (robot, scene, contexts,
-    per_context, seed, horizon, config) only, not on workers.
+    None: all cores; 1 runs in this process. ray: solve the contexts as Ray tasks instead
+    ("auto": the Ray cluster of this machine, an address, or "local": a private instance;
+    a Ray instance this process already runs is used as it is). The result depends on (robot,
+    scene, contexts, per_context, seed, horizon, config) only, not on workers or Ray.
     """
     if isinstance(robot, str):
         robot = get_robot(robot)
@@ -213,7 +217,12 @@ def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_con
         warnings.warn("no fork on this platform: the contexts are solved in this process", RuntimeWarning,
                       stacklevel=2)
         workers = 1
-    if workers == 1:
+    if ray is not None:
+        from .ray_pool import solve_with_ray
+
+        workers = solve_with_ray(ray, robot.name, scene_name, range(contexts), int(seed), int(per_context),
+                                 int(horizon), cfg, collect)
+    elif workers == 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         blas = _openblas_threads(1)
@@ -231,7 +240,7 @@ def generate_dataset(robot: Robot | str, scene_name: str, contexts: int, per_con
     elapsed = time.perf_counter() - t0
     cores = min(workers, max(contexts, 1))  # those that had a context to solve
     return _assemble(robot, scene_name, results, per_context, int(seed), horizon, cfg, elapsed, workers, cores,
-                     "local")
+                     "ray" if ray is not None else "local")
 
 
 def _assemble(robot: Robot, scene_name: str, results: list[ContextResult], per_context: int, seed: int,
