@@ -36,7 +36,7 @@ class TableRow:
     homotopy_classes: float = float("nan")
     evaluations: int = 0
     note: str = ""
-    normalised_jerk: float = float("nan")  # median over the valid trajectories (models.metrics)
+    normalised_jerk: float = float("nan")  # median over queries of each query's median over its valid ones
 
 
 @dataclass

@@ -22,8 +22,12 @@ def _fmt(x: float, spec: str = ".0f") -> str:
 
 
 def target_lines(rows) -> list[str]:
-    """One line per scene variant; `rows` are service_benchmark.Row records."""
-    out = ["| scene | extra | success with fallback (>= 99%) | field alone | p50 ms field / + fallback (<= 100) | "
+    """One line per scene variant; `rows` are service_benchmark.Row records. Duration ratio and
+    jerk are the + fallback row's (the service default): medians over its valid answers; the
+    Stoch-GPMP row runs on the first queries only (service_benchmark.STOCH_GPMP_QUERIES)."""
+    out = ["Duration / optimal and the normalised jerk are the `+ fallback` row's medians over its valid answers; "
+           "Stoch-GPMP's is over the first 10 queries only.", "",
+           "| scene | extra | success with fallback (>= 99%) | field alone | p50 ms field / + fallback (<= 100) | "
            "duration / optimal (<= 1.3) | normalised jerk: FlowMP, OMPL + quintic, OMPL + finish, Stoch-GPMP | "
            "verdict |", "|---|---|---|---|---|---|---|---|"]
     for scene, extra in dict.fromkeys((r.scene, r.extra) for r in rows):
@@ -42,7 +46,7 @@ def target_lines(rows) -> list[str]:
         worst_p50 = max(alone.p50_ms, fallback.p50_ms)
         if worst_p50 > P50_MS:
             misses.append(f"p50 {worst_p50 - P50_MS:.0f} ms over")
-        if not alone.duration_ratio <= DURATION_RATIO:
+        if not fallback.duration_ratio <= DURATION_RATIO:
             misses.append("duration ratio over 1.3")
         jerk = fallback.normalised_jerk
         if quintic is not None and not jerk <= quintic.normalised_jerk:
@@ -53,5 +57,5 @@ def target_lines(rows) -> list[str]:
                           for r in (fallback, quintic, finished, stoch))
         out.append(f"| {scene} | {'yes' if extra else 'no'} | {100 * fallback.success:.0f}% | "
                    f"{100 * alone.success:.0f}% | {alone.p50_ms:.0f} / {fallback.p50_ms:.0f} | "
-                   f"{_fmt(alone.duration_ratio, '.2f')} | {jerks} | {'; '.join(misses) or 'met'} |")
+                   f"{_fmt(fallback.duration_ratio, '.2f')} | {jerks} | {'; '.join(misses) or 'met'} |")
     return out

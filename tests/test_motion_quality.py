@@ -170,7 +170,7 @@ def test_target_lines_name_each_miss():
     good = [row("FlowMP euler-4 (recommended)"), row("FlowMP euler-4 + fallback"),
             row("OMPL + simplify + quintic smoothing", jerk=400.0), row("Stoch-GPMP 100 it + polish 15", jerk=25.0)]
     assert target_lines(good)[-1].endswith("| met |")
-    bad = [row("FlowMP euler-4 (recommended)", success=0.9, ratio=1.4), row("FlowMP euler-4 + fallback", p50=130.0,
+    bad = [row("FlowMP euler-4 (recommended)", success=0.9), row("FlowMP euler-4 + fallback", p50=130.0, ratio=1.4,
                                                                            jerk=50.0),
            row("OMPL + simplify + quintic smoothing", jerk=40.0), row("Stoch-GPMP 100 it + polish 15", jerk=25.0)]
     verdict = target_lines(bad)[-1]
