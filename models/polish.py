@@ -21,7 +21,6 @@ class PolishConfig:
     learning_rate: float = 0.01
     dense: int = 128
     margin: float = 0.02
-    done_margin: float = 0.02  # a trajectory whose every point is this clear (and inside the limits) is done
     jerk_weight: float = 0.05
     early_stop: bool = True
 
@@ -72,7 +71,7 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
             clearance = sdf - radius
             hinge = (config.margin - clearance) > 0  # (n, L)
             d_points = -direction * hinge[..., None].to(points.dtype)
-            busy = (clearance < config.done_margin).any(dim=1) | outside.abs().amax(dim=(1, 2)).bool()
+            busy = hinge.any(dim=1) | outside.abs().amax(dim=(1, 2)).bool()
         else:
             d_points = torch.zeros_like(points)
             busy = outside.abs().amax(dim=(1, 2)).bool()

@@ -182,6 +182,13 @@ class ArcLengthPath:
         cumulative = np.concatenate([np.zeros((len(points), 1)), np.cumsum(chords, axis=1)], axis=1)
         self.sigma = cumulative / np.maximum(self.length, 1e-12)[:, None]         # (N, F), monotone
 
+    def tiled(self, copies: int) -> "ArcLengthPath":
+        """The same paths `copies` times over (candidates of one batch), without recomputing."""
+        out = object.__new__(ArcLengthPath)
+        out.points, out.length, out.sigma = (np.tile(a, (copies,) + (1,) * (a.ndim - 1))
+                                             for a in (self.points, self.length, self.sigma))
+        return out
+
     def at(self, sigma: np.ndarray) -> np.ndarray:
         """Positions (N, K, d) at normalised arc lengths (N, K) (linear between samples)."""
         return batched_interp(sigma, self.sigma, self.points)
@@ -224,7 +231,7 @@ def retime_candidates(fit: QuinticFit, control: torch.Tensor, v_max: np.ndarray,
     width = np.repeat([w * rise for _, w in options], n)
     d1k, d2k = np.tile(d1, (k, 1, 1)), np.tile(d2, (k, 1, 1))
     ck = np.tile(c, (k, 1, 1))
-    pathk = ArcLengthPath(np.tile(path.points, (k, 1, 1)))
+    pathk = path.tiled(k)
     a_rows = fraction[:, None, None] * a_max
     grid = np.linspace(0.0, 1.0, config.grid + 1)
     jerk_basis = fit.basis(config.samples, 3, like).numpy()

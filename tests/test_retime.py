@@ -1,33 +1,19 @@
 """Retiming along the path (models.retime): the TOPP profile agrees with toppra, the retimed
 trajectories are within every limit (Ruckig), never slower than uniform timing, and close to
 time-optimal on a straight line."""
-import logging
-
 import numpy as np
 import pytest
-import toppra
-import toppra.algorithm
-import toppra.constraint
 import torch
+
+from flowmp.bench.motion_quality import toppra_duration
 
 from flowmp.models.finish import certified_duration, fit_for_horizon, time_trajectories
 from flowmp.models.limits import check_limits
 from flowmp.models.resolve import DynamicLimits
 from flowmp.models.retime import RetimeConfig, optimal_profile, profile_times, retime_controls, ArcLengthPath
 
-logging.getLogger("toppra").setLevel(logging.WARNING)
 LIMITS = DynamicLimits(np.ones(2), 2.0 * np.ones(2), 10.0 * np.ones(2))
 FIT = fit_for_horizon(64)
-
-
-def toppra_duration(q: np.ndarray, limits: DynamicLimits) -> float:
-    path = toppra.SplineInterpolator(np.linspace(0.0, 1.0, len(q)), q)
-    v, a = limits.velocity, limits.acceleration
-    constraints = [toppra.constraint.JointVelocityConstraint(np.stack([-v, v], 1)),
-                   toppra.constraint.JointAccelerationConstraint(np.stack([-a, a], 1))]
-    instance = toppra.algorithm.TOPPRA(constraints, path, gridpoints=np.linspace(0.0, 1.0, 201),
-                                       parametrizer="ParametrizeConstAccel")
-    return float(instance.compute_trajectory(0, 0).duration)
 
 
 def curved_polygons(n: int = 8, seed: int = 0) -> torch.Tensor:
