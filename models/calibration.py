@@ -24,6 +24,11 @@ from .scenes import load_scene, random_scene
 SOLVER_GRID = {Solver.EULER: (1, 2, 4, 8, 16), Solver.MIDPOINT: (1, 2, 4, 8), Solver.RK4: (1, 2, 4)}
 POLISH_GRID = (0, 15, 30, 45, 60)
 GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0.75 normalised units
+# the Panda's plan costs ~10x a point's (the covering spheres, Coal on meshes): its grids keep
+# the few-step end, where its latency target lies, and 4 evaluations per solver
+ARM_SOLVER_GRID = {Solver.EULER: (1, 2, 4), Solver.MIDPOINT: (1, 2), Solver.RK4: (1,)}
+ARM_POLISH_GRID = (0, 15, 30, 45)
+ARM_GUIDANCE_GRID = (0.0, 0.1, 0.5, 1.0)
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish
 REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
 SWEEP_POLISH = UNCALIBRATED.polish_iterations
@@ -44,6 +49,8 @@ def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanR
     for the scene-agnostic prior, each query in its own random obstacle field (passed as
     request obstacles)."""
     robot = get_robot(card.robot)
+    if not robot.is_point:
+        return _arm_requests(card, queries, seed)
     rng = np.random.default_rng(seed)
     requests = []
     if card.scene in (None, "random"):
@@ -59,6 +66,23 @@ def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanR
             (query,) = sample_queries(robot, tuple(scene.obstacles) + tuple(extra), 1, seed=seed + i)
             requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
                                         scene=scene.name, obstacles=tuple(extra)))
+    return requests
+
+
+def _arm_requests(card: ModelCard, queries: int, seed: int) -> list[PlanRequest]:
+    """The Panda's held-out queries (`models.panda_queries`, seeds from CALIBRATION_SEEDS + seed):
+    in a shipped scene its own; for the scene-agnostic prior the families in turn, their objects
+    in the request. Every EXTRA_EVERY-th has unseen objects added. Joint goals: the calibration
+    measures the field, not the IK."""
+    from .panda_queries import CALIBRATION_SEEDS, panda_queries
+    from .panda_scenes import FAMILIES
+
+    requests = []
+    for i in range(queries):
+        family = FAMILIES[i % len(FAMILIES)] if card.scene in (None, "random") else card.scene
+        (q,) = panda_queries(family, 1, CALIBRATION_SEEDS + seed + i, extra=i % EXTRA_EVERY == EXTRA_EVERY - 1)
+        requests.append(PlanRequest(robot=card.robot, start=tuple(q.start), goal=tuple(q.goal), scene=q.scene,
+                                    obstacles=q.request_obstacles))
     return requests
 
 
@@ -104,7 +128,10 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     model = load_weights(card, Path(card_path).parent)
     requests = calibration_requests(card, queries, seed)
     plan(model, requests[0])  # warm-up
-    configs = [REFERENCE] + [(s, n) for s, steps in SOLVER_GRID.items() for n in steps]
+    arm = not get_robot(card.robot).is_point
+    solver_grid, guidance_grid, polish_grid = ((ARM_SOLVER_GRID, ARM_GUIDANCE_GRID, ARM_POLISH_GRID) if arm else
+                                               (SOLVER_GRID, GUIDANCE_GRID, POLISH_GRID))
+    configs = [REFERENCE] + [(s, n) for s, steps in solver_grid.items() for n in steps]
     rows = []
     # Solvers are compared on the prior alone (collision guidance 0): guidance at an untuned
     # weight masked them (a prior that needed 4 Euler steps unguided needed 16 at weight 1).
@@ -117,14 +144,14 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     chosen = min(eligible, key=lambda r: (r["evaluations"], -r["success"], -r["fraction_valid"]))
     solver, steps = Solver(chosen["solver"]), chosen["steps"]
     guidance_rows = []
-    for weight in tqdm(GUIDANCE_GRID, desc="guidance", disable=not progress):
+    for weight in tqdm(guidance_grid, desc="guidance", disable=not progress):
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=SWEEP_POLISH,
                     guidance=Guidance(collision=weight))
         guidance_rows.append({"collision": weight, **r})
     best_guidance = max(guidance_rows, key=lambda r: (r["success"], r["fraction_valid"]))
     guidance = Guidance(collision=best_guidance["collision"])
     polish_rows = []
-    for iterations in tqdm(POLISH_GRID, desc="polish", disable=not progress):
+    for iterations in tqdm(polish_grid, desc="polish", disable=not progress):
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations, guidance=guidance)
         polish_rows.append({"polish_iterations": iterations, **r})
     polish_choice = choose_polish(polish_rows)

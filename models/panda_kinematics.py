@@ -20,7 +20,7 @@ import torch
 
 from .panda import PandaModel, joint_axis, panda_model
 
-__all__ = ["PandaKinematics", "panda_kinematics", "joint_poses", "link_poses", "sphere_centers", "sphere_radii",
+__all__ = ["PandaKinematics", "panda_kinematics", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
            "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
@@ -190,7 +190,13 @@ def sphere_jacobian(q: torch.Tensor, sphere: torch.Tensor, kin: PandaKinematics 
     axis, o_j its origin), and joints after the sphere's own do not move it. No autograd graph:
     the polish and the guidance ask for it at every step."""
     kin = kin or panda_kinematics()
-    r_joint, t_joint = _joint_poses(kin, q)                            # (B, 8, 3, 3), (B, 8, 3)
+    return sphere_jacobian_at(*_joint_poses(kin, q), sphere, kin)
+
+
+def sphere_jacobian_at(r_joint: torch.Tensor, t_joint: torch.Tensor, sphere: torch.Tensor,
+                       kin: PandaKinematics) -> tuple[torch.Tensor, torch.Tensor]:
+    """`sphere_jacobian` from joint poses already computed (`joint_poses`: (B, 8, 3, 3), (B, 8, 3))."""
+    q = t_joint                                                        # dtype and device of the poses
     like = dict(dtype=q.dtype, device=q.device)
     sphere = sphere.to(q.device)
     joint = kin.sphere_joint.to(q.device)[sphere]                      # (B,)

@@ -13,6 +13,10 @@ and then turned about z by -90, 0 or 90 degrees (axis-aligned boxes stay axis-al
   robot, with one object on its floor;
 - `spheres`: 6-14 spheres of radius 0.04-0.1 m at 0.35-0.8 m from the shoulder, all around.
 
+Beside the families, the shipped point scenes in 3-D (`spheres3d`, MPD's sphere field, in
+metres around the base) are Panda scenes too (`SHIPPED`): their obstacles are fixed, and only
+the query (a picking task on one of their objects) is drawn per seed.
+
 No object enters the base's own volume (`BASE_RADIUS` around the z axis, below `BASE_HEIGHT`).
 
 The query (`PandaQuery`) is a picking task's: a target object and an approach direction along a
@@ -44,9 +48,9 @@ from .panda import READY, geometry_vertices, panda_model
 from .panda_collision import PandaCollisionChecker, world_objects
 from .panda_ik import HAND_FRAME, solve_ik
 from .panda_kinematics import panda_kinematics, sphere_centers, sphere_radii
-from .scenes import Box, Obstacle, Sphere
+from .scenes import Box, Obstacle, Sphere, load_scene
 
-__all__ = ["FAMILIES", "PandaQuery", "PandaSceneInstance", "PandaSceneError", "sample_panda_scene",
+__all__ = ["FAMILIES", "SHIPPED", "PANDA_SCENE_NAMES", "PandaQuery", "PandaSceneInstance", "PandaSceneError", "sample_panda_scene",
            "hand_distance", "intersects_base", "above_floor", "BASE_RADIUS", "BASE_HEIGHT", "GOAL_REACH",
            "MIN_SEPARATION"]
 
@@ -277,9 +281,33 @@ def _spheres(rng: np.random.Generator) -> tuple[list[Obstacle], list[_Target]]:
     return obstacles, targets
 
 
+def _shipped(name: str) -> Callable[[np.random.Generator], tuple[list[Obstacle], list[_Target]]]:
+    """A shipped scene's fixed obstacles; every sphere or box above the floor is a target,
+    approached from above or from the base's side."""
+    def build(rng: np.random.Generator) -> tuple[list[Obstacle], list[_Target]]:
+        obstacles = list(load_scene(name).obstacles)
+        targets = []
+        for i, o in enumerate(obstacles):
+            center, half, radius = (np.asarray(v, dtype=np.float64) for v in o.rounded_box())
+            half = half + radius
+            if center[2] <= half[2]:                       # resting on the floor: from above only
+                targets.append(_Target((i,), center, half, (DOWN,)))
+                continue
+            axis = int(np.argmax(np.abs(center[:2])))
+            side = np.zeros(3)
+            side[axis] = np.sign(center[axis])
+            targets.append(_Target((i,), center, half, (DOWN, side)))
+        return obstacles, targets
+    return build
+
+
 _BUILDERS: dict[str, Callable[[np.random.Generator], tuple[list[Obstacle], list[_Target]]]] = {
     "table_top": _table_top, "shelf": _shelf, "cage": _cage, "spheres": _spheres}
-FAMILIES = tuple(_BUILDERS)
+FAMILIES = tuple(_BUILDERS)             # the procedural families (the scene-agnostic prior's)
+SHIPPED = ("spheres3d",)                # fixed shipped scenes, queries drawn per seed
+_BUILDERS.update({name: _shipped(name) for name in SHIPPED})
+PANDA_SCENE_NAMES = FAMILIES + SHIPPED
+_UNTURNED = ("spheres",) + SHIPPED      # no quarter turn: symmetric, or fixed as shipped
 
 
 # -- the query ----------------------------------------------------------------------------------
@@ -372,13 +400,13 @@ def sample_panda_scene(family: str, seed: int, attempts: int = 20) -> PandaScene
     Raises ValueError for an unknown family, PandaSceneError when `attempts` draws give no valid
     instance (no target object with a collision-free pre-grasp, or no start for it)."""
     if family not in _BUILDERS:
-        raise ValueError(f"unknown Panda scene family {family!r}; known: {', '.join(FAMILIES)}")
+        raise ValueError(f"unknown Panda scene family {family!r}; known: {', '.join(PANDA_SCENE_NAMES)}")
     if int(seed) < 0:
         raise ValueError(f"seed must be >= 0, got {seed}")
-    rng = np.random.default_rng((FAMILIES.index(family), int(seed)))
+    rng = np.random.default_rng((PANDA_SCENE_NAMES.index(family), int(seed)))
     for attempt in range(1, attempts + 1):
         obstacles, targets = _BUILDERS[family](rng)
-        if family != "spheres":
+        if family not in _UNTURNED:
             quarter = int(rng.integers(-1, 2))
             obstacles = [_turn(o, quarter) for o in obstacles]
             targets = [_Target(t.indices, _turn_vector(t.center, quarter),

@@ -17,6 +17,7 @@ interfaces the point robots' stages use, over joint configurations instead of po
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -25,24 +26,56 @@ import torch
 
 from .collision import CollisionReport
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, world_objects
-from .panda_kinematics import PandaKinematics, panda_kinematics, sphere_centers, sphere_jacobian
+from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_jacobian_at
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_with_gradient
 
 __all__ = ["PandaClearance", "PandaChecker", "PandaStateChecker"]
 
-_CHUNK = 4096  # configurations per batch (75 spheres each) in the clearance
+_CHUNK = 4096  # configurations per batch in the clearance
+POLISH_CAP = 0.25  # m: the polish, smoothing and guidance read clearances below ~5 cm; beyond this they are equal
+
+
+@dataclass(frozen=True)
+class _SphereGroup:
+    """The covering spheres one joint carries: their indices into the kinematics' order, centres
+    in the joint's frame (S, 3), radii, and the ball (centre, reach) in that frame holding them."""
+
+    joint: int
+    index: torch.Tensor
+    local: torch.Tensor
+    radii: torch.Tensor
+    centre: torch.Tensor
+    reach: float
+
+
+def _sphere_groups(kin: PandaKinematics, dtype: torch.dtype) -> tuple[_SphereGroup, ...]:
+    groups = []
+    for j in sorted(set(kin.sphere_joint.tolist()) - {0}):  # the base never moves: Coal judges it, not the polish
+        index = torch.nonzero(kin.sphere_joint == j).flatten()
+        local, radii = kin.sphere_local[index].to(dtype), kin.radii[index].to(dtype)
+        centre = 0.5 * (local.amin(dim=0) + local.amax(dim=0))
+        reach = float(((local - centre).norm(dim=1) + radii).max())
+        groups.append(_SphereGroup(j, index, local, radii, centre, reach))
+    return tuple(groups)
 
 
 class PandaClearance:
     """The world objects as the polish, the smoothing and the guidance see them from the arm:
-    the covering spheres' clearance over configurations, and its gradient in the joints."""
+    the covering spheres' clearance over configurations, and its gradient in the joints.
+
+    Clearances are exact up to `cap` and `cap` beyond it. The sdf is 1-Lipschitz, so a joint's
+    spheres, all inside a ball of radius rho about b in its frame, are at least sdf(b) - rho
+    away: only the (configuration, joint) pairs where that bound is below the cap are measured
+    sphere by sphere (fewer distances where the arm is far from the objects)."""
 
     def __init__(self, obstacles: Sequence[Obstacle], device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32, kin: PandaKinematics | None = None):
+                 dtype: torch.dtype = torch.float32, kin: PandaKinematics | None = None, cap: float = math.inf):
         self.tensors = ObstacleTensors.from_obstacles(tuple(obstacles), 3, device, dtype)
         self.kin = kin or panda_kinematics()
         self.dof = self.kin.dof
+        self.cap = float(cap)
+        self.groups = _sphere_groups(self.kin, dtype)
 
     @property
     def count(self) -> int:
@@ -53,29 +86,61 @@ class PandaClearance:
             raise ValueError(f"expected configurations (..., {self.dof}), got {tuple(q.shape)}")
         return q.reshape(-1, self.dof).to(self.tensors.sphere_radii.dtype)
 
+    def _nearest(self, part: torch.Tensor, gradient: bool):
+        """For configurations (B, 7): clearance (B,) capped, the nearest sphere (B,) and the unit
+        direction away from its obstacle (B, 3), both meaningful where the clearance is below the cap;
+        and the joint poses."""
+        rotation, translation = joint_poses(part, self.kin)
+        n = len(part)
+        best = part.new_full((n,), self.cap)
+        nearest = torch.zeros(n, dtype=torch.long)
+        direction = part.new_zeros((n, 3))
+        for g in self.groups:
+            r, t = rotation[:, g.joint], translation[:, g.joint]
+            ball = (r @ g.centre) + t
+            rows = torch.nonzero(signed_distance(ball, self.tensors) - g.reach < best).flatten()
+            if not len(rows):
+                continue
+            centres = torch.einsum("nij,sj->nsi", r[rows], g.local) + t[rows, None]     # (n, S, 3)
+            if gradient:
+                sdf, normal = signed_distance_with_gradient(centres, self.tensors)
+            else:
+                sdf, normal = signed_distance(centres, self.tensors), None
+            clear, k = (sdf - g.radii).min(dim=1)
+            closer = clear < best[rows]
+            rows, k = rows[closer], k[closer]
+            best[rows] = clear[closer]
+            nearest[rows] = g.index[k]
+            if normal is not None:
+                direction[rows] = normal[closer, k]
+        return best, nearest, direction, (rotation, translation)
+
     def distance(self, q: torch.Tensor) -> torch.Tensor:
-        """Sphere clearance (...) of configurations (..., 7), in q's dtype."""
+        """Sphere clearance (...) of configurations (..., 7), in q's dtype, at most `cap`."""
         flat = self._flat(q)
-        radii = self.kin.radii.to(flat)
-        out = torch.cat([(signed_distance(sphere_centers(part, self.kin), self.tensors) - radii).amin(dim=-1)
-                         for part in flat.split(_CHUNK)]) if len(flat) else flat.new_zeros(0)
+        if not len(flat) or not self.count:
+            return torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype)
+        out = torch.cat([self._nearest(part, gradient=False)[0] for part in flat.split(_CHUNK)])
         return out.reshape(q.shape[:-1]).to(q.dtype)
 
     def distance_with_gradient(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Sphere clearance (...) and its gradient in the joints (..., 7): the nearest sphere's
-        centre moved along the obstacle's unit direction (zero where there is no obstacle)."""
+        centre moved along the obstacle's unit direction (zero at and beyond the cap, and where
+        there is no obstacle)."""
         flat = self._flat(q)
-        radii = self.kin.radii.to(flat)
+        if not len(flat) or not self.count:
+            return (torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype),
+                    torch.zeros_like(q))
         clear, grad = [], []
         for part in flat.split(_CHUNK):
-            sdf, normal = signed_distance_with_gradient(sphere_centers(part, self.kin), self.tensors)
-            best, nearest = (sdf - radii).min(dim=-1)                               # (B,), (B,)
-            _, jacobian = sphere_jacobian(part, nearest, self.kin)                  # (B, 3, 7)
-            direction = normal[torch.arange(len(part), device=part.device), nearest]  # (B, 3)
+            best, nearest, direction, poses = self._nearest(part, gradient=True)
+            g = torch.zeros_like(part)
+            near = torch.nonzero(best < self.cap).flatten()
+            if len(near):
+                _, jacobian = sphere_jacobian_at(poses[0][near], poses[1][near], nearest[near], self.kin)
+                g[near] = (direction[near].unsqueeze(1) @ jacobian).squeeze(1)
             clear.append(best)
-            grad.append((direction.unsqueeze(1) @ jacobian).squeeze(1))
-        if not clear:
-            return flat.new_zeros(q.shape[:-1]).to(q.dtype), torch.zeros_like(q)
+            grad.append(g)
         return (torch.cat(clear).reshape(q.shape[:-1]).to(q.dtype),
                 torch.cat(grad).reshape(q.shape).to(q.dtype))
 

@@ -43,8 +43,8 @@ def polish_field(robot: Robot, scene_obstacles: Sequence[Obstacle], request_obst
         return clearance_field(tuple(scene_obstacles), tuple(request_obstacles), robot.dof,
                                tuple(robot.lower), tuple(robot.upper))
     _arm(robot)
-    from .panda_world import PandaClearance
-    return PandaClearance(tuple(scene_obstacles) + tuple(request_obstacles))
+    from .panda_world import POLISH_CAP, PandaClearance
+    return PandaClearance(tuple(scene_obstacles) + tuple(request_obstacles), cap=POLISH_CAP)
 
 
 def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | torch.device = "cpu"):
@@ -52,8 +52,8 @@ def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | to
     if robot.is_point:
         return ObstacleTensors.from_obstacles(obstacles, robot.dof, device)
     _arm(robot)
-    from .panda_world import PandaClearance
-    return PandaClearance(obstacles, device)
+    from .panda_world import POLISH_CAP, PandaClearance
+    return PandaClearance(obstacles, device, cap=POLISH_CAP)
 
 
 def state_checker(robot: Robot, obstacles: Sequence[Obstacle], margin: float):

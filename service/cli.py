@@ -60,7 +60,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from flowmp.models.experts import ExpertSet
     from flowmp.models.field.checkpoint import file_sha256, save_checkpoint
     from flowmp.models.field.path import get_path
+    from flowmp.models.experts.panda import PANDA_RANDOM
     from flowmp.models.field.training import TrainConfig, prepare_data, train_field
+    from flowmp.models.registry import RANDOM_SCENE
     from flowmp.models.robots import get_robot
 
     torch.set_num_threads(args.threads) if args.threads else None
@@ -84,6 +86,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
         outcome = train_field(robot, prepared, get_path(args.path), config, horizon=data.q.shape[1],
                               progress=not args.quiet)
     scene = meta.get("scene")
+    if scene == PANDA_RANDOM:  # every family in turn: the Panda's scene-agnostic prior
+        scene = RANDOM_SCENE
     model_id = args.id or f"{robot.name}-{scene}"
     command = "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     card = ModelCard(
@@ -134,6 +138,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     started = time.perf_counter()
     out = Path(args.out)
+    if args.panda:
+        from flowmp.bench.panda_benchmark import run_panda_benchmark
+
+        print(run_panda_benchmark(out, args.queries, args.scenes).read_text())
+        print(f"flowmp bench --panda finished in {(time.perf_counter() - started) / 60:.1f} min")
+        return 0
     if args.latency_only:
         from flowmp.bench.latency_check import run_latency
 
@@ -230,6 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-tables", action="store_true", help="only the service benchmark (bench/RESULTS.md)")
     p.add_argument("--latency-only", action="store_true",
                    help="only the FlowMP rows' latency and stage table (bench/LATENCY.md; --queries default 30)")
+    p.add_argument("--panda", action="store_true",
+                   help="only the Panda: held-out picking queries per scene family and spheres3d, with and without "
+                        "unseen objects (bench/PANDA.md, its section of RESULTS.md; --queries default 100, "
+                        "--scenes picks families)")
     p.add_argument("--table-parts", nargs="+", default=["main", "lengths", "nfe"], choices=("main", "lengths", "nfe"),
                    help="which parts of the paper tables to run; the others keep the previous run's rows")
     p.set_defaults(func=_cmd_bench)

@@ -14,12 +14,12 @@ from flowmp.models import panda_scenes
 from flowmp.models.panda import panda_model
 from flowmp.models.panda_collision import PandaCollisionChecker, world_objects
 from flowmp.models.panda_ik import IKResult
-from flowmp.models.panda_scenes import (FAMILIES, PandaSceneError, PandaSceneInstance, intersects_base,
+from flowmp.models.panda_scenes import (FAMILIES, SHIPPED, PandaSceneError, PandaSceneInstance, intersects_base,
                                         sample_panda_scene)
-from flowmp.models.scenes import Box, ObstacleTensors, Sphere, signed_distance
+from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, signed_distance
 
 SEEDS = (0, 1, 2)
-CASES = [(family, seed) for family in FAMILIES for seed in SEEDS]
+CASES = [(family, seed) for family in FAMILIES for seed in SEEDS] + [(name, seed) for name in SHIPPED for seed in SEEDS[:2]]
 HAND_LINKS = ("panda_hand", "panda_leftfinger", "panda_rightfinger")
 
 
@@ -96,6 +96,15 @@ def test_families_differ_and_unknown_names_are_refused():
     assert instance("shelf", 0).obstacles != instance("cage", 0).obstacles
     with pytest.raises(ValueError, match="unknown Panda scene family"):
         sample_panda_scene("kitchen", 0)
+
+
+def test_a_shipped_scene_keeps_its_obstacles_and_draws_its_queries():
+    """spheres3d as a Panda scene: the shipped file's objects, unturned, for every seed; the
+    picking query (target, start, goal) differs by seed."""
+    shipped = tuple(load_scene("spheres3d").obstacles)
+    first, second = instance("spheres3d", 0), instance("spheres3d", 1)
+    assert first.obstacles == shipped and second.obstacles == shipped
+    assert not np.array_equal(first.query.start, second.query.start)
 
 
 def test_a_family_that_cannot_produce_an_instance_says_so(monkeypatch):

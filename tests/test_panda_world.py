@@ -32,6 +32,9 @@ READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
 OBSTACLES = (Box((0.5, -0.3, 0.35), (0.2, 0.1, 0.5)), Sphere((0.35, 0.25, 0.5), 0.08),
              Box((-0.4, 0.4, 0.5), (0.15, 0.15, 0.3), (0.0, 0.0, 0.3826834, 0.9238795)))
 
+ROUNDED_BOXES = (Box((0.5, -0.3, 0.35), (0.2, 0.1, 0.5)), Sphere((0.35, 0.25, 0.5), 0.08),
+                 Box((-0.4, 0.4, 0.5), (0.15, 0.15, 0.3)), Sphere((0.0, -0.5, 0.8), 0.1))
+
 
 def random_configurations(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(PANDA.lower, PANDA.upper, size=(n, 7))
@@ -47,23 +50,46 @@ def test_sphere_jacobian_is_autograds():
         torch.testing.assert_close(jacobian[b], reference, atol=1e-10, rtol=0)
 
 
-def test_clearance_and_its_gradient_are_the_nearest_spheres():
-    field = PandaClearance(OBSTACLES, dtype=torch.float64)
+@pytest.mark.parametrize("rounded", [False, True], ids=["with an oriented box", "rounded boxes"])
+def test_clearance_and_its_gradient_are_the_nearest_spheres(rounded):
+    obstacles = ROUNDED_BOXES if rounded else OBSTACLES
+    field = PandaClearance(obstacles, dtype=torch.float64)
     q = torch.as_tensor(random_configurations(40, seed=1).reshape(4, 10, 7), dtype=torch.float64)
     clearance, gradient = field.distance_with_gradient(q)
     assert clearance.shape == (4, 10) and gradient.shape == (4, 10, 7)
-    tensors = ObstacleTensors.from_obstacles(OBSTACLES, 3, dtype=torch.float64)
-    radii = panda_kinematics().radii
+    tensors = ObstacleTensors.from_obstacles(obstacles, 3, dtype=torch.float64)
+    kin = panda_kinematics()
+    arm = kin.sphere_joint != 0          # the base's spheres never move: left to Coal
 
     def direct(x):
-        return (signed_distance(sphere_centers(x.reshape(-1, 7)), tensors) - radii).amin(dim=-1)
+        return (signed_distance(sphere_centers(x.reshape(-1, 7))[:, arm], tensors) - kin.radii[arm]).amin(dim=-1)
 
     torch.testing.assert_close(clearance.reshape(-1), direct(q))
     torch.testing.assert_close(field.distance(q), clearance)
     flat = q.reshape(-1, 7).clone().requires_grad_(True)
     direct(flat).sum().backward()
     torch.testing.assert_close(gradient.reshape(-1, 7), flat.grad, atol=1e-9, rtol=1e-6)
-    assert PandaClearance(()).count == 0 and field.count == 3
+    assert PandaClearance(()).count == 0 and field.count == len(obstacles)
+
+
+@pytest.mark.parametrize("obstacles", [OBSTACLES, ROUNDED_BOXES], ids=["with an oriented box", "rounded boxes"])
+def test_capped_clearance_is_exact_below_the_cap_and_the_cap_beyond(obstacles):
+    """The culled clearance (a joint's spheres skipped when their bounding ball is beyond the cap
+    or the best so far) against every arm sphere measured, on configurations near and far."""
+    cap = 0.1
+    field = PandaClearance(obstacles, dtype=torch.float64, cap=cap)
+    q = torch.as_tensor(random_configurations(300, seed=3), dtype=torch.float64)
+    kin = panda_kinematics()
+    arm = kin.sphere_joint != 0
+    tensors = ObstacleTensors.from_obstacles(obstacles, 3, dtype=torch.float64)
+    direct = (signed_distance(sphere_centers(q)[:, arm], tensors) - kin.radii[arm]).amin(dim=-1)
+    clearance, gradient = field.distance_with_gradient(q)
+    below = direct < cap
+    assert 30 < int(below.sum()) < 270      # both sides of the cap are exercised
+    torch.testing.assert_close(clearance, direct.clamp(max=cap))
+    assert torch.all(gradient[~below] == 0) and torch.all(gradient[below].norm(dim=-1) > 0)
+    _, exact_gradient = PandaClearance(obstacles, dtype=torch.float64).distance_with_gradient(q)
+    torch.testing.assert_close(gradient[below], exact_gradient[below])
 
 
 def test_checker_reports_coal_and_the_spheres_clearance():

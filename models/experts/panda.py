@@ -35,13 +35,13 @@ import torch
 
 from ..panda_collision import CHECK_STEP, PandaCollisionChecker, world_objects
 from ..panda_kinematics import joint_poses, panda_kinematics
-from ..panda_scenes import FAMILIES, PandaSceneError, PandaSceneInstance, sample_panda_scene
+from ..panda_scenes import FAMILIES, PANDA_SCENE_NAMES, PandaSceneError, PandaSceneInstance, sample_panda_scene
 from ..scenes import Obstacle
 
 __all__ = ["PANDA_RANDOM", "PANDA_SCENES", "PandaSphereField", "PandaExactCheck", "PandaContext", "panda_context"]
 
 PANDA_RANDOM = "panda-random"          # every family in turn: context i is FAMILIES[i % 4]
-PANDA_SCENES = FAMILIES + (PANDA_RANDOM,)
+PANDA_SCENES = PANDA_SCENE_NAMES + (PANDA_RANDOM,)
 REPORT_CAP = 1.0                       # m: the exact check's clearances are min(clearance, this)
 
 
