@@ -29,13 +29,15 @@ from flowmp.models.fallback import FallbackSettings, path_channels
 from flowmp.models.finish import FinishInputs, finish, fit_for_horizon
 from flowmp.models.panda_queries import BENCHMARK_SEEDS, PandaHeldOutQuery, panda_queries
 from flowmp.models.panda_scenes import FAMILIES, SHIPPED
+from flowmp.models.planner import ARM_DENSE
 from flowmp.models.polish import PolishConfig
+from flowmp.models.smooth import SmoothConfig
 from flowmp.models.requests import Limits
 from flowmp.models.resolve import resolve_limits
 from flowmp.models.robots import get_robot
 from flowmp.models.worlds import collision_checker, polish_field
 
-from .csv_rows import write_rows
+from .csv_rows import read_rows, write_rows
 from .motion_quality import MotionStats
 from .panda_recheck import PandaRecheck
 from .service_benchmark import Server, machine_description
@@ -145,7 +147,8 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
             continue
         inputs = FinishInputs(robot, collision_checker(robot, q.all_obstacles), fit,
                               polish_field(robot, q.scene_obstacles, q.obstacles + q.extra), limits, q.start, q.goal,
-                              LENGTH, PolishConfig(iterations=FALLBACK.polish_iterations))
+                              LENGTH, PolishConfig(iterations=FALLBACK.polish_iterations, dense=ARM_DENSE),
+                              smooth=SmoothConfig(dense=ARM_DENSE))      # as the service finishes the arm's
         finished, timing = finish(path_channels([path], FALLBACK.path_horizon), inputs)
         latencies.append((time.perf_counter() - t) * 1e3)
         coal_ms.append(timing.collision), ruckig.append(timing.limits)
@@ -185,6 +188,9 @@ def run_panda_benchmark(out_dir: Path, queries: int | None, scenes: list[str] | 
 
     n = queries or 100
     variants = [(s, e) for s, e in VARIANTS if not scenes or s in scenes]
+    # a run of some variants keeps an earlier run's rows of the others (--scenes)
+    previous = [r for r in read_rows(out_dir / "panda.csv", PandaRow) if (r.scene, r.extra) not in set(variants)] \
+        if (out_dir / "panda.csv").exists() else []
     rows: list[PandaRow] = []
     started = time.perf_counter()
     with Server(checkpoints) as server, FlowMPClient(server.url, timeout=120.0) as client:
@@ -192,7 +198,8 @@ def run_panda_benchmark(out_dir: Path, queries: int | None, scenes: list[str] | 
             held_out = panda_queries(scene, n, BENCHMARK_SEEDS, extra)
             rows.append(run_flowmp(client, scene, extra, held_out))
             rows.append(run_ompl(scene, extra, held_out))
-            _write(out_dir, rows, n, time.perf_counter() - started)
+            merged = sorted(previous + rows, key=lambda r: VARIANTS.index((r.scene, r.extra)))
+            _write(out_dir, merged, time.perf_counter() - started)
     return out_dir / "PANDA.md"
 
 
@@ -231,12 +238,12 @@ def target_lines(rows: list[PandaRow]) -> list[str]:
             f"- p50 <= 300 ms: highest {worst_p50:.0f} ms ({miss(worst_p50 <= 300)}).", ""]
 
 
-def _write(out_dir: Path, rows: list[PandaRow], n: int, elapsed: float) -> None:
+def _write(out_dir: Path, rows: list[PandaRow], elapsed: float) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_rows(out_dir / "panda.csv", rows, PandaRow)
-    body = [f"Held-out queries per variant: {n} (seeds from {BENCHMARK_SEEDS}); batch {BATCH}, length {LENGTH}; "
+    body = [f"Held-out queries per variant: column n (seeds from {BENCHMARK_SEEDS}); batch {BATCH}, length {LENGTH}; "
             f"pose goals within {POSE_TOLERANCE[0] * 1e3:.0f} mm and {POSE_TOLERANCE[1]} rad. "
-            f"Machine: {machine_description()}. Run time {elapsed / 60:.1f} min.", "",
+            f"Machine: {machine_description()}. Last run {elapsed / 60:.1f} min.", "",
             "Field alone: the answer had a valid trajectory without the fallback running. IK, Coal, Ruckig: "
             "the service's `timing_ms` (ik, collision, limits), means. Duration, ratio to toppra's "
             "time-optimal timing of the same path, and normalised jerk: medians over the valid best "

@@ -211,7 +211,8 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     # retimed along the path within the limits (models.retime); the original polygon is a
     # candidate, so no motion gets longer
     # a refit moves the path by millimetres: it must keep the clearance the smoothing kept
-    guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep)
+    guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep,
+                           inputs.smooth.dense)
     required = guard.requirement(control) if inputs.retime.enabled else None
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
                               inputs.retime, acceptable=lambda c: guard.keeps(c, required))

@@ -17,6 +17,7 @@ from .fallback import run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
 from .polish import PolishConfig
+from .smooth import SmoothConfig
 from .requests import FallbackMode, ModelInfo, PlanRequest, PlanResult, PlanStatus, StageTimings
 from .resolve import ResolvedRequest, resolve_request
 from .robots import Robot
@@ -53,13 +54,21 @@ def model_info(model: LoadedModel) -> ModelInfo:
     return ModelInfo(model.id, model.robot, model.scene, model.sha256)
 
 
+# The arm's polish and smoothing read its clearance at fewer points along a curve: each costs 75
+# covering spheres through the kinematics (~40x a point's), and Coal's 1 cm sub-steps judge the
+# whole motion afterwards; 48 of a 32-control-point quintic's points still see every span.
+ARM_DENSE = 48
+
+
 def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
     """The finish's inputs for a request: the same for the field's samples and the fallback's."""
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
+    dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
-                        request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
-                        request.duration, ranking=request.ranking)
+                        request.start, request.goal, request.length,
+                        PolishConfig(iterations=request.polish_iterations, **dense), request.duration,
+                        ranking=request.ranking, smooth=SmoothConfig(**dense))
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:

@@ -22,7 +22,7 @@ STUDIES = sorted((ROOT / "bench" / "checkpoints").glob("*.json"))
 
 
 def test_the_cards_are_all_there():
-    assert len(SHIPPED) == 7 and len(STUDIES) == 31
+    assert len(SHIPPED) == 9 and len(STUDIES) == 31   # 7 point-robot cards, the two Panda cards
 
 
 def _contains(written, original, key=""):
