@@ -15,13 +15,13 @@ from .distance_grid import ClearanceField
 from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
 from .metrics import normalised_jerk, path_length
-from .requests import Channels, RankingWeights, ReturnMode, Source, StageTimings, TrajectoryResult
-from .resolve import DynamicLimits
+from .requests import Channels, RankingWeights, ReturnMode, Source, Spline, StageTimings, TrajectoryResult
+from .resolve import DynamicLimits, check_fixed_rate_size
 from .retime import RetimeConfig, retime_controls
 from .smooth import ClearanceGuard, SmoothConfig, smooth_controls
 from .robots import Robot
 from .scenes import ObstacleTensors
-from .splines import QuinticFit, minimum_duration
+from .splines import DEGREE, QuinticFit, fixed_rate_steps, minimum_duration
 from .verify import positions_within_limits, trajectory_reports, verify_endpoints
 
 # Relative slack on the minimum duration, so the certificate survives float64 rounding.
@@ -35,7 +35,13 @@ class Timed:
     certified (N,) bool: the continuous trajectory is proven within the velocity,
     acceleration and jerk limits at every instant (sound peak bounds,
     QuinticFit.derivative_bounds), so between any two of its waypoints the trajectory itself
-    is a motion within the limits lasting exactly dt."""
+    is a motion within the limits lasting exactly dt.
+
+    t (N, L): each waypoint's time; points (N,): how many of the L waypoints are the
+    trajectory's own. At a fixed rate (`step`, s) the durations are whole multiples of it and
+    a shorter trajectory is padded at rest at its goal (its t stays at its duration), so the
+    whole batch shares one time step; otherwise every trajectory has all L, evenly spaced.
+    control (N, n, d), knots: the timed curves (q(t) = S(t / duration), degree 5)."""
 
     duration: torch.Tensor
     q: torch.Tensor
@@ -43,6 +49,11 @@ class Timed:
     qdd: torch.Tensor
     jerk: torch.Tensor
     certified: torch.Tensor
+    t: torch.Tensor
+    points: np.ndarray
+    control: torch.Tensor
+    knots: tuple[float, ...]
+    step: float | None = None
 
 
 def _limit_tensors(limits: DynamicLimits, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -57,31 +68,46 @@ def certified_duration(fit: QuinticFit, control: torch.Tensor, limits: DynamicLi
 
 
 def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limits: DynamicLimits,
-                      duration: float | None) -> Timed:
-    """Shortest duration within the limits (or the requested one), evaluated at `length`.
+                      duration: float | None, dt: float | None = None) -> Timed:
+    """Shortest duration within the limits (or the requested one), evaluated at `length`, or
+    at the fixed rate `dt` (s): then each duration is rounded up to whole dt steps and the
+    trajectory evaluated at every step, the last point at its duration.
 
     Timed on sound peak bounds of the phase derivatives, not on a sampled grid: the
     minimum-duration trajectory is within the limits at every instant, and neither the timing
     nor its certificate costs more at a larger L."""
     peaks = fit.derivative_bounds(control, (1, 2, 3))                         # each (N, d)
     limit = _limit_tensors(limits, control.dtype)
+    n = control.shape[0]
     if duration is None:
         T = minimum_duration(*(p[:, None, :] for p in peaks), *limit) * (1.0 + CERTIFICATE_TOLERANCE)
     else:
-        T = torch.full((control.shape[0],), float(duration), dtype=control.dtype)
-    certified = torch.ones(control.shape[0], dtype=torch.bool)
+        T = torch.full((n,), float(duration), dtype=control.dtype)
+    if dt is not None:
+        steps = fixed_rate_steps(T, dt)
+        check_fixed_rate_size(n, int(steps.max()) + 1, dt, float((steps * dt).max()))
+        T = steps * dt
+    certified = torch.ones(n, dtype=torch.bool)
     for k, (peak, lim) in enumerate(zip(peaks, limit), start=1):
         certified &= (peak / T[:, None] ** k <= lim).all(dim=1)
-    s0, s1, s2, s3 = fit.evaluate(control, length, (0, 1, 2, 3))
+    if dt is None:
+        s0, s1, s2, s3 = fit.evaluate(control, length, (0, 1, 2, 3))
+        t = torch.linspace(0.0, 1.0, length, dtype=control.dtype)[None] * T[:, None]
+        points = np.full(n, length)
+    else:
+        points = steps.long().numpy() + 1
+        s0, s1, s2, s3 = fit.evaluate_steps(control, points - 1, (0, 1, 2, 3))
+        t = torch.minimum(torch.arange(s0.shape[1], dtype=control.dtype)[None] * dt, T[:, None])
     Tc = T[:, None, None]
-    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified)
+    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified, t, points, control, fit.knots, dt)
 
 
 def trajectory_costs(timed: Timed, weights: RankingWeights = RankingWeights()) -> np.ndarray:
     """weights.duration * T + weights.length * path length + weights.jerk * normalised jerk,
-    per trajectory (models.requests.RankingWeights); non-finite costs rank last."""
+    per trajectory (models.requests.RankingWeights); non-finite costs rank last. A fixed-rate
+    batch's padding adds nothing: no length, and no time to integrate the jerk over."""
     T = timed.duration.double().numpy()
-    t = np.linspace(0.0, 1.0, timed.q.shape[1])[None] * T[:, None]
+    t = timed.t.double().numpy()
     q = timed.q.double().numpy()
     with np.errstate(invalid="ignore", over="ignore"):
         cost = (weights.duration * T + weights.length * path_length(q)
@@ -113,7 +139,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     q = timed.q.double().numpy()
     qd, qdd, qddd = timed.qd.double().numpy(), timed.qdd.double().numpy(), timed.jerk.double().numpy()
     T = timed.duration.double().numpy()
-    dt = T / (q.shape[1] - 1)
+    dt = np.full_like(T, timed.step) if timed.step is not None else T / (q.shape[1] - 1)
     t0 = time.perf_counter()
     collision = checker.check(q)
     t1 = time.perf_counter()
@@ -145,9 +171,11 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
         ratio[best], failing[best] = audit.limit_ratio[0], audit.failing_segment[0]
     t3 = time.perf_counter()
     reports = trajectory_reports(collision, LimitReport(limits_ok, ratio, failing), workspace_ok, ends_ok)
-    t_axes = [np.linspace(0.0, Ti, q.shape[1]) for Ti in T]
-    trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i], q[i], qd[i], qdd[i], float(costs[i]), reports[i],
-                                          source, qddd[i]) for i in range(q.shape[0]))
+    t_axes, points = timed.t.double().numpy(), timed.points
+    knots, control = np.asarray(timed.knots), timed.control.double().numpy()
+    trajectories = tuple(TrajectoryResult(float(T[i]), t_axes[i, :m], q[i, :m], qd[i, :m], qdd[i, :m], float(costs[i]),
+                                          reports[i], source, qddd[i, :m], Spline(DEGREE, knots, control[i]))
+                         for i, m in enumerate(points.tolist()))
     order = np.lexsort((costs, ~valid))
     return Verified(trajectories, order, (t1 - t0) * 1e3, (t3 - t2) * 1e3)
 
@@ -181,6 +209,7 @@ class FinishInputs:
     polish: PolishConfig
     duration: float | None = None
     source: Source = Source.FIELD  # the stage whose samples these are, stamped on every trajectory
+    dt: float | None = None  # s: a fixed rate instead of `length` points (time_trajectories)
     retime: RetimeConfig = RetimeConfig()
     smooth: SmoothConfig = SmoothConfig()
     ranking: RankingWeights = RankingWeights()
@@ -215,7 +244,7 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     required = guard.requirement(control) if inputs.retime.enabled else None
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
                               inputs.retime, acceptable=lambda c: guard.keeps(c, required))
-    timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
+    timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration, inputs.dt)
     t1 = time.perf_counter()
     verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source,
                                inputs.ranking)

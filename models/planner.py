@@ -59,7 +59,7 @@ def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
-                        request.duration, ranking=request.ranking)
+                        request.duration, ranking=request.ranking, dt=request.dt)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:

@@ -124,6 +124,7 @@ class PlanRequest:
     obstacles: tuple[Obstacle, ...] = ()
     num_trajectories: int = 25
     length: int = 64
+    dt: float | None = None  # seconds: evaluate at this fixed rate instead of at `length` points
     steps: int | None = None
     solver: Solver | None = None
     guidance: Guidance = field(default_factory=Guidance)
@@ -151,6 +152,18 @@ class Channels:
 
 
 @dataclass(frozen=True)
+class Spline:
+    """A timed trajectory as the curve it was sampled from: q(t) = S(t / duration) on
+    [0, duration], S the clamped B-spline of `degree` over phase [0, 1] with `knots`
+    (n + degree + 1,) and `control` points (n, d); velocity, acceleration and jerk are the
+    phase derivatives divided by duration, duration^2, duration^3 (uniform time scaling)."""
+
+    degree: int
+    knots: np.ndarray
+    control: np.ndarray
+
+
+@dataclass(frozen=True)
 class TrajectoryResult:
     """One timed trajectory and its verification report. t (L,), q/qd/qdd/qddd (L, d) in
     physical units. The verdict's fields read through (valid, rejected_by, ...)."""
@@ -164,6 +177,7 @@ class TrajectoryResult:
     verification: VerificationReport
     source: Source = Source.FIELD
     qddd: np.ndarray | None = None  # (L, d) jerk; None where a stage has none to give
+    spline: Spline | None = None  # the curve q, qd, qdd, qddd were sampled from
 
     @property
     def valid(self) -> bool:

@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+import torch
 
 from .field.checkpoint import LoadedModel
 from .oriented import unit_quaternion
@@ -21,6 +22,7 @@ from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits
                        Solver)
 from .robots import Robot, get_robot
 from .scenes import Obstacle, load_scene
+from .splines import fixed_rate_steps
 
 
 class PlanInputError(ValueError):
@@ -68,6 +70,7 @@ class ResolvedRequest:
     ranking: RankingWeights = RankingWeights()
     scene_obstacles: int = 0  # the first this many of `obstacles` are the scene's (fixed per scene)
     goal_pose: GoalPose | None = None
+    dt: float | None = None  # s: a fixed output rate instead of `length` points
 
 
 def workspace_dim(robot: Robot) -> int:
@@ -108,7 +111,21 @@ def _configuration(values, name: str, robot: Robot) -> np.ndarray:
     return array
 
 
-POSE_ROBOTS = ("panda",)  # robots whose hand a goal_pose places (models.panda_ik)
+POSE_ROBOTS = ("panda",)
+MIN_DT = 1e-4  # s: a 10 kHz output rate, above any controller's
+# At a fixed rate dt, a batch is evaluated at this many points at most (trajectories x the
+# longest one's points): what `length` allows, 256 x 1024 (ARCHITECTURE.md §7, `dt`)
+MAX_FIXED_RATE_POINTS = 256 * 1024
+
+
+def check_fixed_rate_size(trajectories: int, points: int, dt: float, longest: float) -> None:
+    """PlanInputError on `dt` when a batch at that rate would pass MAX_FIXED_RATE_POINTS; the
+    planner calls it again once the durations are known (models.finish.time_trajectories)."""
+    if trajectories * points > MAX_FIXED_RATE_POINTS:
+        coarsest = longest / (MAX_FIXED_RATE_POINTS // trajectories - 1)
+        raise PlanInputError("dt", f"{dt:g} s is too fine for this answer: its longest trajectory lasts {longest:.4g} s, "
+                                   f"{points} points x {trajectories} trajectories > {MAX_FIXED_RATE_POINTS}; use dt >= "
+                                   f"{coarsest:.3g} s or fewer trajectories")  # robots whose hand a goal_pose places (models.panda_ik)
 
 
 def _goal_pose(pose: GoalPose, robot: Robot) -> GoalPose:
@@ -175,6 +192,12 @@ def _check_ranges(request: PlanRequest) -> None:
         value = getattr(request, name)
         if value is not None and not (np.isfinite(value) and value > 0):
             raise PlanInputError(name, f"must be a finite number > 0, got {value}")
+    if request.dt is not None:
+        if not (np.isfinite(request.dt) and request.dt >= MIN_DT):
+            raise PlanInputError("dt", f"must be a finite number >= {MIN_DT} s, got {request.dt}")
+        if request.duration is not None:  # the answer's size is known now: refused before planning
+            steps = int(fixed_rate_steps(torch.tensor([float(request.duration)], dtype=torch.float64), request.dt))
+            check_fixed_rate_size(request.num_trajectories, steps + 1, request.dt, steps * request.dt)
 
 
 def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
@@ -202,4 +225,4 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         # resolved when the request arrives, so time spent queued counts against it too
         deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
         min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking,
-        scene_obstacles=scene_obstacles, goal_pose=goal_pose)
+        scene_obstacles=scene_obstacles, goal_pose=goal_pose, dt=request.dt)

@@ -25,6 +25,8 @@ class Robot:
     collision_radius:             radius of the point robot's collision sphere (m); 0 for an arm,
                                   whose collision geometry is its links' (models.panda)
     check_step:                   largest travel of any robot point between two collision checks
+    joint_names:                  (dof,) the robot's own names of its axes, in configuration order
+                                  (the Panda's from its Pinocchio model; x, y, z for point robots)
     """
 
     name: str
@@ -36,6 +38,7 @@ class Robot:
     max_jerk: np.ndarray
     collision_radius: float
     check_step: float
+    joint_names: tuple[str, ...]
 
     @property
     def is_point(self) -> bool:
@@ -58,6 +61,7 @@ def _point_mass(dim: int) -> Robot:
         max_jerk=10.0 * ones,
         collision_radius=0.01,
         check_step=0.005,
+        joint_names=("x", "y", "z")[:dim],
     )
 
 
@@ -76,6 +80,7 @@ def _panda() -> Robot:
         max_jerk=panda.max_jerk.copy(),
         collision_radius=0.0,
         check_step=0.01,
+        joint_names=tuple(panda.model.names[1:]),
     )
 
 

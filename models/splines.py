@@ -25,6 +25,10 @@ def clamped_knots(n_ctrl: int, degree: int = DEGREE) -> np.ndarray:
 @lru_cache(maxsize=64)
 def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
     """Basis matrix (length, n_ctrl) of the `order`-th phase derivative at s = linspace(0, 1, length)."""
+    return _basis_values(knots, length, order)
+
+
+def _basis_values(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
     knots_arr = np.asarray(knots)
     n_ctrl = len(knots_arr) - DEGREE - 1
     spline = BSpline(knots_arr, np.eye(n_ctrl), DEGREE, extrapolate=False)
@@ -94,6 +98,24 @@ class QuinticFit:
     def evaluate(self, control: torch.Tensor, length: int, orders: tuple[int, ...] = (0, 1, 2)) -> list[torch.Tensor]:
         """S^(k) at `length` evenly spaced phases for each k in `orders`; each (N, length, d)."""
         return [torch.einsum("lc,ncd->nld", self.basis(length, k, control), control) for k in orders]
+
+    def evaluate_steps(self, control: torch.Tensor, steps: np.ndarray,
+                       orders: tuple[int, ...] = (0, 1, 2)) -> list[torch.Tensor]:
+        """S^(k) at phases j / steps[i], j = 0 .. steps[i], for each trajectory i, padded at rest
+        to max(steps) + 1 points (S(1) and zero derivatives): a fixed-rate evaluation of a batch
+        whose durations differ. Each (N, max(steps) + 1, d); rows sharing a step count share
+        their basis (the same as `evaluate` at steps + 1 points)."""
+        steps = np.asarray(steps, dtype=np.int64)
+        n, points = control.shape[0], int(steps.max()) + 1
+        out = [control.new_zeros((n, points, control.shape[2])) for _ in orders]
+        for m in np.unique(steps).tolist():
+            rows = torch.as_tensor(np.flatnonzero(steps == m))
+            for value, k in zip(out, orders):
+                basis = torch.as_tensor(_basis_values(self.knots, m + 1, k), dtype=control.dtype, device=control.device)
+                value[rows, :m + 1] = torch.einsum("lc,ncd->nld", basis, control[rows])
+                if k == 0:
+                    value[rows, m + 1:] = control[rows, -1:]  # at rest at the goal after the motion
+        return out
 
     def derivative_bounds(self, control: torch.Tensor, orders: tuple[int, ...] = (1, 2, 3)) -> list[torch.Tensor]:
         """Upper bounds (N, d) of max over s in [0, 1] of |S^(k)(s)| per axis, for each k.
@@ -175,6 +197,16 @@ def via_point_operators(n_via: int, length: int) -> tuple[np.ndarray, np.ndarray
 # ---------------------------------------------------------------------------------------
 # Time scaling
 # ---------------------------------------------------------------------------------------
+
+# A duration within this (relative) of a whole number of dt steps counts as that number
+STEP_ROUNDING = 1e-12
+
+
+def fixed_rate_steps(duration: torch.Tensor, dt: float) -> torch.Tensor:
+    """Whole numbers of dt steps (N,) covering each duration (N,): the duration rounded up to
+    a multiple of dt. Uniformly slower, the trajectory stays within the limits it was timed in."""
+    return torch.ceil(duration / dt * (1.0 - STEP_ROUNDING)).clamp(min=1)
+
 
 def minimum_duration(d1: torch.Tensor, d2: torch.Tensor, d3: torch.Tensor, max_velocity: torch.Tensor,
                      max_acceleration: torch.Tensor, max_jerk: torch.Tensor,

@@ -7,10 +7,12 @@ configurations (`models.panda_world`), built on first use so that Pinocchio load
 - `collision_checker`: `check(q)` -> CollisionReport, `points_in_collision(points)`;
 - `polish_field`: `count`, `distance`, `distance_with_gradient` (the polish and the smoothing);
 - `guidance_field`: the same interface on the model's device (the sampler's guidance);
-- `state_checker`: OMPL's validity of one state (the fallback's RRT-Connect).
+- `state_checker`: OMPL's validity of one state (the fallback's RRT-Connect);
+- `collision_summary`: what the exact check sees, in a few numbers (GET /robots).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
@@ -20,7 +22,8 @@ from .distance_grid import clearance_field
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors
 
-__all__ = ["collision_checker", "polish_field", "guidance_field", "state_checker"]
+__all__ = ["collision_checker", "polish_field", "guidance_field", "state_checker", "CollisionSummary",
+           "collision_summary"]
 
 
 def _arm(robot: Robot) -> None:
@@ -65,3 +68,37 @@ def state_checker(robot: Robot, obstacles: Sequence[Obstacle], margin: float):
     _arm(robot)
     from .panda_world import PandaStateChecker
     return PandaStateChecker(robot, obstacles, margin)
+
+
+@dataclass(frozen=True)
+class CollisionSummary:
+    """A robot's collision model in brief. kind: "sphere" (a point robot: one sphere of
+    `radius`) or "meshes" (an arm: `geometries` link meshes and boxes on `links`, checked
+    against each other in `self_collision_pairs` pairs, and `guidance_spheres` covering
+    spheres for guidance and polish). check_step: the largest travel of any robot point
+    between two exact checks (m). source: where the geometry comes from."""
+
+    kind: str
+    check_step: float
+    radius: float | None = None
+    geometries: int | None = None
+    self_collision_pairs: int | None = None
+    links: tuple[str, ...] = ()
+    guidance_spheres: int | None = None
+    source: str = ""
+
+
+def collision_summary(robot: Robot) -> CollisionSummary:
+    if robot.is_point:
+        return CollisionSummary("sphere", robot.check_step, radius=robot.collision_radius,
+                                source="a sphere at the configuration (obstacles live in configuration space)")
+    _arm(robot)
+    from .panda import panda_model
+    from .panda_kinematics import panda_kinematics
+
+    panda = panda_model()
+    return CollisionSummary("meshes", robot.check_step, geometries=len(panda.collision_model.geometryObjects),
+                            self_collision_pairs=len(panda.collision_model.collisionPairs), links=panda.link_names,
+                            guidance_spheres=int(panda_kinematics().radii.numel()),
+                            source="example-robot-data's Panda URDF (collision meshes, fingers open) and SRDF "
+                                   "(disabled pairs), through Pinocchio")

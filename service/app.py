@@ -35,7 +35,7 @@ from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
-from .routers import health, models, plan
+from .routers import catalog, health, models, plan
 from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
 from .schemas import error_body, internal_error_item, validation_items
@@ -80,7 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.flowmp = state
-    for router in (plan.router, models.router, health.router):
+    for router in (plan.router, models.router, catalog.router, health.router):
         app.include_router(router)
     _add_exception_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)

@@ -1,7 +1,9 @@
-"""`flowmp` command line: serve, generate, train, calibrate, plan, bench.
+"""`flowmp` command line: serve, generate, train, calibrate, plan, health, models, bench.
 
 Each subcommand parses its arguments here, at the edge, and calls into `models` (or the
-service) with explicit parameters."""
+service) with explicit parameters. `plan`, `health` and `models` talk to a running server
+over HTTP when given `--url` (httpx; the answers printed as JSON), `plan` runs in process
+otherwise."""
 from __future__ import annotations
 
 import argparse
@@ -107,25 +109,94 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_plan(args: argparse.Namespace) -> int:
+def _plan_in_process(args: argparse.Namespace, raw: dict) -> tuple[dict, list[dict], dict]:
+    """The answer's JSON, the scene's and request's obstacles, and the robot's GET /robots entry."""
     from flowmp.models.planner import plan
     from flowmp.models.registry import ModelRegistry
+    from flowmp.models.scenes import load_scene
+    from flowmp.service.catalog import robots_response
     from flowmp.service.schemas import PlanRequestIn, plan_response, to_plan_request
 
-    body = PlanRequestIn.model_validate_json(Path(args.request).read_text())
+    body = PlanRequestIn.model_validate(raw)
     registry = ModelRegistry.from_directory(args.checkpoints, device=args.device)
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)
-    result = plan(model, request)
-    response = plan_response(result, request_id="local")
-    text = response.model_dump_json(indent=1) if args.full else json.dumps(
-        {"status": response.status, "num_valid": response.num_valid, "num_sampled": response.num_sampled,
-         "best": response.best, "timing_ms": response.timing_ms.model_dump(), "model": response.model.model_dump(),
-         "best_trajectory": None if response.best is None else {
-             k: getattr(response.trajectories[response.best], k)
-             for k in ("duration", "min_clearance", "limit_ratio", "cost")}}, indent=1)
-    print(text)
-    return 0 if result.num_valid else 1
+    answer = plan_response(plan(model, request), request_id="local").model_dump(mode="json")
+    scene = [o.to_dict() for o in load_scene(body.scene).obstacles] if body.scene else []
+    robot = next(r for r in robots_response(registry).model_dump(mode="json")["robots"] if r["name"] == body.robot)
+    return answer, scene, robot
+
+
+def _plan_over_http(args: argparse.Namespace, raw: dict) -> tuple[dict, list[dict], dict]:
+    with _http(args) as http:
+        answer = _answer(http.post("/plan", json=raw, timeout=None))
+        scene = []
+        if raw.get("scene"):
+            scenes = _answer(http.get("/scenes"))["scenes"]
+            scene = next((s["obstacles"] for s in scenes if s["name"] == raw["scene"]), [])
+        robot = next(r for r in _answer(http.get("/robots"))["robots"] if r["name"] == raw["robot"])
+    return answer, scene, robot
+
+
+class _HTTPFailure(Exception):
+    """An error answer or no answer from the server: printed, exit status 2."""
+
+
+def _http(args: argparse.Namespace):
+    import httpx
+
+    return httpx.Client(base_url=args.url, timeout=args.timeout, headers={"accept": "application/json"})
+
+
+def _answer(response) -> dict:
+    if response.status_code >= 400:
+        raise _HTTPFailure(f"HTTP {response.status_code} from {response.request.url}: {response.text[:2000]}")
+    return response.json()
+
+
+def _summary(answer: dict) -> dict:
+    best = answer.get("best")
+    keys = ("duration", "min_clearance", "limit_ratio", "cost", "source")
+    return {"status": answer["status"], "error_code": answer["error_code"], "num_valid": answer["num_valid"],
+            "num_sampled": answer["num_sampled"], "best": best, "planning_time": answer["planning_time"],
+            "timing_ms": answer["timing_ms"], "model": answer["model"],
+            "best_trajectory": None if best is None else {k: answer["trajectories"][best][k] for k in keys},
+            "rejected": sorted({r for t in answer["trajectories"] for r in t["rejected_by"]})}
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    raw = json.loads(Path(args.request).read_text())
+    if not isinstance(raw, dict):
+        print(f"{args.request}: a plan request is a JSON object", file=sys.stderr)
+        return 2
+    try:
+        answer, scene, robot = (_plan_over_http if args.url else _plan_in_process)(args, raw)
+    except _HTTPFailure as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    print(json.dumps(answer if args.full else _summary(answer), indent=1))
+    if args.plot:
+        from .plot import plot_plan
+
+        print(f"wrote {plot_plan(answer, raw, scene + list(raw.get('obstacles') or []), robot, args.plot)}",
+              file=sys.stderr)
+    return 0 if answer["num_valid"] else 1
+
+
+def _cmd_get(path: str):
+    def command(args: argparse.Namespace) -> int:
+        try:
+            with _http(args) as http:
+                payload = _answer(http.get(path))
+        except _HTTPFailure as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        if path == "/models" and not args.full:  # one line per card: id, robot, scene, recommendation
+            payload = {"models": [{k: m.get(k) for k in ("id", "robot", "scene", "recommended")}
+                                  for m in payload["models"]]}
+        print(json.dumps(payload, indent=1))
+        return 0 if path != "/health" or payload.get("status") == "ok" else 1
+    return command
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -148,8 +219,30 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version("flowmp")
+    except metadata.PackageNotFoundError:  # a bare source tree
+        return "0+unknown"
+
+
+def _url_option(p: argparse.ArgumentParser, required: bool) -> None:
+    from .settings import Settings
+
+    default = f"http://127.0.0.1:{Settings.model_fields['port'].default}"
+    if required:
+        p.add_argument("--url", default=default, help=f"the running server (default {default})")
+    else:
+        p.add_argument("--url", default=None, help=f"plan on this running server (e.g. {default}) instead of in "
+                                                   "process")
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for an answer")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowmp", description="FlowMP motion-planning service and tools")
+    parser.add_argument("--version", action="version", version=f"flowmp {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("serve", help="start the HTTP service with the shipped (or given) checkpoints")
@@ -209,12 +302,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("plan", help="run one plan request from a JSON file locally (no server)")
-    p.add_argument("request")
-    p.add_argument("--checkpoints", type=Path, default=None)
-    p.add_argument("--device", default=None)
+    p = sub.add_parser("plan", help="one plan request from a JSON file: in process, or on a server with --url")
+    p.add_argument("request", help="a POST /plan body, e.g. examples/requests/maze2d.json")
+    _url_option(p, required=False)
+    p.add_argument("--checkpoints", type=Path, default=None, help="in process: checkpoint folder (default: shipped)")
+    p.add_argument("--device", default=None, help="in process: cpu | cuda")
+    p.add_argument("--plot", type=Path, default=None, metavar="OUT.png",
+                   help="draw the scene, every returned trajectory and the best one's profiles against the limits")
     p.add_argument("--full", action="store_true", help="print the whole response")
     p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("health", help="GET /health of a running server (exit 1 unless ok)")
+    _url_option(p, required=True)
+    p.set_defaults(func=_cmd_get("/health"))
+
+    p = sub.add_parser("models", help="GET /models of a running server: the loaded checkpoints")
+    _url_option(p, required=True)
+    p.add_argument("--full", action="store_true", help="the whole cards")
+    p.set_defaults(func=_cmd_get("/models"))
 
     p = sub.add_parser("bench", help="run the benchmark; writes bench/RESULTS.md, CSV and PNG")
     p.add_argument("--quick", action="store_true")

@@ -12,15 +12,18 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal, Union
 
-import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import InitErrorDetails
 
 from flowmp.models.card import ModelCard, card_to_json
 from flowmp.models.requests import (FallbackMode, GoalPose, Guidance, Limits, ModelInfo, PlanRequest, PlanResult, PlanStatus,
-                                    RankingWeights, ReturnMode, Solver, StageTimings, TrajectoryResult)
+                                    RankingWeights, ReturnMode, Solver, StageTimings)
 from flowmp.models.oriented import Cylinder, unit_quaternion
+from flowmp.models.robots import get_robot, robot_names
 from flowmp.models.scenes import Box, Obstacle, Sphere
+
+from .moveit import ErrorCodeOut, PlanningTime, ScalingFactor, alias_conflicts, error_code_out, or_alias
+from .trajectories import RejectionOut, SplineOut, TrajectoryOut, trajectory_out  # noqa: F401 - part of the wire
 
 MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
 MAX_OBSTACLES = 512
@@ -142,7 +145,7 @@ class PlanRequestIn(_Wire):
         "num_trajectories": 8, "seed": 0}]})
 
     robot: Annotated[str, Field(min_length=1, max_length=64,
-                                description="a registered robot: point_mass_2d | point_mass_3d | panda")]
+                                description=f"a registered robot: {' | '.join(robot_names())} (GET /robots)")]
     start: Configuration
     goal: Configuration | None = Field(None, description="the goal configuration; required unless goal_pose is given")
     goal_pose: GoalPoseIn | None = Field(None, description="the panda's hand pose instead of goal (the planner solves "
@@ -154,6 +157,9 @@ class PlanRequestIn(_Wire):
     obstacles: Annotated[list[ObstacleIn], Field(max_length=MAX_OBSTACLES)] = []
     num_trajectories: Annotated[int, Field(ge=1, le=256)] = 25
     length: Annotated[int, Field(ge=8, le=1024, description="waypoints returned")] = 64
+    dt: Annotated[float, Field(allow_inf_nan=False, ge=1e-4, le=MAX_DURATION_S)] | None = Field(
+        None, description="seconds: return waypoints at this fixed rate instead of `length` evenly spaced ones; each "
+                          "duration is rounded up to whole steps, the last waypoint at it (not with `length`)")
     steps: Annotated[int, Field(ge=1, le=200)] | None = Field(None, description="default: the model card's")
     solver: Literal["rk4", "midpoint", "euler"] | None = Field(None, description="default: the model card's")
     guidance: GuidanceIn = GuidanceIn()
@@ -173,11 +179,17 @@ class PlanRequestIn(_Wire):
                             "when the field gives fewer than min_valid valid trajectories and the deadline allows; "
                             "never: the field alone")
     ranking: RankingIn = RankingIn()
+    # moveit_msgs/MotionPlanRequest's names (service.moveit): 0 = not set, as in MoveIt
+    max_velocity_scaling_factor: ScalingFactor | None = Field(None, description="MoveIt's name of limits.velocity_scale")
+    max_acceleration_scaling_factor: ScalingFactor | None = Field(
+        None, description="MoveIt's name of limits.acceleration_scale")
+    allowed_planning_time: PlanningTime | None = Field(None, description="MoveIt's name of timeout_s (seconds)")
 
     @model_validator(mode="wrap")
     @classmethod
     def _one_goal(cls, data: Any, handler) -> "PlanRequestIn":
-        """Exactly one of goal and goal_pose: a missing goal is reported with the other field errors."""
+        """Exactly one of goal and goal_pose (a missing goal is reported with the other field
+        errors), of length and dt, and of a field and its MoveIt alias."""
         both = neither = False
         if isinstance(data, dict):
             given = [data.get(k) is not None for k in ("goal", "goal_pose")]
@@ -186,6 +198,10 @@ class PlanRequestIn(_Wire):
                  [InitErrorDetails(type="value_error", loc=("goal_pose",), input=data.get("goal_pose"),
                                    ctx={"error": "give either goal (a configuration) or goal_pose, not both"})]
                  if both else [])
+        if isinstance(data, dict) and data.get("dt") is not None and data.get("length") is not None:
+            extra.append(InitErrorDetails(type="value_error", loc=("dt",), input=data["dt"], ctx={
+                "error": "give either length (a number of waypoints) or dt (a fixed rate), not both"}))
+        extra += alias_conflicts(data)
         try:
             body = handler(data)
         except ValidationError as exc:
@@ -203,37 +219,6 @@ class PlanRequestIn(_Wire):
 
 class _Out(BaseModel):
     model_config = ConfigDict(frozen=True)
-
-
-RejectionOut = Literal["collision", "limits", "workspace", "endpoints"]  # models.verify.Rejection, in its order
-
-
-class TrajectoryOut(_Out):
-    duration: float
-    t: list[float] = Field(description="[L] seconds, 0 .. duration")
-    q: list[list[float]] = Field(description="[L][d] positions")
-    qd: list[list[float]] = Field(description="[L][d] velocities")
-    qdd: list[list[float]] = Field(description="[L][d] accelerations")
-    qddd: list[list[float]] | None = Field(None, description="[L][d] jerks (the timed spline's third derivative)")
-    collision_free: bool
-    min_clearance: float | None = Field(description="m; null when the request has no obstacles (+inf)")
-    within_limits: bool = Field(description="velocity / acceleration / jerk within limits and every waypoint "
-                                            "inside the position bounds. For collision-free "
-                                            "trajectories: the continuous trajectory proven within the limits by "
-                                            "the timing's spline bounds (the one ranked first also passes Ruckig "
-                                            "on every segment), otherwise every segment checked by Ruckig; "
-                                            "waypoint states only for trajectories already in collision")
-    limit_ratio: float | None = Field(description="worst used fraction of a limit; null where Ruckig failed (+inf)")
-    cost: float | None
-    valid: bool
-    rejected_by: list[RejectionOut] = Field(
-        description="why the trajectory is not valid, in this order: 'collision' (Coal found a collision), "
-                    "'limits' (a velocity / acceleration / jerk limit), 'workspace' (a waypoint outside the "
-                    "robot's position bounds), 'endpoints' (the ends are not start / goal); empty when valid. "
-                    "On a trajectory rejected for another reason, 'limits' comes from its waypoint states only")
-    source: Literal["field", "fallback"] = Field(
-        description="the stage that produced it: the motion field, or the fallback planner's path (possibly "
-                    "redrawn by the field)")
 
 
 class ModelInfoOut(_Out):
@@ -261,17 +246,12 @@ class TimingOut(_Out):
 
 PlanStatusOut = Literal["SUCCESS", "NO_VALID_TRAJECTORY", "START_IN_COLLISION", "GOAL_IN_COLLISION",
                         "START_OUT_OF_LIMITS", "GOAL_OUT_OF_LIMITS", "TIMED_OUT", "NO_IK_SOLUTION"]
-# Each status as moveit_msgs/MoveItErrorCodes says it (the answer's error_code)
-MOVEIT_ERROR_CODES = {"SUCCESS": 1, "NO_VALID_TRAJECTORY": -1, "TIMED_OUT": -6, "START_IN_COLLISION": -10,
-                      "GOAL_IN_COLLISION": -12, "START_OUT_OF_LIMITS": -26, "GOAL_OUT_OF_LIMITS": -27,
-                      "NO_IK_SOLUTION": -31}
 
 
 class PlanResponse(_Out):
     status: PlanStatusOut
-    error_code: int = Field(description="the status as a moveit_msgs/MoveItErrorCodes value: SUCCESS 1, PLANNING_FAILED "
-                                        "-1, TIMED_OUT -6, START_STATE_IN_COLLISION -10, GOAL_IN_COLLISION -12, "
-                                        "START_STATE_INVALID -26, GOAL_STATE_INVALID -27, NO_IK_SOLUTION -31")
+    error_code: ErrorCodeOut = Field(description="the status as moveit_msgs/MoveItErrorCodes (service.moveit)")
+    planning_time: float = Field(description="seconds the planner spent (timing_ms.total / 1000), as MoveIt's")
     best: int | None = Field(description="index into trajectories of the best valid one")
     trajectories: list[TrajectoryOut]
     num_sampled: int
@@ -356,43 +336,23 @@ def to_plan_request(body: PlanRequestIn) -> PlanRequest:
         obstacles=tuple(_obstacle(o) for o in body.obstacles),
         num_trajectories=body.num_trajectories,
         length=body.length,
+        dt=body.dt,
         steps=body.steps,
         solver=Solver(body.solver) if body.solver is not None else None,
         guidance=Guidance(g.collision, g.smoothness, g.prior, g.start_fraction),
-        limits=Limits(lim.velocity_scale, lim.acceleration_scale, lim.jerk_scale,
+        limits=Limits(or_alias(body.max_velocity_scaling_factor, lim.velocity_scale),
+                      or_alias(body.max_acceleration_scaling_factor, lim.acceleration_scale), lim.jerk_scale,
                       _tuple_or_none(lim.max_velocity), _tuple_or_none(lim.max_acceleration),
                       _tuple_or_none(lim.max_jerk)),
         polish_iterations=body.polish_iterations,
         duration=body.duration,
         seed=body.seed,
         return_mode=ReturnMode(body.return_mode),
-        timeout_s=body.timeout_s,
+        timeout_s=or_alias(body.allowed_planning_time, body.timeout_s),
         min_valid=body.min_valid,
         fallback=FallbackMode(body.fallback),
         ranking=RankingWeights(body.ranking.duration, body.ranking.length, body.ranking.jerk),
     )
-
-
-def _finite_or_none(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _rows(a: np.ndarray) -> list:
-    return np.asarray(a, dtype=float).tolist()
-
-
-def _trajectory(t: TrajectoryResult) -> TrajectoryOut:
-    # Built unvalidated: the core already guarantees the types, and a 256 x 1024 batch would
-    # spend most of its serialisation time re-validating floats. Non-finite array entries
-    # (only in invalid trajectories) are written as null by pydantic's serialiser.
-    return TrajectoryOut.model_construct(
-        duration=float(t.duration), t=_rows(t.t), q=_rows(t.q), qd=_rows(t.qd), qdd=_rows(t.qdd),
-        qddd=None if t.qddd is None else _rows(t.qddd), collision_free=bool(t.collision_free),
-        min_clearance=_finite_or_none(t.min_clearance),
-        within_limits=bool(t.within_limits), limit_ratio=_finite_or_none(t.limit_ratio),
-        cost=_finite_or_none(t.cost), valid=bool(t.valid), rejected_by=[r.value for r in t.rejected_by],
-        source=t.source.value)
 
 
 def model_info_out(info: ModelInfo) -> ModelInfoOut:
@@ -415,11 +375,13 @@ def timing_out(timing: StageTimings) -> TimingOut:
 
 
 def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
+    joint_names = list(get_robot(result.model.robot).joint_names) if result.trajectories else []
     return PlanResponse(
         status=result.status.value,
-        error_code=MOVEIT_ERROR_CODES[result.status.value],
+        error_code=error_code_out(result.status.value),
+        planning_time=result.timing_ms.total / 1e3,
         best=result.best,
-        trajectories=[_trajectory(t) for t in result.trajectories],
+        trajectories=[trajectory_out(t, joint_names) for t in result.trajectories],
         num_sampled=result.num_sampled,
         num_valid=result.num_valid,
         model=model_info_out(result.model),

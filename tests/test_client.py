@@ -35,6 +35,7 @@ def test_public_names():
     assert set(flowmp_client.__all__) == {
         "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
         "obstacles_from_planning_scene", "WireObstacle", "Sphere", "Box", "Cylinder", "GoalPose", "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
+        "Spline", "TrajectoryPoint", "ErrorCode", "RobotInfo", "SceneInfo",
         "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
         "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
     for name in flowmp_client.__all__:

@@ -130,7 +130,7 @@ def test_the_recheck_sees_the_boxes_and_the_arm_itself():
 
 def test_joint_goal_every_valid_trajectory_rechecked(http):
     answer = http.post("/plan", json=BODY).json()
-    assert answer["status"] == "SUCCESS" and answer["error_code"] == 1
+    assert answer["status"] == "SUCCESS" and answer["error_code"] == {"val": 1}
     assert answer["model"]["id"] == TINY_PANDA_ID and answer["timing_ms"]["ik"] == 0
     assert 2 <= answer["num_valid"] and len(answer["trajectories"]) == answer["num_sampled"] >= 6
     assert answer["best"] == 0 and answer["trajectories"][0]["valid"]
@@ -141,6 +141,9 @@ def test_joint_goal_every_valid_trajectory_rechecked(http):
         else:
             assert_rejected_for_a_reason(traj)
     assert all(len(t["q"]) == 48 for t in answer["trajectories"])
+    # the Pinocchio model's own joint names, in q's column order
+    assert all(t["joint_names"] == list(PANDA.model.names[1:]) == [f"panda_joint{i}" for i in range(1, 8)]
+               for t in answer["trajectories"])
 
 
 def test_pose_goal_through_the_client_with_numpy(panda_server):
@@ -152,7 +155,7 @@ def test_pose_goal_through_the_client_with_numpy(panda_server):
                              goal_pose=GoalPose(position, orientation, tolerance_position=2e-3,
                                                 tolerance_orientation=0.02),
                              length=48, seed=2, min_valid=2, return_="all")
-    assert result.status is PlanStatus.SUCCESS and result.error_code == 1 and result.num_valid >= 2
+    assert result.status is PlanStatus.SUCCESS and result.error_code.val == 1 and result.num_valid >= 2
     assert result.timing_ms.ik is not None and result.timing_ms.ik > 0
     field_ends = {tuple(np.round(t.q[-1], 6)) for t in result.trajectories if t.source == "field"}
     assert 1 <= len(field_ends) <= 3  # the batch shared between at most three IK solutions
@@ -174,12 +177,12 @@ def test_unreachable_pose_answers_no_ik_solution(http, panda_server):
     pose = {"position": [1.5, 0.0, 0.5], "orientation": [1.0, 0.0, 0.0, 0.0]}
     body = {k: v for k, v in BODY.items() if k != "goal"} | {"goal_pose": pose}
     answer = http.post("/plan", json=body).json()
-    assert answer["status"] == "NO_IK_SOLUTION" and answer["error_code"] == -31
+    assert answer["status"] == "NO_IK_SOLUTION" and answer["error_code"] == {"val": -31}
     assert answer["trajectories"] == [] and answer["best"] is None and answer["num_sampled"] == 0
     assert answer["timing_ms"]["ik"] > 0 and answer["timing_ms"]["sampling"] == 0
     with FlowMPClient(panda_server.base_url, timeout=120) as client:
         result = client.plan(robot="panda", start=READY, goal_pose=pose, seed=0)
-    assert result.status is PlanStatus.NO_IK_SOLUTION and result.error_code == -31 and not result.succeeded
+    assert result.status is PlanStatus.NO_IK_SOLUTION and result.error_code.val == -31 and not result.succeeded
 
 
 _POSE = {"position": [0.4, 0.1, 0.5], "orientation": [1.0, 0.0, 0.0, 0.0]}
@@ -209,7 +212,8 @@ def test_every_status_has_its_moveit_error_code():
     from typing import get_args
 
     from flowmp.models.requests import PlanStatus as CoreStatus
-    from flowmp.service.schemas import MOVEIT_ERROR_CODES, PlanStatusOut
+    from flowmp.service.moveit import MOVEIT_ERROR_CODES
+    from flowmp.service.schemas import PlanStatusOut
     assert list(get_args(PlanStatusOut)) == [s.value for s in CoreStatus] == [s.value for s in PlanStatus]
     assert set(MOVEIT_ERROR_CODES) == set(get_args(PlanStatusOut))
     assert MOVEIT_ERROR_CODES["SUCCESS"] == 1 and MOVEIT_ERROR_CODES["NO_IK_SOLUTION"] == -31

@@ -79,11 +79,12 @@ def test_models_lists_cards_without_training_history(http):
 def test_docs_and_openapi(http):
     assert http.get("/docs").status_code == 200
     spec = http.get("/openapi.json").json()
-    assert {"/plan", "/health", "/models", "/metrics"} <= set(spec["paths"])
+    assert {"/plan", "/health", "/models", "/robots", "/scenes", "/metrics"} <= set(spec["paths"])
     props = spec["components"]["schemas"]["PlanRequestIn"]["properties"]
     assert {"robot", "start", "goal", "goal_pose", "scene", "model", "obstacles", "num_trajectories", "length", "steps",
             "solver", "guidance", "limits", "polish_iterations", "duration", "seed", "return", "timeout_s",
-            "min_valid", "fallback", "ranking"} == set(props)
+            "min_valid", "fallback", "ranking", "dt", "max_velocity_scaling_factor", "max_acceleration_scaling_factor",
+            "allowed_planning_time"} == set(props)
 
 
 def test_metrics(http):
@@ -147,7 +148,7 @@ def test_timing_reports_each_stage_once(http):
 def test_same_request_and_seed_same_answer(http):
     first, second = post(http, BODY).json(), post(http, BODY).json()
     for answer in (first, second):
-        answer.pop("request_id"), answer.pop("timing_ms")
+        answer.pop("request_id"), answer.pop("timing_ms"), answer.pop("planning_time")
     assert first == second
 
 
@@ -203,8 +204,8 @@ def test_endpoint_problems_answered_before_sampling(http, change, status):
     answer = response.json()
     assert answer["status"] == status and answer["trajectories"] == [] and answer["best"] is None
     assert answer["num_sampled"] == 0
-    assert answer["error_code"] == {"START_IN_COLLISION": -10, "GOAL_IN_COLLISION": -12, "START_OUT_OF_LIMITS": -26,
-                                    "GOAL_OUT_OF_LIMITS": -27}[status]  # moveit_msgs/MoveItErrorCodes
+    assert answer["error_code"] == {"val": {"START_IN_COLLISION": -10, "GOAL_IN_COLLISION": -12, "START_OUT_OF_LIMITS": -26,
+                                            "GOAL_OUT_OF_LIMITS": -27}[status]}  # moveit_msgs/MoveItErrorCodes
 
 
 def test_timeout_answers_timed_out(http):

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from .errors import (APIError, FlowMPTimeout, NotFoundError, PayloadTooLargeError, ProtocolError, RejectedError,
                      ServerError, ServiceUnavailableError, TransportError)
-from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
+from .records import GoalPose, Health, ModelCard, PlanResult, RobotInfo, SceneInfo, WireObstacle
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
 TIMEOUT_MARGIN_S = 5.0  # the HTTP timeout of a plan with timeout_s waits this much longer than the service
@@ -65,11 +65,16 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
                     limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                     duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
                     return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
-                    fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> dict[str, Any]:
+                    fallback: str | None = None, ranking: Mapping[str, float] | None = None,
+                    dt: float | None = None, max_velocity_scaling_factor: float | None = None,
+                    max_acceleration_scaling_factor: float | None = None,
+                    allowed_planning_time: float | None = None) -> dict[str, Any]:
     """The POST /plan body (ARCHITECTURE.md §7). Options left None are omitted: the service's (or the
     model card's) defaults apply. `return_mode` and `return_` both name the wire's "return".
     `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its dict), one of them.
-    Arrays (start, goal, obstacles, goal_pose) may be numpy."""
+    Arrays (start, goal, obstacles, goal_pose) may be numpy. `dt` (s) asks for waypoints at a
+    fixed rate instead of `length`; the MoveIt names (`max_velocity_scaling_factor`, ...) are
+    sent as such and stand for limits.velocity_scale, limits.acceleration_scale, timeout_s."""
     if return_ is not None and return_mode is not None and return_ != return_mode:
         raise ValueError(f"return_={return_!r} and return_mode={return_mode!r} disagree")
     mode = return_mode if return_mode is not None else return_
@@ -84,7 +89,10 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
                "steps": steps, "solver": getattr(solver, "value", solver), "guidance": guidance, "limits": limits,
                "polish_iterations": polish_iterations, "duration": duration, "seed": seed,
                "return": getattr(mode, "value", mode), "timeout_s": timeout_s, "min_valid": min_valid,
-               "fallback": fallback, "ranking": ranking}
+               "fallback": fallback, "ranking": ranking, "dt": dt,
+               "max_velocity_scaling_factor": max_velocity_scaling_factor,
+               "max_acceleration_scaling_factor": max_acceleration_scaling_factor,
+               "allowed_planning_time": allowed_planning_time}
     body.update({k: _jsonable(v, k) for k, v in options.items() if v is not None})
     if obstacles is not None:
         body["obstacles"] = [_obstacle(o, i) for i, o in enumerate(obstacles)]
@@ -171,9 +179,21 @@ def parse_health(response: httpx.Response) -> Health:
     return _parse(Health, _json(response), "the health answer")
 
 
-def parse_models(response: httpx.Response) -> list[ModelCard]:
+def _listed(response: httpx.Response, key: str, record, what: str) -> list:
     payload = _json(response)
-    cards = payload.get("models") if isinstance(payload, Mapping) else payload
-    if not isinstance(cards, list):
-        raise ProtocolError("the models answer has no list of models")
-    return [_parse(ModelCard, c, "a model card") for c in cards]
+    items = payload.get(key) if isinstance(payload, Mapping) else payload
+    if not isinstance(items, list):
+        raise ProtocolError(f"the {key} answer has no list of {key}")
+    return [_parse(record, item, what) for item in items]
+
+
+def parse_models(response: httpx.Response) -> list[ModelCard]:
+    return _listed(response, "models", ModelCard, "a model card")
+
+
+def parse_robots(response: httpx.Response) -> list[RobotInfo]:
+    return _listed(response, "robots", RobotInfo, "a robot")
+
+
+def parse_scenes(response: httpx.Response) -> list[SceneInfo]:
+    return _listed(response, "scenes", SceneInfo, "a scene")

@@ -1,5 +1,5 @@
 """`FlowMPClient` and `AsyncFlowMPClient`: twins with the same keyword-only methods
-(`plan`, `health`, `models`, `close`, context managers). Request building, parsing and error
+(`plan`, `health`, `models`, `robots`, `scenes`, `close`, context managers). Request building, parsing and error
 mapping live in `_protocol`; these classes add only the I/O. Errors: see `errors`."""
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from typing import Any, Union
 import httpx
 
 from . import __version__
-from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, plan_timeout,
-                        transport_errors)
-from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
+from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, parse_robots,
+                        parse_scenes, plan_timeout, transport_errors)
+from .records import GoalPose, Health, ModelCard, PlanResult, RobotInfo, SceneInfo, WireObstacle
 
 __all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL"]
 
@@ -51,17 +51,25 @@ class FlowMPClient:
              polish_iterations: int | None = None, duration: float | None = None, seed: int | None = None,
              return_mode: str | None = None, return_: str | None = None,
              timeout_s: float | None = None, min_valid: int | None = None,
-             fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
+             fallback: str | None = None, ranking: Mapping[str, float] | None = None,
+             dt: float | None = None, max_velocity_scaling_factor: float | None = None,
+             max_acceleration_scaling_factor: float | None = None,
+             allowed_planning_time: float | None = None) -> PlanResult:
         """POST /plan to `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its
-        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
+        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7);
+        `dt` asks for a fixed output rate (s), the MoveIt names stand for limits and timeout_s."""
         body = build_plan_body(robot=robot, start=start, goal=goal, goal_pose=goal_pose, obstacles=obstacles,
                                scene=scene, model=model, num_trajectories=num_trajectories, length=length,
                                steps=steps, solver=solver, guidance=guidance, limits=limits,
                                polish_iterations=polish_iterations, duration=duration, seed=seed,
                                return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
-                               fallback=fallback, ranking=ranking)
+                               fallback=fallback, ranking=ranking, dt=dt,
+                               max_velocity_scaling_factor=max_velocity_scaling_factor,
+                               max_acceleration_scaling_factor=max_acceleration_scaling_factor,
+                               allowed_planning_time=allowed_planning_time)
+        deadline = timeout_s if timeout_s is not None else allowed_planning_time
         with transport_errors():
-            response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+            response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, deadline))
         return parse_plan(response)
 
     def health(self) -> Health:
@@ -75,6 +83,18 @@ class FlowMPClient:
         with transport_errors():
             response = self._http.get("/models")
         return parse_models(response)
+
+    def robots(self) -> list[RobotInfo]:
+        """GET /robots: every robot's axes, bounds, default limits, collision model and models."""
+        with transport_errors():
+            response = self._http.get("/robots")
+        return parse_robots(response)
+
+    def scenes(self) -> list[SceneInfo]:
+        """GET /scenes: the shipped scenes, their obstacles and the models trained in them."""
+        with transport_errors():
+            response = self._http.get("/scenes")
+        return parse_scenes(response)
 
     def close(self) -> None:
         self._http.close()
@@ -107,17 +127,25 @@ class AsyncFlowMPClient:
                    limits: Mapping[str, Any] | None = None, polish_iterations: int | None = None,
                    duration: float | None = None, seed: int | None = None, return_mode: str | None = None,
                    return_: str | None = None, timeout_s: float | None = None, min_valid: int | None = None,
-                   fallback: str | None = None, ranking: Mapping[str, float] | None = None) -> PlanResult:
+                   fallback: str | None = None, ranking: Mapping[str, float] | None = None,
+                   dt: float | None = None, max_velocity_scaling_factor: float | None = None,
+                   max_acceleration_scaling_factor: float | None = None,
+                   allowed_planning_time: float | None = None) -> PlanResult:
         """POST /plan to `goal` (a configuration) or `goal_pose` (the Panda's hand: a GoalPose or its
-        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7)."""
+        dict). Arrays may be numpy. Options left None take the service's defaults (ARCHITECTURE.md §7);
+        `dt` asks for a fixed output rate (s), the MoveIt names stand for limits and timeout_s."""
         body = build_plan_body(robot=robot, start=start, goal=goal, goal_pose=goal_pose, obstacles=obstacles,
                                scene=scene, model=model, num_trajectories=num_trajectories, length=length,
                                steps=steps, solver=solver, guidance=guidance, limits=limits,
                                polish_iterations=polish_iterations, duration=duration, seed=seed,
                                return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
-                               fallback=fallback, ranking=ranking)
+                               fallback=fallback, ranking=ranking, dt=dt,
+                               max_velocity_scaling_factor=max_velocity_scaling_factor,
+                               max_acceleration_scaling_factor=max_acceleration_scaling_factor,
+                               allowed_planning_time=allowed_planning_time)
+        deadline = timeout_s if timeout_s is not None else allowed_planning_time
         with transport_errors():
-            response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+            response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, deadline))
         return parse_plan(response)
 
     async def health(self) -> Health:
@@ -131,6 +159,18 @@ class AsyncFlowMPClient:
         with transport_errors():
             response = await self._http.get("/models")
         return parse_models(response)
+
+    async def robots(self) -> list[RobotInfo]:
+        """GET /robots: every robot's axes, bounds, default limits, collision model and models."""
+        with transport_errors():
+            response = await self._http.get("/robots")
+        return parse_robots(response)
+
+    async def scenes(self) -> list[SceneInfo]:
+        """GET /scenes: the shipped scenes, their obstacles and the models trained in them."""
+        with transport_errors():
+            response = await self._http.get("/scenes")
+        return parse_scenes(response)
 
     async def close(self) -> None:
         await self._http.aclose()

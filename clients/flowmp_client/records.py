@@ -4,6 +4,8 @@ Trajectory arrays are numpy: `t` (L,), `q`, `qd`, `qdd`, `qddd` (L, d), float64,
 robot's units. Scalars the service cannot write as JSON numbers come back as null and are
 restored: min_clearance +inf (no obstacles), limit_ratio +inf (Ruckig failed), cost +inf.
 `rejected_by` says why a trajectory is not valid (empty from servers that predate it).
+`Trajectory.at_time(t)` evaluates the service's own spline between the waypoints, and
+`Trajectory.to_joint_trajectory()` writes a trajectory_msgs/JointTrajectory dict (`ros`).
 """
 from __future__ import annotations
 
@@ -15,8 +17,11 @@ from typing import Annotated, Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer, WithJsonSchema
 
-__all__ = ["WireObstacle", "Sphere", "Box", "Cylinder", "GoalPose", "PlanStatus", "Rejection", "Trajectory", "ModelInfo",
-           "Timing", "PlanResult", "Health", "ModelCard"]
+from . import ros, spline as _spline
+
+__all__ = ["WireObstacle", "Sphere", "Box", "Cylinder", "GoalPose", "PlanStatus", "Rejection", "Spline",
+           "TrajectoryPoint", "Trajectory", "ErrorCode", "ModelInfo", "Timing", "PlanResult", "Health", "ModelCard",
+           "RobotInfo", "SceneInfo"]
 
 
 @runtime_checkable
@@ -127,8 +132,38 @@ class _Record(BaseModel):
     model_config = ConfigDict(frozen=True, extra="ignore", arbitrary_types_allowed=True)
 
 
+class Spline(_Record):
+    """The curve a trajectory's waypoints were sampled from: q(t) = S(t / duration), S the
+    clamped B-spline of `degree` with `knots` (n + degree + 1,) and `control_points` (n, d)."""
+
+    degree: int
+    knots: FloatArray
+    control_points: FloatArray
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Spline):
+            return NotImplemented
+        return self.degree == other.degree and all(_same_array(getattr(self, k), getattr(other, k))
+                                                   for k in ("knots", "control_points"))
+
+    __hash__ = None  # arrays are not hashable
+
+
+@dataclass(frozen=True)
+class TrajectoryPoint:
+    """A trajectory's state at time(s) t: q, qd, qdd, qddd (d,) for one time, (K, d) for K."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    qddd: np.ndarray
+
+
 class Trajectory(_Record):
     duration: float
+    joint_names: tuple[str, ...] = ()  # the robot's names of q's columns (servers that predate them: ())
+    spline: Spline | None = None  # the exact curve (servers that predate it: None)
     t: FloatArray
     q: FloatArray
     qd: FloatArray
@@ -147,6 +182,45 @@ class Trajectory(_Record):
     def dof(self) -> int:
         return int(self.q.shape[1]) if self.q.ndim == 2 else 0
 
+    def at_time(self, t: float | Sequence[float] | np.ndarray) -> TrajectoryPoint:
+        """The state at time(s) t (s) on the service's spline, not interpolated between
+        waypoints. Outside [0, duration] the robot is at rest at the start or the goal."""
+        if self.spline is None:
+            raise ValueError("this trajectory has no spline (the service predates it): use its waypoints")
+        times = np.asarray(t, dtype=np.float64)
+        flat = np.atleast_1d(times)
+        if not np.all(np.isfinite(flat)):
+            raise ValueError(f"times must be finite, got {t}")
+        T = float(self.duration)
+        s = np.clip(flat / T, 0.0, 1.0)
+        moving = ((flat >= 0.0) & (flat <= T))[:, None]
+        knots, control, degree = self.spline.knots, self.spline.control_points, self.spline.degree
+        values = [_spline.evaluate(knots, control, degree, s)]
+        for k in range(1, 4):
+            knots, control, degree = _spline.derivative(knots, control, degree)
+            values.append(np.where(moving, _spline.evaluate(knots, control, degree, s) / T ** k, 0.0))
+        if times.ndim == 0:
+            values = [v[0] for v in values]
+        return TrajectoryPoint(times, *values)
+
+    def to_joint_trajectory(self, *, dt: float | None = None, joint_names: Sequence[str] | None = None,
+                            frame_id: str = "") -> dict[str, Any]:
+        """A trajectory_msgs/JointTrajectory dict (`ros.joint_trajectory`): the returned waypoints,
+        or with `dt` (s) points at that rate evaluated on the spline, the last at the duration.
+        `joint_names` default: the robot's, as the service names them."""
+        names = tuple(joint_names) if joint_names is not None else self.joint_names
+        if not names:
+            raise ValueError("no joint names: the service predates them, give joint_names")
+        if dt is None:
+            return ros.joint_trajectory(names, self.t, self.q, self.qd, self.qdd, frame_id)
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        steps = max(1, int(np.ceil(self.duration / dt - 1e-9)))
+        times = np.arange(steps + 1) * dt
+        times[-1] = self.duration  # the last point at the duration (a shorter last step, if any)
+        point = self.at_time(times)
+        return ros.joint_trajectory(names, times, point.q, point.qd, point.qdd, frame_id)
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Trajectory):
             return NotImplemented
@@ -163,6 +237,16 @@ def _same_array(a: np.ndarray | None, b: np.ndarray | None) -> bool:
 
 
 _ARRAYS = frozenset({"t", "q", "qd", "qdd", "qddd"})
+
+
+def _error_code(value: Any) -> Any:
+    return {"val": value} if isinstance(value, int) and not isinstance(value, bool) else value  # older servers
+
+
+class ErrorCode(_Record):
+    """moveit_msgs/MoveItErrorCodes: `val` (SUCCESS 1, PLANNING_FAILED -1, TIMED_OUT -6, ...)."""
+
+    val: int
 
 
 class ModelInfo(_Record):
@@ -196,7 +280,9 @@ class PlanResult(_Record):
     `best_index` is the wire's `best`, `best` the trajectory it points at."""
 
     status: PlanStatus
-    error_code: int | None = None  # the status as a moveit_msgs/MoveItErrorCodes value (None: older servers)
+    # the status as moveit_msgs/MoveItErrorCodes (None: older servers)
+    error_code: Annotated[ErrorCode, BeforeValidator(_error_code)] | None = None
+    planning_time: float | None = None  # seconds the planner spent, as MoveIt's (None: older servers)
     best_index: int | None = Field(alias="best")
     trajectories: list[Trajectory]
     num_sampled: int
@@ -231,6 +317,39 @@ class Health(_Record):
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+
+class RobotInfo(_Record):
+    """One robot of GET /robots: its axes (`joint_names`, in the order of start, goal and q),
+    `position_bounds` and `default_limits` ({"lower", "upper"}; {"velocity", "acceleration",
+    "jerk"}, per axis), `units`, the obstacles' `workspace_dimension`, whether it takes a
+    `goal_pose`, its `collision` model in brief, and the loaded `models` for it."""
+
+    name: str
+    dof: int
+    joint_names: tuple[str, ...]
+    units: dict[str, str] = {}
+    position_bounds: dict[str, list[float]]
+    default_limits: dict[str, list[float]]
+    workspace_dimension: int
+    goal_pose: bool = False
+    collision: dict[str, Any] = {}
+    models: list[str] = []
+    default_model: str | None = None
+
+
+class SceneInfo(_Record):
+    """One shipped scene of GET /scenes: its `obstacles` (wire dicts, added by `scene=`), the
+    benchmark's unseen `extra_obstacles` (not added), the `robots` that plan in it and the
+    loaded `models` trained in it."""
+
+    name: str
+    dimension: int
+    workspace: dict[str, list[float]]
+    obstacles: list[dict[str, Any]]
+    extra_obstacles: list[dict[str, Any]] = []
+    robots: list[str] = []
+    models: list[str] = []
 
 
 class ModelCard(BaseModel):
