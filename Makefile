@@ -5,6 +5,8 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowmp-installed
+QUICK_BENCH_MIN := 10
+FULL_BENCH_MIN := 85
 
 .PHONY: serve test install bench
 
@@ -23,5 +25,11 @@ serve: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
 
+# The quick benchmark, written to runs/bench-quick (bench/ keeps the committed results).
 bench: $(STAMP)
-	$(BIN)/flowmp bench
+	@echo "make bench: the quick benchmark (flowmp bench --quick: about $(QUICK_BENCH_MIN) min on a 2-core CPU) -> runs/bench-quick/"
+	@echo "  the full one rewrites bench/RESULTS.md, tables.md and their CSV and PNG: $(BIN)/flowmp bench"
+	@echo "  (about $(FULL_BENCH_MIN) min on a 2-core CPU: the service benchmark ~34 min, then the paper tables ~50 min)"
+	$(BIN)/flowmp bench --quick --out runs/bench-quick
+	@echo "quick benchmark done: runs/bench-quick/RESULTS.md, runs/bench-quick/tables.md"
+	@echo "full benchmark (about $(FULL_BENCH_MIN) min): $(BIN)/flowmp bench"

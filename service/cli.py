@@ -11,6 +11,7 @@ import json
 import shlex
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -142,10 +143,16 @@ class _HTTPFailure(Exception):
     """An error answer or no answer from the server: printed, exit status 2."""
 
 
+@contextmanager
 def _http(args: argparse.Namespace):
+    """An httpx client for `--url`; no answer at all becomes an _HTTPFailure too."""
     import httpx
 
-    return httpx.Client(base_url=args.url, timeout=args.timeout, headers={"accept": "application/json"})
+    try:
+        with httpx.Client(base_url=args.url, timeout=args.timeout, headers={"accept": "application/json"}) as http:
+            yield http
+    except httpx.TransportError as exc:
+        raise _HTTPFailure(f"cannot reach {args.url}: {type(exc).__name__}: {exc}") from exc
 
 
 def _answer(response) -> dict:

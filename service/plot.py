@@ -44,7 +44,7 @@ def _footprint(ax, obstacle: Mapping[str, Any]) -> None:
     from flowmp.models.oriented import aabb_half_extents, quaternion_matrix
 
     center = np.asarray(obstacle["center"], dtype=float)
-    style = {"color": "0.6", "alpha": 0.8, "lw": 0}
+    style = {"color": "0.6", "lw": 0}
     if obstacle["type"] == "sphere":
         ax.add_patch(patches.Circle(center[:2], obstacle["radius"], **style))
         return
@@ -126,7 +126,7 @@ def plot_plan(answer: Mapping[str, Any], request: Mapping[str, Any], obstacles: 
     units = robot.get("units", {})
     best = answer.get("best")
     fig.suptitle(f"{request.get('robot')} {request.get('scene') or ''}: {answer['status']}, "
-                 f"{answer['num_valid']} of {answer['num_sampled']} valid, {answer['timing_ms']['total']:.0f} ms")
+                 f"{answer['num_valid']} of {answer['num_sampled']} returned valid ({answer['model']['id']})")
     if best is None:
         for ax in axes:
             ax.text(0.5, 0.5, "no valid trajectory", ha="center", va="center", transform=ax.transAxes)

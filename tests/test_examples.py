@@ -2,6 +2,7 @@
 example request files are accepted by `flowmp plan`."""
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -47,6 +48,14 @@ def test_example_runs(script: Path, tmp_path):
         assert all(0 <= int(n) <= 25 for n in valid.values()), valid
         rrt = re.search(r"^OMPL RRT-Connect\s+a path of (\d+) vertices, (\d+\.\d+) m long", out, flags=re.M)
         assert rrt and int(rrt[1]) >= 2 and float(rrt[2]) > 0, out
+    elif script.name.startswith("04_"):
+        assert "SUCCESS (MoveIt error_code 1)" in out, out
+        message = json.loads((tmp_path / "joint_trajectory.json").read_text())
+        points = message["points"]
+        found = re.search(r"best: (\d+) points at 100 Hz over (\d+\.\d+) s", out)
+        assert found and len(points) == int(found[1]) and message["joint_names"] == ["x", "y"], out
+        last = points[-1]["time_from_start"]
+        assert abs(last["sec"] + last["nanosec"] * 1e-9 - (len(points) - 1) * 0.01) < 1e-9
 
 
 @pytest.mark.parametrize("request_file", sorted((EXAMPLES / "requests").glob("*.json")), ids=lambda p: p.stem)
