@@ -130,7 +130,7 @@ def _plan_in_process(args: argparse.Namespace, raw: dict) -> tuple[dict, list[di
 
 def _plan_over_http(args: argparse.Namespace, raw: dict) -> tuple[dict, list[dict], dict]:
     with _http(args) as http:
-        answer = _answer(http.post("/plan", json=raw, timeout=None))
+        answer = _answer(http.post("/plan", json=raw))
         scene = []
         if raw.get("scene"):
             scenes = _answer(http.get("/scenes"))["scenes"]
@@ -164,8 +164,8 @@ def _answer(response) -> dict:
 def _summary(answer: dict) -> dict:
     best = answer.get("best")
     keys = ("duration", "min_clearance", "limit_ratio", "cost", "source")
-    return {"status": answer["status"], "error_code": answer["error_code"], "num_valid": answer["num_valid"],
-            "num_sampled": answer["num_sampled"], "best": best, "planning_time": answer["planning_time"],
+    return {"status": answer["status"], "error_code": answer.get("error_code"), "num_valid": answer["num_valid"],
+            "num_sampled": answer["num_sampled"], "best": best, "planning_time": answer.get("planning_time"),
             "timing_ms": answer["timing_ms"], "model": answer["model"],
             "best_trajectory": None if best is None else {k: answer["trajectories"][best][k] for k in keys},
             "rejected": sorted({r for t in answer["trajectories"] for r in t["rejected_by"]})}

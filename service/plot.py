@@ -125,7 +125,8 @@ def plot_plan(answer: Mapping[str, Any], request: Mapping[str, Any], obstacles: 
     axes = [fig.add_subplot(grid[i, 1]) for i in range(3)]
     units = robot.get("units", {})
     best = answer.get("best")
-    fig.suptitle(f"{request.get('robot')} {request.get('scene') or ''}: {answer['status']}, "
+    where = f" in {request['scene']}" if request.get("scene") else ""
+    fig.suptitle(f"{request.get('robot')}{where}: {answer['status']}, "
                  f"{answer['num_valid']} of {answer['num_sampled']} returned valid ({answer['model']['id']})")
     if best is None:
         for ax in axes:

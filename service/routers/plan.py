@@ -43,7 +43,7 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     resolved = resolve_request(request, model)  # 422s / 404s
     started = time.perf_counter()
     try:
-        result = await state.run_plan(resolved, body.timeout_s)
+        result = await state.run_plan(resolved, request.timeout_s)  # timeout_s or MoveIt's allowed_planning_time
     except asyncio.TimeoutError:
         result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
     except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError,
