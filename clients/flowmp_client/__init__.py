@@ -9,6 +9,8 @@ numpy; never torch, and nothing from the service's own packages).
         if result.succeeded:
             q = result.best.q          # (L, 2) positions, numpy
             t = result.best.t          # (L,) seconds
+            state = result.best.at_time(0.5)              # on the service's spline
+            message = result.best.to_joint_trajectory()   # trajectory_msgs/JointTrajectory dict
 
 `AsyncFlowMPClient` is the asyncio twin. `obstacles_from_planning_scene` turns a MoveIt
 PlanningScene (a dict from YAML or JSON) into obstacles. The exception tree is documented in
