@@ -29,18 +29,22 @@ def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
 
 
 def _basis_values(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
+    return _phase_basis(knots, np.linspace(0.0, 1.0, length), order)
+
+
+def _phase_basis(knots: tuple[float, ...], s: np.ndarray, order: int) -> np.ndarray:
+    """Basis matrix (len(s), n_ctrl) of the `order`-th phase derivative at phases s in [0, 1]."""
     knots_arr = np.asarray(knots)
     n_ctrl = len(knots_arr) - DEGREE - 1
     spline = BSpline(knots_arr, np.eye(n_ctrl), DEGREE, extrapolate=False)
     if order:
         spline = spline.derivative(order)
-    s = np.linspace(0.0, 1.0, length)
-    values = spline(s)
+    end = s >= 1.0
     # extrapolate=False gives nan exactly at s=1 for some scipy versions: evaluate just inside
-    values[-1] = spline(np.nextafter(1.0, 0.0))
+    values = spline(np.where(end, np.nextafter(1.0, 0.0), s))
     if order == 0:
         # clamped knots: S(0) and S(1) are exactly the first and last control points
-        values[0], values[-1] = np.eye(n_ctrl)[0], np.eye(n_ctrl)[-1]
+        values[s <= 0.0], values[end] = np.eye(n_ctrl)[0], np.eye(n_ctrl)[-1]
     return values
 
 
@@ -107,12 +111,15 @@ class QuinticFit:
         their basis (the same as `evaluate` at steps + 1 points)."""
         steps = np.asarray(steps, dtype=np.int64)
         n, points = control.shape[0], int(steps.max()) + 1
+        counts = np.unique(steps).tolist()
+        phases = np.concatenate([np.linspace(0.0, 1.0, m + 1) for m in counts])  # every count's grid, one call
+        starts = np.cumsum([0] + [m + 1 for m in counts])
         out = [control.new_zeros((n, points, control.shape[2])) for _ in orders]
-        for m in np.unique(steps).tolist():
-            rows = torch.as_tensor(np.flatnonzero(steps == m))
-            for value, k in zip(out, orders):
-                basis = torch.as_tensor(_basis_values(self.knots, m + 1, k), dtype=control.dtype, device=control.device)
-                value[rows, :m + 1] = torch.einsum("lc,ncd->nld", basis, control[rows])
+        for value, k in zip(out, orders):
+            basis = torch.as_tensor(_phase_basis(self.knots, phases, k), dtype=control.dtype, device=control.device)
+            for m, start in zip(counts, starts.tolist()):
+                rows = torch.as_tensor(np.flatnonzero(steps == m))
+                value[rows, :m + 1] = torch.einsum("lc,ncd->nld", basis[start:start + m + 1], control[rows])
                 if k == 0:
                     value[rows, m + 1:] = control[rows, -1:]  # at rest at the goal after the motion
         return out

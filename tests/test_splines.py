@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from flowmp.models.splines import QuinticFit, minimum_duration, via_point_operators
+from flowmp.models.splines import QuinticFit, fixed_rate_steps, minimum_duration, via_point_operators
 
 
 def _random_rest_to_rest(n: int, d: int, seed: int = 0, length: int = 64):
@@ -94,3 +94,23 @@ def test_derivative_bounds_are_sound_and_tight():
             assert bound.shape == peak.shape
             assert torch.all(bound >= peak * (1 - 1e-12))
             assert torch.all(bound <= peak * slack + 1e-12)
+
+
+def test_fixed_rate_evaluation_is_the_uniform_one_per_trajectory():
+    """evaluate_steps: row i at phases j / steps[i] is `evaluate` at steps[i] + 1 points, then at rest at its goal."""
+    fit = QuinticFit.build(64, 32)
+    control = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (3, 32, 2)))
+    steps = np.array([10, 37, 10])
+    padded = fit.evaluate_steps(control, steps, (0, 1, 2, 3))
+    assert all(p.shape == (3, 38, 2) for p in padded)
+    for i, m in enumerate(steps.tolist()):
+        own = fit.evaluate(control[i:i + 1], m + 1, (0, 1, 2, 3))
+        for k, (p, o) in enumerate(zip(padded, own)):
+            torch.testing.assert_close(p[i, :m + 1], o[0], rtol=0, atol=1e-12)
+            rest = p[i, m + 1:]
+            assert torch.equal(rest, control[i, -1].expand_as(rest)) if k == 0 else not rest.any()
+
+
+def test_fixed_rate_steps_round_durations_up_to_whole_steps():
+    durations = torch.tensor([1.0, 1.0 + 1e-13, 1.001, 1e-4], dtype=torch.float64)
+    assert fixed_rate_steps(durations, 0.01).tolist() == [100, 100, 101, 1]
