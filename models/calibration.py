@@ -24,11 +24,13 @@ from .scenes import load_scene, random_scene
 SOLVER_GRID = {Solver.EULER: (1, 2, 4, 8, 16), Solver.MIDPOINT: (1, 2, 4, 8), Solver.RK4: (1, 2, 4)}
 POLISH_GRID = (0, 15, 30, 45, 60)
 GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0.75 normalised units
-# the Panda's plan costs ~10x a point's (the covering spheres, Coal on meshes): its grids keep
-# the few-step end, where its latency target lies, and 4 evaluations per solver
-ARM_SOLVER_GRID = {Solver.EULER: (1, 2, 4), Solver.MIDPOINT: (1, 2), Solver.RK4: (1,)}
-ARM_POLISH_GRID = (0, 15, 30, 45)
-ARM_GUIDANCE_GRID = (0.0, 0.1, 0.5, 1.0)
+# the Panda's plan costs ~10-20x a point's (the covering spheres, Coal on meshes): its grids keep
+# the few-step end, where its latency target lies, against a reference of 4 RK4 steps (16
+# evaluations, where every point card's choice was within a point of 30)
+ARM_REFERENCE = (Solver.RK4, 4)
+ARM_SOLVER_GRID = {Solver.EULER: (1, 2), Solver.MIDPOINT: (1,)}
+ARM_POLISH_GRID = (15, 30, 45)
+ARM_GUIDANCE_GRID = (0.0, 0.5)
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish
 REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
 SWEEP_POLISH = UNCALIBRATED.polish_iterations
@@ -131,7 +133,8 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     arm = not get_robot(card.robot).is_point
     solver_grid, guidance_grid, polish_grid = ((ARM_SOLVER_GRID, ARM_GUIDANCE_GRID, ARM_POLISH_GRID) if arm else
                                                (SOLVER_GRID, GUIDANCE_GRID, POLISH_GRID))
-    configs = [REFERENCE] + [(s, n) for s, steps in solver_grid.items() for n in steps]
+    reference_setting = ARM_REFERENCE if arm else REFERENCE
+    configs = [reference_setting] + [(s, n) for s, steps in solver_grid.items() for n in steps]
     rows = []
     # Solvers are compared on the prior alone (collision guidance 0): guidance at an untuned
     # weight masked them (a prior that needed 4 Euler steps unguided needed 16 at weight 1).
@@ -160,7 +163,8 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
         guidance=replace(card.recommended.guidance, collision=best_guidance["collision"]),  # as measured
         chosen_by=(f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}; in a named scene one in "
                    f"{EXTRA_EVERY} with 2-4 unseen obstacles added): fewest network "
-                   f"evaluations within 1 point of the success of {REFERENCE[1]} {REFERENCE[0].value.upper()} steps "
+                   f"evaluations within 1 point of the success of {reference_setting[1]} "
+                   f"{reference_setting[0].value.upper()} steps "
                    f"(both unguided, polish {SWEEP_POLISH}), then the collision guidance "
                    f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
                    f"point of the best success and 0.05 of the best fraction valid"),

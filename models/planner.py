@@ -68,7 +68,7 @@ def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal, request.length,
                         PolishConfig(iterations=request.polish_iterations, **dense), request.duration,
-                        ranking=request.ranking, smooth=SmoothConfig(**dense))
+                        ranking=request.ranking, smooth=SmoothConfig(**dense), dt=request.dt)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:

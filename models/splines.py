@@ -25,18 +25,26 @@ def clamped_knots(n_ctrl: int, degree: int = DEGREE) -> np.ndarray:
 @lru_cache(maxsize=64)
 def _basis(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
     """Basis matrix (length, n_ctrl) of the `order`-th phase derivative at s = linspace(0, 1, length)."""
+    return _basis_values(knots, length, order)
+
+
+def _basis_values(knots: tuple[float, ...], length: int, order: int) -> np.ndarray:
+    return _phase_basis(knots, np.linspace(0.0, 1.0, length), order)
+
+
+def _phase_basis(knots: tuple[float, ...], s: np.ndarray, order: int) -> np.ndarray:
+    """Basis matrix (len(s), n_ctrl) of the `order`-th phase derivative at phases s in [0, 1]."""
     knots_arr = np.asarray(knots)
     n_ctrl = len(knots_arr) - DEGREE - 1
     spline = BSpline(knots_arr, np.eye(n_ctrl), DEGREE, extrapolate=False)
     if order:
         spline = spline.derivative(order)
-    s = np.linspace(0.0, 1.0, length)
-    values = spline(s)
+    end = s >= 1.0
     # extrapolate=False gives nan exactly at s=1 for some scipy versions: evaluate just inside
-    values[-1] = spline(np.nextafter(1.0, 0.0))
+    values = spline(np.where(end, np.nextafter(1.0, 0.0), s))
     if order == 0:
         # clamped knots: S(0) and S(1) are exactly the first and last control points
-        values[0], values[-1] = np.eye(n_ctrl)[0], np.eye(n_ctrl)[-1]
+        values[s <= 0.0], values[end] = np.eye(n_ctrl)[0], np.eye(n_ctrl)[-1]
     return values
 
 
@@ -94,6 +102,27 @@ class QuinticFit:
     def evaluate(self, control: torch.Tensor, length: int, orders: tuple[int, ...] = (0, 1, 2)) -> list[torch.Tensor]:
         """S^(k) at `length` evenly spaced phases for each k in `orders`; each (N, length, d)."""
         return [torch.einsum("lc,ncd->nld", self.basis(length, k, control), control) for k in orders]
+
+    def evaluate_steps(self, control: torch.Tensor, steps: np.ndarray,
+                       orders: tuple[int, ...] = (0, 1, 2)) -> list[torch.Tensor]:
+        """S^(k) at phases j / steps[i], j = 0 .. steps[i], for each trajectory i, padded at rest
+        to max(steps) + 1 points (S(1) and zero derivatives): a fixed-rate evaluation of a batch
+        whose durations differ. Each (N, max(steps) + 1, d); rows sharing a step count share
+        their basis (the same as `evaluate` at steps + 1 points)."""
+        steps = np.asarray(steps, dtype=np.int64)
+        n, points = control.shape[0], int(steps.max()) + 1
+        counts = np.unique(steps).tolist()
+        phases = np.concatenate([np.linspace(0.0, 1.0, m + 1) for m in counts])  # every count's grid, one call
+        starts = np.cumsum([0] + [m + 1 for m in counts])
+        out = [control.new_zeros((n, points, control.shape[2])) for _ in orders]
+        for value, k in zip(out, orders):
+            basis = torch.as_tensor(_phase_basis(self.knots, phases, k), dtype=control.dtype, device=control.device)
+            for m, start in zip(counts, starts.tolist()):
+                rows = torch.as_tensor(np.flatnonzero(steps == m))
+                value[rows, :m + 1] = torch.einsum("lc,ncd->nld", basis[start:start + m + 1], control[rows])
+                if k == 0:
+                    value[rows, m + 1:] = control[rows, -1:]  # at rest at the goal after the motion
+        return out
 
     def derivative_bounds(self, control: torch.Tensor, orders: tuple[int, ...] = (1, 2, 3)) -> list[torch.Tensor]:
         """Upper bounds (N, d) of max over s in [0, 1] of |S^(k)(s)| per axis, for each k.
@@ -175,6 +204,16 @@ def via_point_operators(n_via: int, length: int) -> tuple[np.ndarray, np.ndarray
 # ---------------------------------------------------------------------------------------
 # Time scaling
 # ---------------------------------------------------------------------------------------
+
+# A duration within this (relative) of a whole number of dt steps counts as that number
+STEP_ROUNDING = 1e-12
+
+
+def fixed_rate_steps(duration: torch.Tensor, dt: float) -> torch.Tensor:
+    """Whole numbers of dt steps (N,) covering each duration (N,): the duration rounded up to
+    a multiple of dt. Uniformly slower, the trajectory stays within the limits it was timed in."""
+    return torch.ceil(duration / dt * (1.0 - STEP_ROUNDING)).clamp(min=1)
+
 
 def minimum_duration(d1: torch.Tensor, d2: torch.Tensor, d3: torch.Tensor, max_velocity: torch.Tensor,
                      max_acceleration: torch.Tensor, max_jerk: torch.Tensor,
