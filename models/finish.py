@@ -26,6 +26,7 @@ from .verify import positions_within_limits, trajectory_reports, verify_endpoint
 
 # Relative slack on the minimum duration, so the certificate survives float64 rounding.
 CERTIFICATE_TOLERANCE = 1e-9
+CHECK_POINTS = 64  # the default length: at a fixed rate Coal checks the curve at least this densely
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,14 @@ class Timed:
     control: torch.Tensor
     knots: tuple[float, ...]
     step: float | None = None
+    # (N, M, d) the positions Coal judges the motion by (linear between them, sub-stepped): the
+    # returned q, or at a fixed rate the curve at >= CHECK_POINTS phase points, since a coarse
+    # dt leaves a handful of points whose chords are not the motion; None: q
+    check_q: torch.Tensor | None = None
+
+    @property
+    def collision_positions(self) -> torch.Tensor:
+        return self.q if self.check_q is None else self.check_q
 
 
 def _limit_tensors(limits: DynamicLimits, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -99,7 +108,10 @@ def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limit
         s0, s1, s2, s3 = fit.evaluate_steps(control, points - 1, (0, 1, 2, 3))
         t = torch.minimum(torch.arange(s0.shape[1], dtype=control.dtype)[None] * dt, T[:, None])
     Tc = T[:, None, None]
-    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified, t, points, control, fit.knots, dt)
+    # at a fixed rate the returned points are on the curve, evenly spaced in time (the last at T):
+    # Coal checks the curve at the default length or more, as densely as the longest answer
+    check_q = None if dt is None else fit.evaluate(control, max(CHECK_POINTS, s0.shape[1]), (0,))[0]
+    return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified, t, points, control, fit.knots, dt, check_q)
 
 
 def trajectory_costs(timed: Timed, weights: RankingWeights = RankingWeights()) -> np.ndarray:
@@ -141,7 +153,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     T = timed.duration.double().numpy()
     dt = np.full_like(T, timed.step) if timed.step is not None else T / (q.shape[1] - 1)
     t0 = time.perf_counter()
-    collision = checker.check(q)
+    collision = checker.check(timed.collision_positions.double().numpy())
     t1 = time.perf_counter()
     workspace_ok = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)

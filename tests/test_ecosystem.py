@@ -264,3 +264,33 @@ def test_client_sends_the_moveit_names_and_dt(client):
     with pytest.raises(RejectedError) as info:
         client.plan(**BODY, dt=0.05, length=32)
     assert info.value.field == "dt"
+
+
+def test_a_coarse_rate_is_judged_on_the_curve_not_its_few_points():
+    """dt = 1 s leaves a handful of points, whose straight chords are not the motion: Coal must
+    judge the curve itself (at the default length or more), so every trajectory called valid is
+    free along its spline at 2000 points (the shipped dense2d card, in process)."""
+    from flowmp.models.collision import CollisionChecker
+    from flowmp.models.planner import plan
+    from flowmp.models.registry import ModelRegistry
+    from flowmp.models.requests import FallbackMode, PlanRequest, ReturnMode
+
+    registry = ModelRegistry.from_directory(None, device="cpu")
+    model = registry.select("point_mass_2d", "dense2d", None)
+    checker = CollisionChecker(ROBOT, load_scene("dense2d").obstacles)
+    rng = np.random.default_rng(0)
+    valid, coarse = 0, 0
+    for i in range(12):
+        a, b, c, d = rng.uniform(-0.9, 0.9, 4)
+        request = PlanRequest(robot="point_mass_2d", start=(a, b), goal=(c, d), scene="dense2d", num_trajectories=25,
+                              dt=1.0, seed=i, return_mode=ReturnMode.ALL, fallback=FallbackMode.NEVER,
+                              polish_iterations=0)
+        result = plan(model, request)
+        for traj in result.trajectories:
+            coarse += len(traj.t) < 16
+            if traj.valid:
+                valid += 1
+                s = traj.spline
+                curve = BSpline(np.asarray(s.knots), np.asarray(s.control), s.degree)(np.linspace(0.0, 1.0, 2000))
+                assert checker.check(curve[None]).collision_free[0]
+    assert valid >= 5 and coarse >= 50       # coarse answers, and enough of them valid to mean something
