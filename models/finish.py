@@ -10,7 +10,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from .collision import CollisionChecker
+from .collision import CollisionChecker, CollisionReport
 from .distance_grid import ClearanceField
 from .limits import LimitReport, check_limits
 from .polish import PolishConfig, polish
@@ -55,14 +55,10 @@ class Timed:
     control: torch.Tensor
     knots: tuple[float, ...]
     step: float | None = None
-    # (N, M, d) the positions Coal judges the motion by (linear between them, sub-stepped): the
-    # returned q, or at a fixed rate the curve at >= CHECK_POINTS phase points, since a coarse
-    # dt leaves a handful of points whose chords are not the motion; None: q
+    # (N, M, d) at a fixed rate, the curve at >= CHECK_POINTS evenly spaced phases: Coal judges
+    # it as well as the returned points, since a coarse dt leaves a handful of points whose
+    # chords are not the motion; None otherwise
     check_q: torch.Tensor | None = None
-
-    @property
-    def collision_positions(self) -> torch.Tensor:
-        return self.q if self.check_q is None else self.check_q
 
 
 def _limit_tensors(limits: DynamicLimits, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -108,8 +104,8 @@ def time_trajectories(fit: QuinticFit, control: torch.Tensor, length: int, limit
         s0, s1, s2, s3 = fit.evaluate_steps(control, points - 1, (0, 1, 2, 3))
         t = torch.minimum(torch.arange(s0.shape[1], dtype=control.dtype)[None] * dt, T[:, None])
     Tc = T[:, None, None]
-    # at a fixed rate the returned points are on the curve, evenly spaced in time (the last at T):
-    # Coal checks the curve at the default length or more, as densely as the longest answer
+    # at a fixed rate the returned points are on the curve, evenly spaced in time (the last at T);
+    # Coal also checks the curve at the default length or more, as densely as the longest answer
     check_q = None if dt is None else fit.evaluate(control, max(CHECK_POINTS, s0.shape[1]), (0,))[0]
     return Timed(T, s0, s1 / Tc, s2 / Tc**2, s3 / Tc**3, certified, t, points, control, fit.knots, dt, check_q)
 
@@ -145,6 +141,19 @@ class Verified:
                         sum(b.limits_ms for b in batches))
 
 
+def _with_curve(points: CollisionReport, curve: CollisionReport, timed: Timed) -> CollisionReport:
+    """The returned points' report joined with the curve's (at a fixed rate): free only if both
+    are, the smaller clearance; a collision only the curve saw is placed in the returned
+    segment that holds its phase."""
+    steps = np.maximum(timed.points - 1, 1)
+    m = timed.check_q.shape[1] - 1
+    curve_segment = np.minimum(np.floor(np.maximum(curve.first_collision, 0) / m * steps), steps - 1).astype(np.int64)
+    first = np.where(points.first_collision >= 0, points.first_collision,
+                     np.where(curve.first_collision >= 0, curve_segment, -1))
+    return CollisionReport(points.collision_free & curve.collision_free,
+                           np.minimum(points.min_clearance, curve.min_clearance), first)
+
+
 def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
                     start: np.ndarray, goal: np.ndarray, source: Source = Source.FIELD,
                     ranking: RankingWeights = RankingWeights()) -> Verified:
@@ -153,7 +162,9 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     T = timed.duration.double().numpy()
     dt = np.full_like(T, timed.step) if timed.step is not None else T / (q.shape[1] - 1)
     t0 = time.perf_counter()
-    collision = checker.check(timed.collision_positions.double().numpy())
+    collision = checker.check(q)
+    if timed.check_q is not None:
+        collision = _with_curve(collision, checker.check(timed.check_q.double().numpy()), timed)
     t1 = time.perf_counter()
     workspace_ok = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)

@@ -81,6 +81,10 @@ def workspace_dim(robot: Robot) -> int:
 def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
     def one(explicit, default, scale, name):
         if explicit is not None:
+            if scale != 1.0:  # the contract's "scales, or explicit lists": a scale would be silently lost
+                kind = name.removeprefix("max_")
+                raise PlanInputError(f"limits.{kind}_scale", f"give either limits.{kind}_scale (or its MoveIt "
+                                                             f"name) or limits.{name}, not both")
             values = np.asarray(explicit, dtype=float)
             if values.shape != (robot.dof,):
                 raise PlanInputError(f"limits.{name}", f"needs {robot.dof} values for robot {robot.name}, "

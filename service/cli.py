@@ -175,8 +175,31 @@ def _summary(answer: dict) -> dict:
             "rejected": sorted({r for t in answer["trajectories"] for r in t["rejected_by"]})}
 
 
+def _input_errors(exc: Exception) -> list[str]:
+    """Bad input to an in-process plan as the lines a 422 would name ("field: reason"), or []
+    when `exc` is not about the input (then it is a failure of ours and propagates)."""
+    from pydantic import ValidationError
+
+    from flowmp.models.registry import NoModelError, UnknownModelError
+    from flowmp.models.resolve import PlanInputError
+    from flowmp.models.robots import UnknownRobotError
+    from flowmp.models.scenes import UnknownSceneError
+
+    if isinstance(exc, ValidationError):
+        return [f"{'.'.join(str(p) for p in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors()]
+    if isinstance(exc, PlanInputError):
+        return [str(exc)]
+    if isinstance(exc, (NoModelError, UnknownModelError, UnknownRobotError, UnknownSceneError)):
+        return [str(exc)]
+    return []
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
-    raw = json.loads(Path(args.request).read_text())
+    try:
+        raw = json.loads(Path(args.request).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"{args.request}: {exc}", file=sys.stderr)
+        return 2
     if not isinstance(raw, dict):
         print(f"{args.request}: a plan request is a JSON object", file=sys.stderr)
         return 2
@@ -184,6 +207,12 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         answer, scene, robot = (_plan_over_http if args.url else _plan_in_process)(args, raw)
     except _HTTPFailure as exc:
         print(exc, file=sys.stderr)
+        return 2
+    except Exception as exc:
+        lines = _input_errors(exc)
+        if not lines:
+            raise
+        print("\n".join(f"{args.request}: {line}" for line in lines), file=sys.stderr)
         return 2
     print(json.dumps(answer if args.full else _summary(answer), indent=1))
     if args.plot:

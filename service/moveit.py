@@ -46,13 +46,14 @@ def error_code_out(status: str) -> ErrorCodeOut:
     return ErrorCodeOut(val=MOVEIT_ERROR_CODES[status])
 
 
-def _given(data: dict, path: tuple[str, ...]) -> bool:
+def _given(data: dict, path: tuple[str, ...], alias: bool = False) -> bool:
+    """Whether the field at `path` is set; an alias at MoveIt's 0 is not ("not set" there)."""
     node: Any = data
     for key in path:
         if not isinstance(node, dict) or node.get(key) is None:
             return False
         node = node[key]
-    return True
+    return not (alias and isinstance(node, (int, float)) and not isinstance(node, bool) and node == 0)
 
 
 def alias_conflicts(data: Any) -> list[InitErrorDetails]:
@@ -61,7 +62,7 @@ def alias_conflicts(data: Any) -> list[InitErrorDetails]:
         return []
     return [InitErrorDetails(type="value_error", loc=(alias,), input=data[alias],
                              ctx={"error": f"give either {'.'.join(ours)} or {alias} (its MoveIt name), not both"})
-            for alias, ours in ALIASES.items() if _given(data, (alias,)) and _given(data, ours)]
+            for alias, ours in ALIASES.items() if _given(data, (alias,), alias=True) and _given(data, ours)]
 
 
 def or_alias(alias: float | None, ours: Any) -> Any:

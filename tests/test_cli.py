@@ -64,6 +64,17 @@ def test_plan_error_answer_is_printed_not_raised(base_url, tmp_path, capsys):
     assert "HTTP 422" in err and '"field":"start"' in err.replace(" ", "")
 
 
+def test_bad_input_in_process_names_the_field_without_a_traceback(tiny_checkpoints, tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**REQUEST, "start": [0.0, 0.0, 0.0]}))
+    assert main(["plan", str(bad), "--checkpoints", str(tiny_checkpoints)]) == 2
+    err = capsys.readouterr().err
+    assert "start" in err and "Traceback" not in err
+    broken = tmp_path / "broken.json"
+    broken.write_text("{not json")
+    assert main(["plan", str(broken)]) == 2 and "broken.json" in capsys.readouterr().err
+
+
 def test_health_models_and_version(base_url, capsys):
     assert main(["health", "--url", base_url]) == 0
     health = json.loads(capsys.readouterr().out)

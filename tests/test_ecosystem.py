@@ -248,11 +248,27 @@ def test_moveit_scaling_factors_are_the_limits_scales(http):
     ({"allowed_planning_time": 2.0, "timeout_s": 2.0}, "allowed_planning_time"),
     ({"max_velocity_scaling_factor": 1.5}, "max_velocity_scaling_factor"),
     ({"allowed_planning_time": -1.0}, "allowed_planning_time"),
+    # a scale and an explicit list of the same limit: the contract's "or", not a silent choice
+    ({"max_velocity_scaling_factor": 0.5, "limits": {"max_velocity": [0.5, 0.5]}}, "limits.velocity_scale"),
+    ({"limits": {"acceleration_scale": 0.5, "max_acceleration": [1.0, 1.0]}}, "limits.acceleration_scale"),
 ])
 def test_moveit_names_bad_input_names_the_field(http, change, field):
     response = http.post("/plan", json={**BODY, **change})
     assert response.status_code == 422, response.text
     assert response.json()["detail"][0]["field"] == field
+
+
+def test_a_moveit_name_at_zero_is_not_set_so_not_in_conflict(http):
+    response = http.post("/plan", json={**BODY, "allowed_planning_time": 0.0, "timeout_s": 30.0,
+                                        "max_velocity_scaling_factor": 0.0, "limits": {"velocity_scale": 0.5}})
+    assert response.status_code == 200, response.text
+
+
+def test_planning_failed_is_moveits_minus_one(client):
+    """No trajectory can keep a velocity limit at a fixed duration: NO_VALID_TRAJECTORY, MoveIt's -1."""
+    result = client.plan(**BODY, duration=10.0, limits={"max_velocity": [0.01, 0.01]}, polish_iterations=0,
+                         fallback="never")
+    assert result.status is PlanStatus.NO_VALID_TRAJECTORY and result.error_code.val == -1
 
 
 def test_client_sends_the_moveit_names_and_dt(client):
