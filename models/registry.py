@@ -3,18 +3,21 @@ request: an explicit model id, else the (robot, scene) checkpoint, else the robo
 scene-agnostic prior (scene "random")."""
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from .card import FLOW_MATCHING, CheckpointError, ModelCard, read_card
+from .card import FLOW_MATCHING, NORMALISATION_FIELDS, CheckpointError, ModelCard, read_card
 from .field.checkpoint import LoadedModel, load_weights
 from .robots import get_robot
 from .scenes import load_scene
 
 RANDOM_SCENE = "random"
+log = logging.getLogger("flowmp.models.registry")
 
 
 class UnknownModelError(KeyError):
@@ -52,11 +55,26 @@ class ModelRegistry:
                 card = read_card(path)
                 if card.objective != FLOW_MATCHING:
                     continue
+                _check_servable(card, path)
                 model = load_weights(card, directory, device)
-                models[model.id] = model
+                _check_network(model, path)
             except CheckpointError as exc:
                 errors.append(str(exc))
+                continue
+            except Exception as exc:  # whatever a broken file raises, only its own model is lost
+                log.exception("checkpoint %s failed to load", path)
+                errors.append(f"cannot load checkpoint {path.name}: {type(exc).__name__}: {exc}")
+                continue
+            if model.id in models:
+                errors.append(f"{path.name}: model id {model.id!r} is already loaded from another card; skipped")
+                continue
+            models[model.id] = model
         return ModelRegistry(models, device, tuple(errors))
+
+    def without(self, model_id: str, reason: str) -> "ModelRegistry":
+        """This registry less one model (e.g. one whose warm-up failed), the reason kept in `errors`."""
+        models = {k: v for k, v in self.models.items() if k != model_id}
+        return ModelRegistry(models, self.device, (*self.errors, f"model {model_id}: {reason}"))
 
     def cards(self) -> list[ModelCard]:
         return [m.card for m in self.models.values()]
@@ -77,3 +95,33 @@ class ModelRegistry:
         if candidates:
             return candidates[0]
         raise NoModelError(f"no checkpoint is loaded for robot {robot!r}")
+
+
+def _check_servable(card: ModelCard, path: Path) -> None:
+    """What a well-formed card must also name to be planned with: a known robot, a known scene
+    (or none, or the scene-agnostic "random"), and a weights file beside it."""
+    try:
+        get_robot(card.robot)
+        if card.scene not in (None, RANDOM_SCENE):
+            load_scene(card.scene)
+    except KeyError as exc:  # UnknownRobotError, UnknownSceneError
+        raise CheckpointError(f"{path}: {exc.args[0] if exc.args else exc}") from None
+    if not card.weights or Path(card.weights).name != card.weights:
+        raise CheckpointError(f"{path}: weights: must name a file beside the card, got {card.weights!r}")
+    norm = card.normalisation
+    if not all(np.all(np.isfinite(getattr(norm, k))) for k in NORMALISATION_FIELDS):
+        raise CheckpointError(f"{path}: normalisation: every value must be finite")
+    if not (np.all(norm.upper > norm.lower) and np.all(norm.velocity_scale > 0) and np.all(norm.acceleration_scale > 0)):
+        raise CheckpointError(f"{path}: normalisation: needs upper > lower and positive scales")
+
+
+def _check_network(model: LoadedModel, path: Path) -> None:
+    """One evaluation of the field at mid flow time on the zero state: weights that load but
+    cannot be evaluated at the card's horizon, or give NaN, are caught here and not in a request."""
+    d, horizon = model.card.network.dof, model.horizon
+    x = torch.zeros((1, 3 * d, horizon), device=model.device)
+    with torch.inference_mode():
+        out = model.network(x, torch.full((1,), 0.5, device=model.device), torch.zeros((1, 2 * d), device=model.device))
+    if tuple(out.shape) != tuple(x.shape) or not bool(torch.isfinite(out).all()):
+        raise CheckpointError(f"{path}: the network's field is not finite (or not of the state's shape {tuple(x.shape)}) "
+                              "at the zero state")

@@ -22,6 +22,13 @@ from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits
 from .robots import Robot, get_robot
 from .scenes import Obstacle, load_scene
 
+# The shortest waypoint interval a request may ask for (s): a duration that leaves less per
+# segment (5e-324 s made dt 0) is refused instead of dividing by zero in the limit check.
+MIN_DT_S = 1e-9
+# The longest motion the wire allows (s, service.schemas.MAX_DURATION_S): limits so small that
+# the robot could not cross its position span in this time are refused (1e-300 made the
+# minimum duration infinite).
+MAX_MOTION_S = 1e5
 
 class PlanInputError(ValueError):
     """A request that is well-formed but cannot be planned as asked (wrong dimension, ...)."""
@@ -87,9 +94,25 @@ def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
             return values
         return default * scale
 
-    return DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
-                         one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale, "max_acceleration"),
-                         one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+    resolved = DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
+                             one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale,
+                                 "max_acceleration"),
+                             one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+    # the slowest limits that still cross the position span within MAX_MOTION_S: rest to rest
+    # at constant velocity, bang-bang acceleration, bang-bang jerk (span / T^k times 1, 4, 32)
+    span = np.asarray(robot.upper - robot.lower, dtype=float)
+    for k, (name, scale_name, factor) in enumerate((("max_velocity", "velocity_scale", 1.0),
+                                                     ("max_acceleration", "acceleration_scale", 4.0),
+                                                     ("max_jerk", "jerk_scale", 32.0)), start=1):
+        values, floor = getattr(resolved, name.removeprefix("max_")), factor * span / MAX_MOTION_S**k
+        slow = np.flatnonzero(~(values >= floor))
+        if len(slow):
+            i = int(slow[0])
+            explicit = getattr(limits, name) is not None
+            raise PlanInputError(f"limits.{name}[{i}]" if explicit else f"limits.{scale_name}",
+                                 f"too small: {values[i]:.3g} on axis {i} of robot {robot.name}, at least "
+                                 f"{floor[i]:.3g} is needed to cross its position span within {MAX_MOTION_S:g} s")
+    return resolved
 
 
 def guidance_weights(recommended: GuidanceWeights, guidance: Guidance) -> GuidanceWeights:
@@ -175,6 +198,10 @@ def _check_ranges(request: PlanRequest) -> None:
         value = getattr(request, name)
         if value is not None and not (np.isfinite(value) and value > 0):
             raise PlanInputError(name, f"must be a finite number > 0, got {value}")
+    if request.duration is not None and not request.duration / (request.length - 1) >= MIN_DT_S:
+        raise PlanInputError("duration", f"too short for {request.length} waypoints: {request.duration:.3g} s leaves "
+                                         f"less than {MIN_DT_S:g} s between waypoints (at least "
+                                         f"{MIN_DT_S * (request.length - 1):.3g} s)")
 
 
 def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:

@@ -38,7 +38,7 @@ from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 from .routers import health, models, plan
 from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
-from .schemas import error_body, internal_error_item, validation_items
+from .schemas import capped, error_body, internal_error_item, validation_items
 from .settings import Settings, get_settings
 
 log = logging.getLogger("flowmp.service")
@@ -111,7 +111,7 @@ def _add_exception_handlers(app: FastAPI) -> None:
             for i in items:
                 if i["field"] == "body":
                     i["reason"] += f" (the body must be a JSON object sent as application/json, got {content_type!r})"
-        return _error(request, 422, items)
+        return _error(request, 422, capped(items))
 
     async def plan_input(request: Request, exc: PlanInputError) -> JSONResponse:
         return _error(request, 422, [{"field": exc.field, "reason": exc.reason, "type": "plan_input"}])

@@ -28,6 +28,7 @@ MAX_COORDINATE = 1e6      # |obstacle coordinates| and sizes (m); beyond this fl
 MAX_DURATION_S = 1e5
 MAX_TIMEOUT_S = 3600.0
 MAX_SEED = 2**64 - 1      # torch.Generator.manual_seed takes unsigned 64-bit seeds
+MAX_ERROR_ITEMS = 50     # detail items in one error answer (schemas.capped)
 MAX_GUIDANCE = 100.0      # lambda is a speed per unit flow time: 1 is good, 5 already harmful (ARCHITECTURE.md §4); from
                           # ~1e3 on, samples leave the workspace by orders of magnitude and verification breaks down
 
@@ -290,6 +291,11 @@ class HealthResponse(_Out):
     errors: list[str] = Field(description="why the service is degraded")
 
 
+class ReadyResponse(_Out):
+    ready: Literal[True]
+    models: list[str] = Field(description="the models POST /plan serves")
+
+
 class ModelCardOut(BaseModel):
     """A checkpoint's card (models.card.ModelCard) with a training summary instead of the
     training history; the card's other keys pass through as they are written."""
@@ -470,6 +476,15 @@ def readable_field(loc: tuple | list) -> str:
         out += f".{p}" if out else str(p)
         previous_index = False
     return out or "body"
+
+
+def capped(items: list[dict[str, Any]], limit: int = MAX_ERROR_ITEMS) -> list[dict[str, Any]]:
+    """At most `limit` detail items: the first limit - 1 and one that counts the rest (a body with
+    512 bad obstacles would otherwise be answered with a list longer than the body)."""
+    if len(items) <= limit:
+        return items
+    rest = len(items) - (limit - 1)
+    return [*items[:limit - 1], {"field": None, "reason": f"... and {rest} more errors", "type": "truncated"}]
 
 
 def validation_items(errors: list[dict]) -> list[dict]:

@@ -60,6 +60,11 @@ def post(http, body) -> httpx.Response:
 
 # --- service endpoints -------------------------------------------------------------------
 
+def test_ready_once_the_models_are_loaded(http):
+    response = http.get("/ready")
+    assert response.status_code == 200 and response.json() == {"ready": True, "models": [TINY_MODEL_ID]}
+
+
 def test_health(http):
     health = http.get("/health").json()
     assert health == {"status": "ok", "device": "cpu", "models": [TINY_MODEL_ID], "version": health["version"],
@@ -452,7 +457,7 @@ def test_fuzz_never_5xx(http):
 def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints, monkeypatch):
     """An untyped exception from the planner, or one escaping the app, is the service's fault:
     500 with the request id in the body (never a 4xx or 503), and the client's ServerError;
-    running out of memory stays a 503 with Retry-After."""
+    running out of memory too (within the cost bound a plan fits: the service's failure)."""
     import flowmp.service.routers.deps as deps
     import flowmp.service.routers.plan as plan_router
     from flowmp_client import FlowMPClient, ServerError, ServiceUnavailableError
@@ -482,11 +487,12 @@ def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints,
                     assert err.request_id and err.request_id in err.reason and err.details[0]["type"] == "internal"
             with monkeypatch.context() as patch:
                 patch.setattr(deps, "plan_resolved", out_of_memory)
-                response = http.post("/plan", json=body)
-                assert response.status_code == 503 and response.headers["retry-after"] == "1"
-                assert response.json()["detail"][0]["type"] == "out_of_memory"
+                response = http.post("/plan", json=body, headers={"x-request-id": "oom"})
+                assert response.status_code == 500 and "retry-after" not in response.headers
+                detail = response.json()["detail"][0]
+                assert detail["type"] == "out_of_memory" and "oom" in detail["reason"]
             assert http.post("/plan", json=body).status_code == 200  # the service itself still serves
-            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 4' in http.get("/metrics").text
+            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 5' in http.get("/metrics").text
 
 
 # --- start-up states -------------------------------------------------------------------
@@ -500,9 +506,12 @@ def test_not_ready_answers_503_and_degraded(tiny_checkpoints):
             plan = await client.post("/plan", json=BODY)
             health = await client.get("/health")
             models = await client.get("/models")
-        return plan, health, models
+            ready = await client.get("/ready")
+        return plan, health, models, ready
 
-    plan, health, models = asyncio.run(scenario())
+    plan, health, models, ready = asyncio.run(scenario())
+    assert ready.status_code == 503 and ready.headers["retry-after"] == "1"
+    assert "loading" in ready.json()["detail"][0]["reason"]
     assert plan.status_code == 503 and plan.headers["retry-after"] == "1"
     assert plan.json()["detail"][0]["field"] is None and plan.json()["detail"][0]["reason"]
     assert health.status_code == 200
@@ -528,6 +537,7 @@ def test_empty_checkpoint_dir_is_degraded_and_plan_404(tmp_path):
         with httpx.Client(base_url=running.base_url) as client:
             health = client.get("/health").json()
             assert health["status"] == "degraded" and health["models"] == []
+            assert client.get("/ready").status_code == 503  # nothing to plan with
             response = client.post("/plan", json=BODY)
             assert response.status_code == 404 and response.json()["detail"][0]["field"] == "robot"
 

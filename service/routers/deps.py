@@ -32,9 +32,8 @@ class ServiceNotReady(RuntimeError):
 
 class PlanFailed(RuntimeError):
     """The planner raised something other than a typed input error (already logged with its
-    traceback). `status_code` is 503 (with Retry-After) when the machine ran out of memory and
-    500 for anything else: a failure of the service, never relabelled as the client's fault.
-    `kind` is the answer's detail type ("out_of_memory", "internal")."""
+    traceback): a failure of the service, answered 500 and never relabelled as the client's
+    fault. `kind` is the answer's detail type ("out_of_memory", "internal")."""
 
     def __init__(self, message: str, status_code: int, kind: str):
         super().__init__(message)
@@ -52,6 +51,7 @@ class ServiceState:
     registry: ModelRegistry | None = None
     executor: ThreadPoolExecutor | None = None
     loading: bool = True
+    draining: bool = False  # set on SIGTERM: /ready answers 503, new plans are refused
     errors: list[str] = field(default_factory=list)
 
     @property
@@ -67,6 +67,17 @@ class ServiceState:
     def health_status(self) -> str:
         ok = self.ready and bool(self.registry.models) and not self.errors
         return "ok" if ok else "degraded"
+
+    def not_ready_reason(self) -> str | None:
+        """Why POST /plan is not open (None when it is, with at least one model): GET /ready."""
+        if self.draining:
+            return "the service is shutting down"
+        if not self.ready:
+            return "the service is loading its models" if self.loading else \
+                "the service has no model registry: " + "; ".join(self.errors or ["not started"])
+        if not self.registry.models:
+            return "no model is loaded: " + "; ".join(self.errors or ["no checkpoint"])
+        return None
 
     def require_registry(self) -> ModelRegistry:
         if not self.ready:
@@ -92,12 +103,14 @@ class ServiceState:
             errors.append(f"no checkpoint in {directory}")
         if self.settings.warmup and self.executor is not None:
             loop = asyncio.get_running_loop()
-            for model in registry.models.values():
+            for model in list(registry.models.values()):
                 try:
                     await loop.run_in_executor(self.executor, warm_up, model)
-                except Exception as exc:
+                except Exception as exc:  # that model is unavailable, the others serve
                     log.exception("warm-up of model %s failed", model.id)
-                    errors.append(f"model {model.id}: warm-up failed: {type(exc).__name__}: {exc}")
+                    reason = f"warm-up failed: {type(exc).__name__}: {exc}"
+                    registry = registry.without(model.id, reason)
+                    errors.append(f"model {model.id}: {reason}")
         for e in errors:
             log.warning("degraded: %s", e)
         self.errors.extend(errors)

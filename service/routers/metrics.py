@@ -10,7 +10,7 @@ from dataclasses import fields
 from flowmp.models.requests import StageTimings
 
 BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
-KNOWN_PATHS = frozenset({"/plan", "/health", "/models", "/metrics", "/docs", "/redoc", "/openapi.json"})
+KNOWN_PATHS = frozenset({"/plan", "/health", "/ready", "/models", "/metrics", "/docs", "/redoc", "/openapi.json"})
 KNOWN_METHODS = frozenset({"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"})
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 

@@ -1,7 +1,7 @@
 """POST /plan: pick the model, resolve the request against it (the one validation, answering
 422 / 404 before anything is queued), run the planner on the bounded pool, map the result.
-Bad input is a typed exception that the app's handlers turn into its 4xx answer; running out of
-memory answers 503, and any other exception from the planner is a failure of the service: logged
+Bad input is a typed exception that the app's handlers turn into its 4xx answer; any other
+exception from the planner (running out of memory included) is a failure of the service: logged
 with its traceback and answered 500 with the request id (ARCHITECTURE.md §7)."""
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ _ERRORS = {
     413: {"model": ErrorResponse, "description": "request body too large"},
     422: {"model": ErrorResponse, "description": "malformed input: the field and the reason"},
     500: {"model": ErrorResponse, "description": "a failure of the service, logged under the answer's request_id"},
-    503: {"model": ErrorResponse, "description": "the service is not ready or ran out of memory (Retry-After)"},
+    503: {"model": ErrorResponse, "description": "the service is not ready or its queue is full (Retry-After)"},
 }
 
 
@@ -50,9 +50,11 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
             ServiceNotReady):
         raise  # typed: the app's handlers answer 422 / 404 / 503
     except (MemoryError, torch.cuda.OutOfMemoryError) as exc:
+        # within the cost bound a plan fits in memory: running out is the service's failure (its
+        # bound or its sizing), not a reason for the client to retry the same request
         log.exception("request %s: out of memory", request_id)
-        raise PlanFailed(f"out of memory while planning ({type(exc).__name__}); retry with fewer or shorter "
-                         "trajectories", 503, "out_of_memory") from exc
+        raise PlanFailed(f"out of memory while planning ({type(exc).__name__}), logged as request {request_id}; "
+                         "please report it", 500, "out_of_memory") from exc
     except Exception as exc:  # not the request's fault: a 500 that names the logged request
         log.exception("request %s: the planner failed", request_id)
         raise PlanFailed(internal_error_item(request_id)["reason"], 500, "internal") from exc
