@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from flowmp.models.budget import NO_DEADLINE
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.fallback import FallbackSettings, run_fallback
 from flowmp.models.finish import Verified
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     for label, settings in VARIANTS.items():
         answered, redraw_best, jerks, times = 0, 0, [], []
         for request in tqdm(hard, desc=label):
-            request = replace(request, deadline=None)
+            request = replace(request, deadline=NO_DEADLINE)
             started = time.perf_counter()
             outcome = run_fallback(request, finish_inputs(request, CollisionChecker(robot, request.obstacles)), 1,
                                    settings)

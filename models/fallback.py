@@ -90,7 +90,7 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
                        robot.collision_radius, request.guidance, steps, request.solver,
                        torch.Generator().manual_seed(seed), refine=Channels(*map(repeat, (channels.q, channels.qd,
                                                                                            channels.qdd))),
-                       t_start=t0)
+                       t_start=t0, deadline=request.deadline)
     return flow.channels
 
 
@@ -110,9 +110,10 @@ def _round_budget(request: ResolvedRequest, settings: FallbackSettings) -> tuple
     """An RRT-Connect run's time limit for this round, and the deadline its children must not
     outlive (time.monotonic clock; None without a deadline), both short of the request's
     deadline by the finish's reserve."""
-    if request.deadline is None:
+    remaining = request.deadline.remaining()  # 0 once cancelled: no round starts
+    if remaining is None:
         return settings.time_limit_s, None
-    left = request.deadline - time.perf_counter() - settings.finish_reserve_s
+    left = remaining - settings.finish_reserve_s
     # where the deadline binds, the search gets 80% of what is left: the child still simplifies
     budget = (settings.time_limit_s if left >= settings.time_limit_s
               else left if left < settings.min_time_s else max(settings.min_time_s, 0.8 * left))
@@ -138,7 +139,8 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
                                                   seeds, margins=margins, settle_s=settings.settle_s,
                                                   deadline_monotonic=deadline,
-                                                  simplify_time=settings.simplify_time_s)
+                                                  simplify_time=settings.simplify_time_s,
+                                                  cancelled=lambda: request.deadline.cancelled)
                if p is not None and len(p) >= 2]
         if not new:
             continue

@@ -10,6 +10,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from .budget import NO_DEADLINE, Deadline
 from .collision import CollisionChecker
 from .distance_grid import ClearanceField
 from .limits import LimitReport, check_limits
@@ -109,7 +110,7 @@ class Verified:
 
 def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limits: DynamicLimits,
                     start: np.ndarray, goal: np.ndarray, source: Source = Source.FIELD,
-                    ranking: RankingWeights = RankingWeights()) -> Verified:
+                    ranking: RankingWeights = RankingWeights(), deadline: Deadline = NO_DEADLINE) -> Verified:
     q = timed.q.double().numpy()
     qd, qdd, qddd = timed.qd.double().numpy(), timed.qdd.double().numpy(), timed.jerk.double().numpy()
     T = timed.duration.double().numpy()
@@ -117,6 +118,7 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     t0 = time.perf_counter()
     collision = checker.check(q)
     t1 = time.perf_counter()
+    deadline.check()  # between Coal and Ruckig (models.budget)
     workspace_ok = positions_within_limits(robot, q)
     ends_ok = verify_endpoints(q, start, goal)
     # Ruckig's per-segment check runs for the candidates only (the others are invalid anyway and
@@ -184,6 +186,7 @@ class FinishInputs:
     retime: RetimeConfig = RetimeConfig()
     smooth: SmoothConfig = SmoothConfig()
     ranking: RankingWeights = RankingWeights()
+    deadline: Deadline = NO_DEADLINE  # checked between the stages and in the polish (models.budget)
 
 
 def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTimings]:
@@ -198,16 +201,19 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     head, tail = control[:, :3], control[:, -3:]
     lower = torch.as_tensor(robot.lower, dtype=torch.float32)
     upper = torch.as_tensor(robot.upper, dtype=torch.float32)
+    deadline = inputs.deadline
     control = polish(control.float(), fit, inputs.obstacles, robot.collision_radius, lower, upper,
-                     inputs.polish).double()
+                     inputs.polish, deadline).double()
     control[:, :3], control[:, -3:] = head, tail  # polish never moves these; keep their float64 values
     # A sample that left the workspace far behind (extreme guidance weights) or went non-finite
     # is pulled back to the straight line here: it is reported invalid-or-valid honestly by the
     # checks below instead of costing unbounded sub-steps or durations.
     control = sanitise(control, robot, start, goal)
+    deadline.check()  # between the stages of the finish (models.budget)
     t_smooth = time.perf_counter()
     control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth)
     t_retime = time.perf_counter()
+    deadline.check()
     # retimed along the path within the limits (models.retime); the original polygon is a
     # candidate, so no motion gets longer
     # a refit moves the path by millimetres: it must keep the clearance the smoothing kept
@@ -215,10 +221,11 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     required = guard.requirement(control) if inputs.retime.enabled else None
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
                               inputs.retime, acceptable=lambda c: guard.keeps(c, required))
+    deadline.check()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration)
     t1 = time.perf_counter()
     verified = verify_and_rank(robot, inputs.checker, timed, inputs.limits, start, goal, inputs.source,
-                               inputs.ranking)
+                               inputs.ranking, deadline)
     t2 = time.perf_counter()
     polish_ms, smoothing_ms, timing_ms = (t_smooth - t0) * 1e3, (t_retime - t_smooth) * 1e3, (t1 - t_retime) * 1e3
     verification_ms = timing_ms + (t2 - t1) * 1e3

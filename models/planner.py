@@ -13,6 +13,7 @@ from dataclasses import fields, replace
 import numpy as np
 import torch
 
+from .budget import PlanInterrupted
 from .fallback import run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
@@ -59,7 +60,7 @@ def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal, request.length, PolishConfig(iterations=request.polish_iterations),
-                        request.duration, ranking=request.ranking)
+                        request.duration, ranking=request.ranking, deadline=request.deadline)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
@@ -86,12 +87,23 @@ def _added(a: StageTimings, b: StageTimings) -> StageTimings:
 
 
 def _late(request: ResolvedRequest) -> bool:
-    return request.deadline is not None and time.perf_counter() > request.deadline
+    return request.deadline.expired()
 
 
 def plan_resolved(request: ResolvedRequest) -> PlanResult:
-    """Run the pipeline on a resolved request (models.resolve); nothing is validated again."""
+    """Run the pipeline on a resolved request (models.resolve); nothing is validated again.
+    The request's deadline (models.budget) stops the work between steps of every stage: past
+    it, or cancelled, the answer is TIMED_OUT with what was spent."""
     started = time.perf_counter()
+    if _late(request):  # it waited in a queue past its deadline (or was cancelled there)
+        return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
+    try:
+        return _pipeline(request, started)
+    except PlanInterrupted:
+        return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
+
+
+def _pipeline(request: ResolvedRequest, started: float) -> PlanResult:
     model, robot, start = request.model, request.robot, request.start
     checker = collision_checker(robot, request.obstacles)
     status = endpoint_status(robot, checker, start, request.goal)
@@ -116,7 +128,7 @@ def plan_resolved(request: ResolvedRequest) -> PlanResult:
         t_sampling = time.perf_counter()
         channels = sample_flow(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
                                robot.collision_radius, request.guidance, request.steps, request.solver,
-                               generator).channels
+                               generator, deadline=request.deadline).channels
         stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
         if _late(request):
             return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)

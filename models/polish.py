@@ -5,12 +5,16 @@ position, velocity and acceleration stay exact."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from .distance_grid import ClearanceField
 from .scenes import ObstacleTensors
 from .splines import QuinticFit
+
+if TYPE_CHECKING:  # models.budget imports this module
+    from .budget import Deadline
 
 FIXED = 3  # control points at each end that pin position, velocity and acceleration
 
@@ -34,7 +38,8 @@ def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors | Clearance
 
 
 def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
-           lower: torch.Tensor, upper: torch.Tensor, config: PolishConfig) -> torch.Tensor:
+           lower: torch.Tensor, upper: torch.Tensor, config: PolishConfig,
+           deadline: Deadline | None = None) -> torch.Tensor:
     """Return polished control points (N, n_ctrl, d). A trajectory stops being polished once
     none of its points is inside the margin and all are inside the limits (the jerk term
     alone is not worth the time: the smoothing pass after the polish, models.smooth, is
@@ -44,7 +49,8 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     has an analytic gradient (the signed distance's unit direction where the hinge is
     active, the limit signs, the jerk's quadratic form), applied through the basis matrices
     and a batched Adam step written out (per-trajectory state, so the active set can shrink):
-    no autograd graph per step, which cost as much as everything else together."""
+    no autograd graph per step, which cost as much as everything else together. `deadline`
+    is checked before every step (models.budget)."""
     if config.iterations <= 0 or control.shape[1] <= 2 * FIXED:
         return control
     head, tail = control[:, :FIXED].detach(), control[:, -FIXED:].detach()
@@ -63,6 +69,8 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     for _ in range(config.iterations):
         if not len(active):
             break
+        if deadline is not None:
+            deadline.check()
         ctrl = torch.cat([head[active], free[active], tail[active]], dim=1)
         points = torch.einsum("lc,ncd->nld", b0, ctrl)
         outside = (points > upper).to(points.dtype) - (points < lower).to(points.dtype)

@@ -10,11 +10,11 @@ UnknownRobotError / UnknownSceneError -> 404.
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .budget import NO_DEADLINE, Deadline, WorkCost, work_cost
 from .field.checkpoint import LoadedModel
 from .oriented import unit_quaternion
 from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode,
@@ -52,7 +52,7 @@ class ResolvedRequest:
 
     start, goal: (dof,) float64, finite; goal is None for a pose goal (`goal_pose`, the Panda's
     hand: the planner solves its inverse kinematics). obstacles: the scene's, then the request's,
-    each with `workspace_dim(robot)` coordinates. deadline: on the time.perf_counter() clock, or None."""
+    each with `workspace_dim(robot)` coordinates. deadline: when the work stops (models.budget)."""
 
     model: LoadedModel
     robot: Robot
@@ -69,7 +69,7 @@ class ResolvedRequest:
     duration: float | None
     seed: int
     return_mode: ReturnMode
-    deadline: float | None
+    deadline: Deadline = NO_DEADLINE
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
     ranking: RankingWeights = RankingWeights()
@@ -204,9 +204,10 @@ def _check_ranges(request: PlanRequest) -> None:
                                          f"{MIN_DT_S * (request.length - 1):.3g} s)")
 
 
-def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
+def resolve_request(request: PlanRequest, model: LoadedModel, deadline: Deadline | None = None) -> ResolvedRequest:
     """The one place a plan request is checked against its robot, scene and model (the wire schema
-    has checked types and ranges before); options it leaves open come from the card."""
+    has checked types and ranges before); options it leaves open come from the card. `deadline`
+    (a caller's, e.g. the service's default and cancel flag) replaces the one `timeout_s` gives."""
     _check_ranges(request)
     robot = get_robot(request.robot)
     if model.robot != robot.name:
@@ -227,6 +228,12 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         guidance=guidance_weights(recommended.guidance, request.guidance),
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
-        deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
+        deadline=deadline if deadline is not None else Deadline.after(request.timeout_s),
         min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking,
         scene_obstacles=scene_obstacles, goal_pose=goal_pose)
+
+
+def request_cost(request: ResolvedRequest) -> WorkCost:
+    """What a resolved request asks of the planner (models.budget.WorkCost)."""
+    return work_cost(request.num_trajectories, request.steps, request.solver, request.model.horizon,
+                     request.polish_iterations, len(request.obstacles))

@@ -7,7 +7,7 @@ posterior field. t = 0 is noise, t = 1 a trajectory. The whole batch is one tens
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -17,6 +17,9 @@ from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Channels, GuidanceWeights, Solver
 from .scenes import ObstacleTensors
 from .splines import smoothing_operators
+
+if TYPE_CHECKING:  # models.budget imports this module
+    from .budget import Deadline
 
 Field = Callable[[torch.Tensor, float], torch.Tensor]
 Projection = Callable[[torch.Tensor, float], torch.Tensor]
@@ -37,15 +40,19 @@ class FlowTrace:
 
 
 def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
-              project: Projection | None = None, keep_states: bool = False, t_start: float = 0.0) -> FlowTrace:
+              project: Projection | None = None, keep_states: bool = False, t_start: float = 0.0,
+              deadline: Deadline | None = None) -> FlowTrace:
     """Integrate dx/dt = field(x, t) from t = t_start (default 0) to 1 in `steps` equal steps.
 
     `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
-    (projected) state after every step, for the figures of the flow."""
+    (projected) state after every step, for the figures of the flow. `deadline` is checked
+    before every step (models.budget: PlanInterrupted once it passes or is cancelled)."""
     dt = (1.0 - t_start) / steps
     x = x0
     times, states = ([t_start], [x0]) if keep_states else ([], [])
     for i in range(steps):
+        if deadline is not None:
+            deadline.check()
         t = t_start + i * dt
         if solver is Solver.EULER:
             x = x + dt * field(x, t)
@@ -195,7 +202,8 @@ class FlowSample:
 def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int, obstacles: ObstacleTensors,
                 collision_radius: float, weights: GuidanceWeights, steps: int, solver: Solver,
                 generator: torch.Generator | None = None, keep_states: bool = False,
-                refine: Channels | None = None, t_start: float = 0.0) -> FlowSample:
+                refine: Channels | None = None, t_start: float = 0.0,
+                deadline: Deadline | None = None) -> FlowSample:
     """The one FlowMP sampling path (service, benchmark, paper tables, figures): `batch`
     trajectories from start to goal (physical units) through the posterior field, integrated
     from noise with `solver` in `steps` steps. `obstacles` live on the model's device.
@@ -203,7 +211,8 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     `refine` (channels of `batch` trajectories, e.g. the fallback planner's paths) starts the
     flow at time `t_start` from the path's interpolant between fresh noise and those channels
     instead of from pure noise at t = 0: the field then redraws them as it would its own
-    samples, keeping their route (the larger t_start, the closer)."""
+    samples, keeping their route (the larger t_start, the closer). `deadline` is checked before
+    every solver step."""
     norm = model.normalisation
     as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
     condition = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
@@ -218,7 +227,7 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
         data = norm.encode(*(torch.as_tensor(c, dtype=torch.float32, device=model.device)
                              for c in (refine.q, refine.qd, refine.qdd)))
         x0 = field.path.interpolant(noise, data, torch.full((batch,), float(t_start), device=model.device))
-    trace = integrate(field, project(x0, t_start), steps, solver, project, keep_states, t_start)
+    trace = integrate(field, project(x0, t_start), steps, solver, project, keep_states, t_start, deadline)
     q, qd, qdd = norm.decode(trace.final[:, :3 * d])
     positions = tuple((t, norm.decode(x[:, :3 * d])[0].double().cpu().numpy())
                       for t, x in zip(trace.times, trace.states))

@@ -5,8 +5,9 @@ exception handlers that give every error the same JSON shape:
 
     {"detail": [{"field": "start", "reason": "...", ...}], "request_id": "..."}
 
-Status codes (ARCHITECTURE.md §7): malformed input 422, unknown robot / scene / model 404, oversized
-body 413, not ready or out of memory 503 (with Retry-After). Input never causes a 500: a 500 is a
+Status codes (ARCHITECTURE.md §7): malformed input or work over a server bound 422, missing or
+wrong API key 401, unknown robot / scene / model 404, oversized body 413, not ready, shutting down
+or a full queue 503 (with Retry-After). Input never causes a 500: a 500 is a
 failure of the service itself (an untyped exception from the planner, or anything that escaped
 the app), logged with its traceback and answered with the request id to report, never
 relabelled as a 4xx or 503.
@@ -30,20 +31,20 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from flowmp.models.budget import CostBoundError
 from flowmp.models.resolve import PlanInputError
 from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
 from .routers import health, models, plan
-from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
+from .routers.deps import CLIENT_CLOSED, PlanFailed, QueueFull, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
 from .schemas import capped, error_body, internal_error_item, validation_items
 from .settings import Settings, get_settings
 
 log = logging.getLogger("flowmp.service")
 
-CLIENT_CLOSED = 499  # metrics only: no answer was sent because the client went away (not a failure of ours)
 DRAIN_LIMIT_BYTES = 64 << 20  # an oversized body is read and dropped up to this, so the client sees the 413
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 
@@ -69,6 +70,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             if not loading.done():
                 loading.cancel()
+            state.draining = True
+            if state.cancel_all():  # plans still in flight: each stops at its next check
+                log.warning("stopping the plans still in flight")
             executor, state.executor = state.executor, None
             executor.shutdown(wait=False, cancel_futures=True)
 
@@ -124,8 +128,12 @@ def _add_exception_handlers(app: FastAPI) -> None:
             return _error(request, 404, [{"field": field, "reason": _message(exc), "type": "not_found"}])
         return handler
 
+    async def cost_bound(request: Request, exc: CostBoundError) -> JSONResponse:
+        return _error(request, 422, [{"field": exc.field, "reason": exc.reason, "type": "cost_bound"}])
+
     async def not_ready(request: Request, exc: ServiceNotReady) -> JSONResponse:
-        return _error(request, 503, [{"field": None, "reason": _message(exc), "type": "not_ready"}],
+        kind = "queue_full" if isinstance(exc, QueueFull) else "not_ready"
+        return _error(request, 503, [{"field": None, "reason": _message(exc), "type": kind}],
                       headers={"Retry-After": "1"})
 
     async def plan_failed(request: Request, exc: PlanFailed) -> JSONResponse:
@@ -142,6 +150,7 @@ def _add_exception_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, validation)
     app.add_exception_handler(PlanInputError, plan_input)
     app.add_exception_handler(SceneFormatError, scene_format)
+    app.add_exception_handler(CostBoundError, cost_bound)
     app.add_exception_handler(UnknownRobotError, not_found("robot"))
     app.add_exception_handler(UnknownSceneError, not_found("scene"))
     app.add_exception_handler(UnknownModelError, not_found("model"))

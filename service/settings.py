@@ -7,8 +7,10 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from flowmp.models.budget import WorkLimits
 
 
 def available_cores() -> int:
@@ -20,7 +22,8 @@ def available_cores() -> int:
 
 
 class Settings(BaseSettings):
-    """`Settings(port=9000)` or `FLOWMP_PORT=9000`; keyword arguments win over the environment."""
+    """`Settings(port=9000)` or `FLOWMP_PORT=9000`; keyword arguments win over the environment.
+    Every field is also the environment variable FLOWMP_<FIELD> (README.md lists them)."""
 
     model_config = SettingsConfigDict(env_prefix="FLOWMP_", extra="forbid", frozen=True)
 
@@ -33,6 +36,31 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(2, ge=1, le=64, description="planner worker threads")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: cores / max_concurrency")
     warmup: bool = Field(True, description="run one tiny plan per model at start-up, before /plan opens")
+    log_level: str = Field("info", pattern=r"^(critical|error|warning|info|debug|trace)$",
+                           description="uvicorn's log level")
+    # bounded work (ARCHITECTURE.md §7): a request over a bound gets 422 naming it
+    max_sampling_cost: int = Field(2_000_000, ge=1, description="trajectories x network evaluations x horizon per "
+                                                                "request (256 x RK4-30 x 64 fits)")
+    max_polish_cost: int = Field(4_000_000, ge=0, description="polish iterations x trajectories x dense points per "
+                                                              "request (256 x 100 x 128 fits)")
+    max_obstacles: int = Field(1024, ge=0, description="obstacles per request, the scene's and the request's")
+    default_timeout_s: float = Field(10.0, gt=0, description="the deadline of a plan that names no timeout_s")
+    max_timeout_s: float = Field(60.0, gt=0, description="the longest timeout_s a request may ask for")
+    max_queue: int = Field(16, ge=0, description="plans waiting for a worker beyond those running; more get 503")
+    # auth: with an API key set, every route but /health and /ready (and these, when false) needs it
+    api_key: SecretStr | None = Field(None, description="Authorization: Bearer <key> or X-API-Key: <key>")
+    metrics_need_key: bool = Field(True, description="GET /metrics needs the API key (when one is set)")
+    docs_need_key: bool = Field(False, description="/docs, /redoc and /openapi.json need the API key")
+    shutdown_grace_s: float = Field(20.0, ge=0, description="on SIGTERM, how long in-flight plans may finish")
+
+    @model_validator(mode="after")
+    def _timeouts(self) -> "Settings":
+        if self.default_timeout_s > self.max_timeout_s:
+            raise ValueError(f"default_timeout_s ({self.default_timeout_s}) exceeds max_timeout_s ({self.max_timeout_s})")
+        return self
+
+    def work_limits(self) -> WorkLimits:
+        return WorkLimits(sampling=self.max_sampling_cost, polish=self.max_polish_cost, obstacles=self.max_obstacles)
 
     def resolved_torch_threads(self) -> int:
         # One intra-op thread per planner worker: on this 2-core CPU a plan took 123 ms (p50,
@@ -44,3 +72,8 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """The process-wide settings from the environment (cached; tests pass their own to create_app)."""
     return Settings()
+
+
+# what the service calls each bound in its error messages (models.budget.WorkCost.check)
+BOUND_SETTINGS = {"sampling": "FLOWMP_MAX_SAMPLING_COST", "polish": "FLOWMP_MAX_POLISH_COST",
+                  "obstacles": "FLOWMP_MAX_OBSTACLES"}

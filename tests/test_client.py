@@ -15,8 +15,8 @@ import pytest
 import flowmp_client
 from flowmp_client import (APIError, AsyncFlowMPClient, Box, Cylinder, FlowMPClient, FlowMPError, FlowMPTimeout,
                            NotFoundError, PayloadTooLargeError, PlanResult, PlanStatus, ProtocolError, RejectedError,
-                           Rejection, ServerError, ServiceUnavailableError, Sphere, Trajectory, TransportError,
-                           build_plan_body, obstacles_from_planning_scene)
+                           Rejection, RetryPolicy, ServerError, ServiceUnavailableError, Sphere, Trajectory,
+                           TransportError, UnauthorizedError, build_plan_body, obstacles_from_planning_scene)
 from flowmp.service.app import create_app
 
 from .conftest import ROOT, TINY_MODEL_ID, tiny_settings
@@ -33,10 +33,10 @@ def client(base_url):
 
 def test_public_names():
     assert set(flowmp_client.__all__) == {
-        "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "build_plan_body",
+        "__version__", "DEFAULT_BASE_URL", "FlowMPClient", "AsyncFlowMPClient", "RetryPolicy", "build_plan_body",
         "obstacles_from_planning_scene", "WireObstacle", "Sphere", "Box", "Cylinder", "GoalPose", "PlanResult", "PlanStatus", "Rejection", "Trajectory", "ModelInfo", "Timing", "Health", "ModelCard",
         "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
-        "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
+        "UnauthorizedError", "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError"}
     for name in flowmp_client.__all__:
         assert hasattr(flowmp_client, name), name
 
@@ -45,7 +45,7 @@ def test_exception_tree():
     for cls in (TransportError, ProtocolError, APIError):
         assert issubclass(cls, FlowMPError)
     assert issubclass(FlowMPTimeout, TransportError) and issubclass(FlowMPTimeout, TimeoutError)
-    for cls in (RejectedError, NotFoundError, PayloadTooLargeError, ServerError):
+    for cls in (RejectedError, UnauthorizedError, NotFoundError, PayloadTooLargeError, ServerError):
         assert issubclass(cls, APIError)
     assert issubclass(ServiceUnavailableError, ServerError)
 
@@ -288,7 +288,7 @@ def test_connection_refused_is_transport_error():
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # closed again when the block ends: nobody listens there
-    with FlowMPClient(f"http://127.0.0.1:{port}", timeout=5) as c:
+    with FlowMPClient(f"http://127.0.0.1:{port}", timeout=5, retry=RetryPolicy(retries=0)) as c:
         with pytest.raises(TransportError) as info:
             c.health()
     assert not isinstance(info.value, FlowMPTimeout)
@@ -340,7 +340,7 @@ def test_async_client_503_while_not_ready(tiny_checkpoints):
     """The app without its lifespan never loads, like a server still loading its models."""
     async def scenario():
         transport = httpx.ASGITransport(app=create_app(tiny_settings(tiny_checkpoints)))
-        async with AsyncFlowMPClient("http://flowmp", transport=transport) as c:
+        async with AsyncFlowMPClient("http://flowmp", transport=transport, retry=RetryPolicy(retries=0)) as c:
             health = await c.health()
             with pytest.raises(ServiceUnavailableError) as info:
                 await c.plan(**PLAN)
@@ -361,7 +361,7 @@ def test_answers_the_service_never_gives():
             return httpx.Response(200, text="not json")
         return httpx.Response(500, json={"detail": "boom"})
 
-    with FlowMPClient("http://proxy", transport=httpx.MockTransport(proxy)) as c:
+    with FlowMPClient("http://proxy", transport=httpx.MockTransport(proxy), retry=RetryPolicy(retries=0)) as c:
         with pytest.raises(ServerError) as info:
             c.plan(**PLAN)
         assert info.value.status_code == 502 and "Bad Gateway" in info.value.reason

@@ -40,12 +40,12 @@ def test_open_options_come_from_the_card(tiny_model):
     resolved = resolve_request(request(), tiny_model)
     chosen = (resolved.solver, resolved.steps, resolved.polish_iterations)
     assert chosen == (rec.solver, rec.steps, rec.polish_iterations) == (Solver.EULER, 4, 30)
-    assert resolved.guidance == rec.guidance and resolved.seed == 3 and resolved.deadline is None
+    assert resolved.guidance == rec.guidance and resolved.seed == 3 and resolved.deadline.at is None
     asked = resolve_request(request(solver=Solver.RK4, steps=7, polish_iterations=0, guidance=Guidance(collision=0.2),
                                     seed=None, timeout_s=5.0), tiny_model)
     assert (asked.solver, asked.steps, asked.polish_iterations) == (Solver.RK4, 7, 0)
     assert asked.guidance == replace(rec.guidance, collision=0.2)
-    assert isinstance(asked.seed, int) and asked.deadline is not None
+    assert isinstance(asked.seed, int) and asked.deadline.at is not None
 
 
 def test_scene_and_request_obstacles_are_resolved_together(tiny_model):

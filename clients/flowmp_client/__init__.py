@@ -18,18 +18,19 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from ._protocol import DEFAULT_BASE_URL, build_plan_body  # noqa: E402
+from ._protocol import DEFAULT_BASE_URL, RetryPolicy, build_plan_body  # noqa: E402
 from .client import AsyncFlowMPClient, FlowMPClient  # noqa: E402
 from .errors import (APIError, FlowMPError, FlowMPTimeout, NotFoundError, PayloadTooLargeError,  # noqa: E402
-                     ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError)
+                     ProtocolError, RejectedError, ServerError, ServiceUnavailableError, TransportError,
+                     UnauthorizedError)
 from .planning_scene import obstacles_from_planning_scene  # noqa: E402
 from . import records  # noqa: E402
 from .records import *  # noqa: E402,F401,F403 - the obstacle helpers and answer records, as records.__all__ lists them
 
 __all__ = [
     "__version__", "DEFAULT_BASE_URL",
-    "FlowMPClient", "AsyncFlowMPClient", "build_plan_body", "obstacles_from_planning_scene",
+    "FlowMPClient", "AsyncFlowMPClient", "RetryPolicy", "build_plan_body", "obstacles_from_planning_scene",
     *records.__all__,
     "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
-    "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
+    "UnauthorizedError", "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
 ]

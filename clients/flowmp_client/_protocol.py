@@ -4,8 +4,10 @@ client's exceptions. The clients themselves only do I/O."""
 from __future__ import annotations
 
 import math
+import random
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any, Iterator
 
 import httpx
@@ -13,7 +15,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from .errors import (APIError, FlowMPTimeout, NotFoundError, PayloadTooLargeError, ProtocolError, RejectedError,
-                     ServerError, ServiceUnavailableError, TransportError)
+                     ServerError, ServiceUnavailableError, TransportError, UnauthorizedError)
 from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
@@ -91,6 +93,67 @@ def build_plan_body(*, robot: str, start: Sequence[float], goal: Sequence[float]
     return body
 
 
+def auth_headers(api_key: str | None) -> dict[str, str]:
+    """The header that carries the service's API key (FLOWMP_API_KEY on the server)."""
+    return {} if api_key is None else {"authorization": f"Bearer {api_key}"}
+
+
+# answers that say "not now, maybe elsewhere or later": a full queue or a replica that is not
+# ready (503), and a proxy whose upstream failed (502, 504)
+RETRY_STATUSES = frozenset({502, 503, 504})
+# failures where the request got no answer and can be sent again: every call of the service is
+# free of side effects (a plan only computes), so this is safe even after the body went out
+RETRY_ERRORS = (httpx.ConnectError, httpx.ConnectTimeout, httpx.RemoteProtocolError, httpx.ReadError,
+                httpx.WriteError)
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """Bounded, jittered retries. `retries` more attempts after the first; each waits the
+    answer's Retry-After (plus up to `backoff_s` of jitter) or, without one, `backoff_s` x 2^k
+    times a random factor in [0.5, 1.5); no wait longer than `max_wait_s` (a longer Retry-After
+    ends the retries: the error is raised)."""
+
+    retries: int = 3
+    backoff_s: float = 0.2
+    max_wait_s: float = 10.0
+
+    def __post_init__(self):
+        if self.retries < 0 or self.backoff_s < 0 or self.max_wait_s < 0:
+            raise ValueError(f"retries, backoff_s and max_wait_s must be >= 0, got {self}")
+
+    def delay(self, attempt: int, response: httpx.Response | None, rng: random.Random | None = None) -> float | None:
+        """Seconds to wait before attempt `attempt` + 1 (attempt 0 is the first), or None to stop.
+        `response` is the retryable answer, or None after a transport failure."""
+        if attempt >= self.retries:
+            return None
+        rng = rng or _JITTER
+        retry_after = _retry_after(response) if response is not None else None
+        if retry_after is not None:
+            wait = retry_after + rng.uniform(0.0, self.backoff_s)
+        else:
+            wait = self.backoff_s * 2 ** attempt * rng.uniform(0.5, 1.5)
+        return wait if wait <= self.max_wait_s else None
+
+
+NO_RETRIES = RetryPolicy(retries=0)
+_JITTER = random.Random()  # its own stream: a caller's random.seed() does not synchronise clients
+
+
+def _retry_after(response: httpx.Response) -> float | None:
+    """Retry-After in seconds (RFC 9110 allows an HTTP date too: that is read as no hint)."""
+    value = response.headers.get("retry-after", "").strip()
+    try:
+        seconds = float(value)
+    except ValueError:
+        return None
+    return seconds if math.isfinite(seconds) and seconds >= 0 else None
+
+
+def retryable(response: httpx.Response) -> bool:
+    return response.status_code in RETRY_STATUSES
+
+
 def plan_timeout(client_timeout: float | None, timeout_s: float | None) -> float | None:
     """The HTTP timeout of one plan: the client's, stretched to outlast the service's own deadline."""
     if client_timeout is None or timeout_s is None:
@@ -113,7 +176,8 @@ def transport_errors() -> Iterator[None]:
         raise TransportError(f"cannot reach {url}: {type(exc).__name__}: {exc}") from exc
 
 
-_BY_STATUS: dict[int, type[APIError]] = {400: RejectedError, 422: RejectedError, 404: NotFoundError,
+_BY_STATUS: dict[int, type[APIError]] = {400: RejectedError, 422: RejectedError, 401: UnauthorizedError,
+                                         404: NotFoundError,
                                          413: PayloadTooLargeError, 500: ServerError, 503: ServiceUnavailableError}
 
 

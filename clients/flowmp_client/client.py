@@ -3,17 +3,19 @@
 mapping live in `_protocol`; these classes add only the I/O. Errors: see `errors`."""
 from __future__ import annotations
 
+import asyncio
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any, Union
 
 import httpx
 
 from . import __version__
-from ._protocol import (DEFAULT_BASE_URL, build_plan_body, parse_health, parse_models, parse_plan, plan_timeout,
-                        transport_errors)
+from ._protocol import (DEFAULT_BASE_URL, RETRY_ERRORS, RetryPolicy, auth_headers, build_plan_body, parse_health,
+                        parse_models, parse_plan, plan_timeout, retryable, transport_errors)
 from .records import GoalPose, Health, ModelCard, PlanResult, WireObstacle
 
-__all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL"]
+__all__ = ["FlowMPClient", "AsyncFlowMPClient", "DEFAULT_BASE_URL", "RetryPolicy"]
 
 _HEADERS = {"user-agent": f"flowmp-client/{__version__}", "accept": "application/json"}
 
@@ -29,15 +31,41 @@ class FlowMPClient:
     ...     result.best.q  # (L, 2) numpy array
 
     `timeout` (seconds, None = wait forever) bounds every request; a plan with `timeout_s`
-    waits at least that long plus a margin. `transport` is httpx's seam (e.g. a
-    `httpx.HTTPTransport(retries=2)` or an ASGI transport in tests).
+    waits at least that long plus a margin. `api_key` is sent as `Authorization: Bearer` (the
+    server's FLOWMP_API_KEY). `retry` (a RetryPolicy; default 3 retries) sends a request again
+    after a 502 / 503 / 504 (honouring Retry-After) or a connection that failed without an
+    answer, with jittered waits; `RetryPolicy(retries=0)` turns it off. `transport` is httpx's
+    seam (an ASGI transport in tests).
     """
 
     def __init__(self, base_url: str = DEFAULT_BASE_URL, *, timeout: float | None = 30.0,
+                 api_key: str | None = None, retry: RetryPolicy | None = None,
                  transport: httpx.BaseTransport | None = None, headers: Mapping[str, str] | None = None):
         self.timeout = timeout
+        self.retry = retry if retry is not None else RetryPolicy()
         self._http = httpx.Client(base_url=base_url, timeout=timeout, transport=transport,
-                                  headers={**_HEADERS, **(headers or {})})
+                                  headers={**_HEADERS, **auth_headers(api_key), **(headers or {})})
+
+    def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """One call, sent again as `self.retry` allows."""
+        attempt = 0
+        while True:
+            with transport_errors():
+                try:
+                    response = self._http.request(method, path, **kwargs)
+                except RETRY_ERRORS:
+                    wait = self.retry.delay(attempt, None)
+                    if wait is None:
+                        raise
+                    response = None
+            if response is not None:
+                if not retryable(response):
+                    return response
+                wait = self.retry.delay(attempt, response)
+                if wait is None:
+                    return response
+            time.sleep(wait)
+            attempt += 1
 
     @property
     def base_url(self) -> str:
@@ -60,21 +88,16 @@ class FlowMPClient:
                                polish_iterations=polish_iterations, duration=duration, seed=seed,
                                return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
                                fallback=fallback, ranking=ranking)
-        with transport_errors():
-            response = self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+        response = self._send("POST", "/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
 
     def health(self) -> Health:
         """GET /health (answered even while the models load: see `Health.ready`)."""
-        with transport_errors():
-            response = self._http.get("/health")
-        return parse_health(response)
+        return parse_health(self._send("GET", "/health"))
 
     def models(self) -> list[ModelCard]:
         """GET /models: the loaded checkpoints' cards."""
-        with transport_errors():
-            response = self._http.get("/models")
-        return parse_models(response)
+        return parse_models(self._send("GET", "/models"))
 
     def close(self) -> None:
         self._http.close()
@@ -90,10 +113,33 @@ class AsyncFlowMPClient:
     """The asyncio twin of `FlowMPClient`: same arguments, same methods, awaited."""
 
     def __init__(self, base_url: str = DEFAULT_BASE_URL, *, timeout: float | None = 30.0,
+                 api_key: str | None = None, retry: RetryPolicy | None = None,
                  transport: httpx.AsyncBaseTransport | None = None, headers: Mapping[str, str] | None = None):
         self.timeout = timeout
+        self.retry = retry if retry is not None else RetryPolicy()
         self._http = httpx.AsyncClient(base_url=base_url, timeout=timeout, transport=transport,
-                                       headers={**_HEADERS, **(headers or {})})
+                                       headers={**_HEADERS, **auth_headers(api_key), **(headers or {})})
+
+    async def _send(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        """One call, sent again as `self.retry` allows."""
+        attempt = 0
+        while True:
+            with transport_errors():
+                try:
+                    response = await self._http.request(method, path, **kwargs)
+                except RETRY_ERRORS:
+                    wait = self.retry.delay(attempt, None)
+                    if wait is None:
+                        raise
+                    response = None
+            if response is not None:
+                if not retryable(response):
+                    return response
+                wait = self.retry.delay(attempt, response)
+                if wait is None:
+                    return response
+            await asyncio.sleep(wait)
+            attempt += 1
 
     @property
     def base_url(self) -> str:
@@ -116,21 +162,16 @@ class AsyncFlowMPClient:
                                polish_iterations=polish_iterations, duration=duration, seed=seed,
                                return_mode=return_mode, return_=return_, timeout_s=timeout_s, min_valid=min_valid,
                                fallback=fallback, ranking=ranking)
-        with transport_errors():
-            response = await self._http.post("/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
+        response = await self._send("POST", "/plan", json=body, timeout=plan_timeout(self.timeout, timeout_s))
         return parse_plan(response)
 
     async def health(self) -> Health:
         """GET /health (answered even while the models load: see `Health.ready`)."""
-        with transport_errors():
-            response = await self._http.get("/health")
-        return parse_health(response)
+        return parse_health(await self._send("GET", "/health"))
 
     async def models(self) -> list[ModelCard]:
         """GET /models: the loaded checkpoints' cards."""
-        with transport_errors():
-            response = await self._http.get("/models")
-        return parse_models(response)
+        return parse_models(await self._send("GET", "/models"))
 
     async def close(self) -> None:
         await self._http.aclose()

@@ -8,13 +8,17 @@
     ├── ProtocolError               an answer that does not follow the HTTP contract
     └── APIError                    the service answered with an error status; carries
         │                           .status_code, .field, .reason, .details, .request_id
-        ├── RejectedError           400 / 422: malformed input; .field names it (e.g. "start",
-        │                           "obstacles[0].radius"), .reason says why
+        ├── RejectedError           400 / 422: malformed input or work over the server's bounds;
+        │                           .field names it (e.g. "start", "obstacles[0].radius"),
+        │                           .reason says why
+        ├── UnauthorizedError       401: the server wants an API key (api_key=) and got none or
+        │                           a wrong one
         ├── NotFoundError           404: unknown robot, scene or model (.field says which)
         ├── PayloadTooLargeError    413: request body over the service's limit
         └── ServerError             500 (and other 5xx): the service itself failed; quote
             │                       .request_id when reporting it (the service logged it)
-            └── ServiceUnavailableError   503: models still loading, or out of memory
+            └── ServiceUnavailableError   503: models still loading, shutting down or a full
+                                          queue (raised once the client's retries are spent)
 
 A plan that runs but finds no valid trajectory is not an exception: `PlanResult.status`
 says why (e.g. "START_IN_COLLISION", "TIMED_OUT") and `PlanResult.succeeded` is False.
@@ -27,7 +31,7 @@ from typing import Any
 
 __all__ = [
     "FlowMPError", "TransportError", "FlowMPTimeout", "ProtocolError", "APIError", "RejectedError",
-    "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
+    "UnauthorizedError", "NotFoundError", "PayloadTooLargeError", "ServerError", "ServiceUnavailableError",
 ]
 
 
@@ -72,6 +76,10 @@ class RejectedError(APIError):
     """400 / 422: the service rejected the request's content."""
 
 
+class UnauthorizedError(APIError):
+    """401: the service requires an API key and the request had none, or a wrong one."""
+
+
 class NotFoundError(APIError):
     """404: unknown robot, scene or model."""
 
@@ -85,4 +93,5 @@ class ServerError(APIError):
 
 
 class ServiceUnavailableError(ServerError):
-    """503: the service is not ready (models loading) or out of resources; retry later."""
+    """503: the service is not ready (models loading, shutting down) or its queue is full; the
+    client has retried as its RetryPolicy allows before raising this."""

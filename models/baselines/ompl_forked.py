@@ -22,7 +22,7 @@ import signal
 import threading
 import time
 import warnings
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -34,6 +34,7 @@ __all__ = ["plan_rrt_isolated", "plan_rrt_isolated_many", "array_to_bytes", "arr
 log = logging.getLogger("flowmp.fallback")
 
 GRACE_S = 0.5  # beyond its own time limit: simplification and the write back
+CANCEL_POLL_S = 0.05  # how often a cancellable collection asks whether it was cancelled
 MAX_CHILDREN = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 _slots = threading.BoundedSemaphore(MAX_CHILDREN)
 _warned_rng = False
@@ -60,7 +61,8 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
                            seeds: Sequence[int], resolution: float | None = None,
                            margins: Sequence[float] | None = None, settle_s: float | None = None,
                            deadline_monotonic: float | None = None,
-                           simplify_time: float = 0.0) -> list[np.ndarray | None]:
+                           simplify_time: float = 0.0,
+                           cancelled: Callable[[], bool] | None = None) -> list[np.ndarray | None]:
     """One RRT-Connect per seed, each in its own forked child, all running at once (up to
     MAX_CHILDREN); the paths (or None) in the order of `seeds`.
 
@@ -68,7 +70,8 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
     ompl_rrt.DEFAULT_MARGIN). settle_s: once a first path is in, the others get at most that
     long (faster, but which runs finish first is then a matter of timing, not of the seed).
     deadline_monotonic: no child outlives it (time.monotonic clock). simplify_time: OMPL's
-    simplification budget per path (0: until it converges)."""
+    simplification budget per path (0: until it converges). cancelled: polled while the
+    children run; once it answers True they are killed (a plan cancelled by its caller)."""
     from . import ompl_rrt
 
     resolution = ompl_rrt.DEFAULT_RESOLUTION if resolution is None else resolution
@@ -92,7 +95,7 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
             if deadline_monotonic is not None:
                 give_up_at = min(give_up_at, deadline_monotonic)
             children = _fork_children([(seeds[i], margins[i]) for i in batch], plan)
-            for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s)):
+            for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s, cancelled)):
                 paths[index] = path
         finally:
             slots.release()
@@ -191,7 +194,7 @@ def _child(read_fd: int, write_fd: int, plan) -> None:
 
 
 def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float,
-             settle_s: float | None = None) -> list[np.ndarray | None]:
+             settle_s: float | None = None, cancelled: Callable[[], bool] | None = None) -> list[np.ndarray | None]:
     paths: list[np.ndarray | None] = [None] * count
     chunks: dict[int, list[bytes]] = {fd: [] for fd in children}
     open_fds = set(children)
@@ -202,8 +205,10 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
             selector.register(fd, selectors.EVENT_READ)
         while open_fds:
             wait = give_up_at - time.monotonic()
-            if wait <= 0:
+            if wait <= 0 or (cancelled is not None and cancelled()):
                 break
+            if cancelled is not None:
+                wait = min(wait, CANCEL_POLL_S)
             for key, _ in selector.select(wait):
                 fd = key.fd
                 data = os.read(fd, 1 << 16)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
+from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -25,9 +27,17 @@ from .metrics import Metrics
 
 log = logging.getLogger("flowmp.service")
 
+CLIENT_CLOSED = 499  # the status recorded where the client went away before its answer (nothing is sent)
+STOP_GRACE_S = 2.0   # how long past its deadline a plan may take to reach its next check
+DRAIN_ANSWER_S = 1.0  # of the shutdown grace period, kept for the answers of cancelled plans
+
 
 class ServiceNotReady(RuntimeError):
     """The models are not loaded (yet, or loading failed): 503."""
+
+
+class QueueFull(ServiceNotReady):
+    """max_concurrency + max_queue plans are already queued or running: 503 with Retry-After."""
 
 
 class PlanFailed(RuntimeError):
@@ -53,6 +63,9 @@ class ServiceState:
     loading: bool = True
     draining: bool = False  # set on SIGTERM: /ready answers 503, new plans are refused
     errors: list[str] = field(default_factory=list)
+    in_flight: int = 0  # plans queued or running on the pool
+    active: set[threading.Event] = field(default_factory=set)  # their cancel flags
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
     def ready(self) -> bool:
@@ -80,6 +93,8 @@ class ServiceState:
         return None
 
     def require_registry(self) -> ModelRegistry:
+        if self.draining:
+            raise ServiceNotReady("the service is shutting down; retry on another replica")
         if not self.ready:
             if self.loading:
                 raise ServiceNotReady("the service is loading its models; retry shortly")
@@ -118,20 +133,73 @@ class ServiceState:
         self.loading = False
         log.info("ready on %s with models: %s", registry.device, ", ".join(sorted(registry.models)) or "none")
 
-    async def run_plan(self, request: ResolvedRequest, timeout_s: float | None) -> PlanResult:
-        """The planner on the bounded pool; raises asyncio.TimeoutError after `timeout_s` (the
-        worker finishes its plan in the background and the answer is dropped)."""
+    async def run_plan(self, request: ResolvedRequest,
+                       client_gone: Callable[[], Awaitable[object]]) -> PlanResult | None:
+        """The planner on the bounded pool, under the request's deadline (models.budget): the
+        worker itself stops at it and answers TIMED_OUT. None when `client_gone()` finished first:
+        the plan is cancelled (a queued one never starts, a running one stops at its next check).
+        QueueFull (503) when max_concurrency + max_queue plans are already in flight."""
         if self.executor is None:
             raise ServiceNotReady("the planner pool is not running")
-        loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(self.executor, plan_resolved, request)
+        cancel = request.deadline.cancel
+        if cancel is None:
+            raise ValueError("a served plan needs a cancellable deadline")  # the router builds one
+        with self._lock:
+            capacity = self.settings.max_concurrency + self.settings.max_queue
+            if self.in_flight >= capacity:
+                raise QueueFull(f"{self.in_flight} plans are queued or running (this server takes {capacity}: "
+                                "FLOWMP_MAX_CONCURRENCY + FLOWMP_MAX_QUEUE); retry shortly")
+            self.in_flight += 1
+            self.active.add(cancel)
         self.metrics.plans_in_flight(+1)
+        job = self.executor.submit(plan_resolved, request)
+        job.add_done_callback(lambda _: self._finished(cancel))  # when the worker is really free
+        waiting, gone = asyncio.wrap_future(job), asyncio.ensure_future(client_gone())
+        remaining = request.deadline.remaining()
         try:
-            if timeout_s is None:
-                return await future
-            return await asyncio.wait_for(future, timeout_s)
+            done, _ = await asyncio.wait({waiting, gone}, return_when=asyncio.FIRST_COMPLETED,
+                                         timeout=None if remaining is None else remaining + STOP_GRACE_S)
+            if waiting in done:
+                return waiting.result()
+            cancel.set()
+            if gone in done:
+                waiting.cancel()  # a queued plan is dropped; a running one sees the flag
+                return None
+            # the safety net: a stage went on for STOP_GRACE_S past the deadline without a check
+            log.warning("a plan ran %.1f s past its deadline; its worker was told to stop", STOP_GRACE_S)
+            raise asyncio.TimeoutError
+        except asyncio.CancelledError:  # the handler itself was cancelled (shutdown): stop the worker too
+            cancel.set()
+            waiting.cancel()
+            raise
         finally:
-            self.metrics.plans_in_flight(-1)
+            gone.cancel()
+
+    def _finished(self, cancel: threading.Event) -> None:
+        """A worker's plan ended (or a queued one was dropped): from any thread."""
+        with self._lock:
+            self.in_flight -= 1
+            self.active.discard(cancel)
+        self.metrics.plans_in_flight(-1)
+
+    def cancel_all(self) -> int:
+        """Tell every queued or running plan to stop (shutdown); how many were told."""
+        with self._lock:
+            active = list(self.active)
+        for cancel in active:
+            cancel.set()
+        return len(active)
+
+    def begin_drain(self, grace_s: float) -> None:
+        """SIGTERM (on the event loop): /ready answers 503 and /plan no longer takes plans; the
+        plans in flight may finish until shortly before the grace period ends, then they are
+        cancelled so that each still gets its TIMED_OUT answer before the server stops."""
+        if self.draining:
+            return
+        self.draining = True
+        stop_after = max(0.0, grace_s - min(DRAIN_ANSWER_S, 0.5 * grace_s))
+        log.info("shutting down: %d plans in flight get %.1f s to finish", self.in_flight, stop_after)
+        asyncio.get_running_loop().call_later(stop_after, self.cancel_all)
 
 
 def warm_up(model: LoadedModel) -> None:

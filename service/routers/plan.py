@@ -1,49 +1,75 @@
 """POST /plan: pick the model, resolve the request against it (the one validation, answering
-422 / 404 before anything is queued), run the planner on the bounded pool, map the result.
+422 / 404 before anything is queued), check its cost against the server's bounds (422 naming
+the bound), run the planner on the bounded pool under its deadline, map the result.
 Bad input is a typed exception that the app's handlers turn into its 4xx answer; any other
 exception from the planner (running out of memory included) is a failure of the service: logged
-with its traceback and answered 500 with the request id (ARCHITECTURE.md §7)."""
+with its traceback and answered 500 with the request id (ARCHITECTURE.md §7). A client that goes
+away cancels its plan; the answer is written off the event loop."""
 from __future__ import annotations
 
 import asyncio
 import logging
+import threading
 import time
 
 import torch
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 
+from flowmp.models.budget import Deadline
 from flowmp.models.planner import model_info
 from flowmp.models.registry import NoModelError, UnknownModelError
-from flowmp.models.resolve import PlanInputError, resolve_request
+from flowmp.models.requests import PlanResult
+from flowmp.models.resolve import PlanInputError, request_cost, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
 from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_response,
                        timed_out_result, to_plan_request)
-from .deps import PlanFailed, RequestId, ServiceNotReady, State
+from ..settings import BOUND_SETTINGS
+from .deps import CLIENT_CLOSED, PlanFailed, RequestId, ServiceNotReady, State
 
 log = logging.getLogger("flowmp.service")
 router = APIRouter(tags=["plan"])
 
 _ERRORS = {
+    401: {"model": ErrorResponse, "description": "missing or wrong API key (when the server has one)"},
     404: {"model": ErrorResponse, "description": "unknown robot, scene or model"},
     413: {"model": ErrorResponse, "description": "request body too large"},
-    422: {"model": ErrorResponse, "description": "malformed input: the field and the reason"},
+    422: {"model": ErrorResponse, "description": "malformed input, or work over a server bound: the field and the "
+                                                 "reason"},
     500: {"model": ErrorResponse, "description": "a failure of the service, logged under the answer's request_id"},
-    503: {"model": ErrorResponse, "description": "the service is not ready or its queue is full (Retry-After)"},
+    503: {"model": ErrorResponse, "description": "the service is not ready, shutting down, or its queue is full "
+                                                 "(Retry-After)"},
 }
 
 
+async def _client_gone(request: Request) -> None:
+    """Returns once the client has disconnected (the body is read by now: what follows is
+    http.disconnect)."""
+    while (await request.receive())["type"] != "http.disconnect":
+        pass
+
+
+def _serialised(result: PlanResult, request_id: str) -> str:
+    return plan_response(result, request_id).model_dump_json()
+
+
 @router.post("/plan", response_model=PlanResponse, responses=_ERRORS, summary="Plan trajectories")
-async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId) -> Response:
+async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId, http: Request) -> Response:
     registry = state.require_registry()
+    settings = state.settings
     validating = time.perf_counter()
     request = to_plan_request(body)
+    if body.timeout_s is not None and body.timeout_s > settings.max_timeout_s:
+        raise PlanInputError("timeout_s", f"must be <= {settings.max_timeout_s:g} s on this server "
+                                          f"(FLOWMP_MAX_TIMEOUT_S), got {body.timeout_s:g}")
     model = registry.select(request.robot, request.scene, request.model)  # 404s
-    resolved = resolve_request(request, model)  # 422s / 404s
+    timeout_s = body.timeout_s if body.timeout_s is not None else settings.default_timeout_s
+    resolved = resolve_request(request, model, Deadline.after(timeout_s, threading.Event()))  # 422s / 404s
+    request_cost(resolved).check(settings.work_limits(), BOUND_SETTINGS)  # 422 naming the bound
     started = time.perf_counter()
     try:
-        result = await state.run_plan(resolved, body.timeout_s)
+        result = await state.run_plan(resolved, lambda: _client_gone(http))
     except asyncio.TimeoutError:
         result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
     except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError,
@@ -58,10 +84,11 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     except Exception as exc:  # not the request's fault: a 500 that names the logged request
         log.exception("request %s: the planner failed", request_id)
         raise PlanFailed(internal_error_item(request_id)["reason"], 500, "internal") from exc
+    if result is None:  # the client went away and its plan was cancelled: nobody to answer
+        return Response(status_code=CLIENT_CLOSED)
     serialising = time.perf_counter()
-    payload = plan_response(result, request_id).model_dump_json()
+    payload = await asyncio.to_thread(_serialised, result, request_id)  # a large answer: not on the event loop
     done = time.perf_counter()
     state.metrics.observe_plan(result.status.value, result.timing_ms,
                                validation_ms=(started - validating) * 1e3, serialisation_ms=(done - serialising) * 1e3)
     return Response(payload, media_type="application/json")
-
