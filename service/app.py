@@ -15,9 +15,11 @@ relabelled as a 4xx or 503.
 from __future__ import annotations
 
 import asyncio
+import hmac
 import json
 import logging
 import re
+import signal
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -25,6 +27,7 @@ from contextlib import asynccontextmanager
 from importlib import metadata
 
 import torch
+import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -63,6 +66,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.resolved_torch_threads())
+        state.loop = asyncio.get_running_loop()
         state.executor = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="flowmp-plan")
         loading = asyncio.create_task(state.load(), name="flowmp-load-models")
         try:
@@ -88,6 +92,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     _add_exception_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.api_key is not None:  # before the body is read: an unauthenticated body is never buffered
+        app.add_middleware(ApiKeyMiddleware, key=settings.api_key.get_secret_value(), open_paths=open_paths(settings))
     app.add_middleware(RequestContextMiddleware, metrics=state.metrics)  # added last = outermost
     return app
 
@@ -210,6 +216,50 @@ class RequestContextMiddleware:
                                          time.perf_counter() - started)
 
 
+ALWAYS_OPEN = frozenset({"/health", "/ready"})  # the probes of an orchestrator carry no key
+DOCS_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+
+
+def open_paths(settings: Settings) -> frozenset[str]:
+    """The paths answered without the API key: the probes, and /metrics and the docs where the
+    settings leave them open."""
+    return (ALWAYS_OPEN | (frozenset() if settings.metrics_need_key else {"/metrics"})
+            | (frozenset() if settings.docs_need_key else DOCS_PATHS))
+
+
+def offered_key(headers: dict[bytes, bytes]) -> bytes | None:
+    """The key of `Authorization: Bearer <key>` or `X-API-Key: <key>` (the first that is there)."""
+    scheme, _, token = headers.get(b"authorization", b"").partition(b" ")
+    if scheme.lower() == b"bearer" and token.strip():
+        return token.strip()
+    return headers.get(b"x-api-key") or None
+
+
+class ApiKeyMiddleware:
+    """401 for a request without the server's API key (FLOWMP_API_KEY), except on `open_paths`.
+    The key is compared in constant time (hmac.compare_digest), so its bytes do not leak
+    through the answer's timing."""
+
+    def __init__(self, app: ASGIApp, key: str, open_paths: frozenset[str]):
+        self.app = app
+        self.key = key.encode()
+        self.open_paths = open_paths
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") in self.open_paths:
+            await self.app(scope, receive, send)
+            return
+        offered = offered_key(dict(scope.get("headers") or []))
+        if offered is not None and hmac.compare_digest(offered, self.key):
+            await self.app(scope, receive, send)
+            return
+        reason = ("missing API key: send Authorization: Bearer <key> or X-API-Key: <key>" if offered is None
+                  else "wrong API key")
+        await _send_json(send, 401, error_body([{"field": "authorization", "reason": reason, "type": "unauthorized"}],
+                                               scope.get("state", {}).get("request_id")),
+                         [(b"www-authenticate", b'Bearer realm="flowmp"')])
+
+
 class BodySizeLimitMiddleware:
     """413 for a body over `max_body_bytes`: at once when Content-Length says so, else when the
     streamed bytes pass the limit. The body is buffered (it is at most the limit) and replayed
@@ -265,3 +315,32 @@ class BodySizeLimitMiddleware:
         await _send_json(send, 413, error_body(
             [{"field": "body", "reason": f"request body larger than {self.limit} bytes", "type": "too_large"}],
             request_id), [(b"connection", b"close")])
+
+
+# --- running it ----------------------------------------------------------------------------
+
+class _Server(uvicorn.Server):
+    """uvicorn's server, drained on SIGTERM: /ready answers 503 at once, the plans in flight get
+    the grace period (settings.shutdown_grace_s) to finish, and the process exits 0 (uvicorn
+    would re-raise the signal after its shutdown, and a SIGTERM exit is not a clean one)."""
+
+    def __init__(self, config: uvicorn.Config, state: ServiceState):
+        super().__init__(config)
+        self.state = state
+
+    def handle_exit(self, sig: int, frame) -> None:
+        if sig != signal.SIGTERM:
+            super().handle_exit(sig, frame)
+            return
+        self.should_exit = True  # not recorded as a captured signal: nothing is re-raised
+        loop = self.state.loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self.state.begin_drain, self.state.settings.shutdown_grace_s)
+
+
+def serve(settings: Settings) -> None:
+    """`flowmp serve`: the app on settings.host:settings.port until SIGTERM or Ctrl+C."""
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                            timeout_graceful_shutdown=settings.shutdown_grace_s)
+    _Server(config, app.state.flowmp).run()

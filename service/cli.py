@@ -12,14 +12,31 @@ import time
 from pathlib import Path
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
+# `flowmp serve` flag -> Settings field; a flag left out leaves its FLOWMP_* variable (or the default) in charge
+SERVE_FLAGS = {"host": "host", "port": "port", "checkpoints": "checkpoint_dir", "device": "device",
+               "log_level": "log_level", "max_concurrency": "max_concurrency"}
 
-    from .app import create_app
+
+def serve_settings(args: argparse.Namespace):
+    """The service's settings: FLOWMP_* variables, overridden by the flags given on the command
+    line (only those: pydantic-settings lets a keyword beat the environment even when it is None)."""
     from .settings import Settings
 
-    settings = Settings(host=args.host, port=args.port, checkpoint_dir=args.checkpoints, device=args.device)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    given = {field: getattr(args, flag) for flag, field in SERVE_FLAGS.items() if getattr(args, flag) is not None}
+    return Settings(**given)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from .app import serve
+
+    try:
+        settings = serve_settings(args)
+    except ValidationError as exc:  # a FLOWMP_* variable or a flag out of range: say which, no traceback
+        print(f"flowmp serve: invalid settings:\n{exc}", file=sys.stderr)
+        return 2
+    serve(settings)
     return 0
 
 
@@ -152,12 +169,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flowmp", description="FlowMP motion-planning service and tools")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("serve", help="start the HTTP service with the shipped (or given) checkpoints")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--checkpoints", type=Path, default=None, help="checkpoint folder (default: shipped)")
-    p.add_argument("--device", default=None, help="cpu | cuda (default: cuda when present)")
-    p.add_argument("--log-level", default="info")
+    p = sub.add_parser("serve", help="start the HTTP service with the shipped (or given) checkpoints",
+                       description="Every setting is also a FLOWMP_* environment variable (README.md); a flag "
+                                   "given here wins over it.")
+    p.add_argument("--host", default=None, help="default: FLOWMP_HOST or 127.0.0.1")
+    p.add_argument("--port", type=int, default=None, help="default: FLOWMP_PORT or 8000")
+    p.add_argument("--checkpoints", type=Path, default=None,
+                   help="checkpoint folder (default: FLOWMP_CHECKPOINT_DIR or the shipped ones)")
+    p.add_argument("--device", default=None, help="cpu | cuda (default: FLOWMP_DEVICE, else cuda when present)")
+    p.add_argument("--log-level", default=None, help="default: FLOWMP_LOG_LEVEL or info")
+    p.add_argument("--max-concurrency", type=int, default=None,
+                   help="planner worker threads (default: FLOWMP_MAX_CONCURRENCY or 2)")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("generate", help="generate an expert dataset with CMA-ES via-points")

@@ -63,6 +63,7 @@ class ServiceState:
     loading: bool = True
     draining: bool = False  # set on SIGTERM: /ready answers 503, new plans are refused
     errors: list[str] = field(default_factory=list)
+    loop: asyncio.AbstractEventLoop | None = None  # the server's, for signal handlers
     in_flight: int = 0  # plans queued or running on the pool
     active: set[threading.Event] = field(default_factory=set)  # their cancel flags
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
