@@ -10,5 +10,5 @@ COPY bench/*.py ./bench/
 COPY clients ./clients
 RUN pip install . ./clients
 EXPOSE 8000
-HEALTHCHECK --interval=10s --timeout=3s --start-period=30s CMD python -c "import urllib.request,sys; sys.exit(0 if b'\"ok\"' in urllib.request.urlopen('http://127.0.0.1:8000/health').read() else 1)"
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/ready', timeout=2).status == 200 else 1)"
 CMD ["flowmp", "serve", "--host", "0.0.0.0", "--port", "8000"]
