@@ -46,7 +46,18 @@ __all__ = ["CollisionReport", "CollisionChecker", "CollisionScratch", "coal_geom
 # headroom; at 2 cm every polished point (the polish keeps a 2 cm margin) went to Coal one by
 # one, which cost more than the whole rest of the verification at L = 256.
 PREFILTER_MARGIN = 1e-3
-_SDF_CHUNK = 1 << 16        # points per torch signed-distance call (bounds memory)
+# Points per torch signed-distance call: each call holds a few (points x obstacles) float64
+# arrays, so the chunk shrinks with the obstacle count to keep them near PAIR_BUDGET pairs
+# (measured: 65,536 points against 556 obstacles took the peak RSS of the largest bounded request
+# from 0.4 to 1.4 GB).
+_SDF_CHUNK = 1 << 16        # at most
+_SDF_CHUNK_MIN = 1 << 10    # at least (per-call overhead)
+PAIR_BUDGET = 1 << 22       # points x obstacles per call: 32 MB per float64 array
+
+
+def sdf_chunk(obstacles: int) -> int:
+    """Points per signed-distance call against `obstacles` obstacles (bounds its memory)."""
+    return int(min(_SDF_CHUNK, max(_SDF_CHUNK_MIN, PAIR_BUDGET // max(1, obstacles))))
 # Longer paths get their waypoint clearance coarse-to-fine (CollisionChecker._waypoint_clearance):
 # the check then costs about the same at L = 256 as at L = 64.
 COARSE_SEGMENTS = 63
@@ -160,8 +171,9 @@ class CollisionChecker:
         pts = as_float64(points)
         flat = pts.reshape(-1, self.dim)
         out = np.empty(len(flat))
-        for s in range(0, len(flat), _SDF_CHUNK):
-            out[s:s + _SDF_CHUNK] = signed_distance(torch.from_numpy(flat[s:s + _SDF_CHUNK]), self._tensors).numpy()
+        chunk = sdf_chunk(len(self.obstacles))
+        for s in range(0, len(flat), chunk):
+            out[s:s + chunk] = signed_distance(torch.from_numpy(flat[s:s + chunk]), self._tensors).numpy()
         return (out - self.radius).reshape(pts.shape[:-1])
 
     # -- dense path check --------------------------------------------------------------------

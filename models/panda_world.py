@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .collision import CollisionReport
+from .collision import PAIR_BUDGET, CollisionReport
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, world_objects
 from .panda_kinematics import PandaKinematics, panda_kinematics, sphere_centers, sphere_jacobian
 from .robots import Robot
@@ -31,7 +31,13 @@ from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_
 
 __all__ = ["PandaClearance", "PandaChecker", "PandaStateChecker"]
 
-_CHUNK = 4096  # configurations per batch (75 spheres each) in the clearance
+_CHUNK = 4096  # configurations per batch (75 spheres each) in the clearance, at most
+
+
+def _chunk(spheres: int, obstacles: int) -> int:
+    """Configurations per batch: each holds a few (configurations x spheres x obstacles) arrays,
+    so the batch shrinks with the obstacle count (models.collision.PAIR_BUDGET pairs)."""
+    return int(min(_CHUNK, max(16, PAIR_BUDGET // max(1, spheres * obstacles))))
 
 
 class PandaClearance:
@@ -57,8 +63,9 @@ class PandaClearance:
         """Sphere clearance (...) of configurations (..., 7), in q's dtype."""
         flat = self._flat(q)
         radii = self.kin.radii.to(flat)
+        chunk = _chunk(len(radii), self.count)
         out = torch.cat([(signed_distance(sphere_centers(part, self.kin), self.tensors) - radii).amin(dim=-1)
-                         for part in flat.split(_CHUNK)]) if len(flat) else flat.new_zeros(0)
+                         for part in flat.split(chunk)]) if len(flat) else flat.new_zeros(0)
         return out.reshape(q.shape[:-1]).to(q.dtype)
 
     def distance_with_gradient(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -67,7 +74,7 @@ class PandaClearance:
         flat = self._flat(q)
         radii = self.kin.radii.to(flat)
         clear, grad = [], []
-        for part in flat.split(_CHUNK):
+        for part in flat.split(_chunk(len(radii), self.count)):
             sdf, normal = signed_distance_with_gradient(sphere_centers(part, self.kin), self.tensors)
             best, nearest = (sdf - radii).min(dim=-1)                               # (B,), (B,)
             _, jacobian = sphere_jacobian(part, nearest, self.kin)                  # (B, 3, 7)

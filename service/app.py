@@ -329,10 +329,10 @@ class _Server(uvicorn.Server):
         self.state = state
 
     def handle_exit(self, sig: int, frame) -> None:
-        if sig != signal.SIGTERM:
+        if sig == signal.SIGTERM:
+            self.should_exit = True  # not recorded as a captured signal: nothing is re-raised
+        else:  # Ctrl+C: uvicorn's own (a second one forces the exit)
             super().handle_exit(sig, frame)
-            return
-        self.should_exit = True  # not recorded as a captured signal: nothing is re-raised
         loop = self.state.loop
         if loop is not None and not loop.is_closed():
             loop.call_soon_threadsafe(self.state.begin_drain, self.state.settings.shutdown_grace_s)

@@ -173,3 +173,19 @@ def test_health_names_the_unavailable_model_and_the_others_serve(tmp_path, name)
             assert client.post("/plan", json=BODY).status_code == 200
             missing = client.post("/plan", json={**BODY, "model": "broken"})
             assert missing.status_code == 404 and missing.json()["detail"][0]["field"] == "model"
+
+
+def test_a_model_whose_warm_up_cannot_finish_is_dropped(tmp_path, monkeypatch):
+    """A card whose recommended settings make even the tiny warm-up plan endless (a million
+    solver steps) would hold start-up forever: its warm-up has a deadline, and it is dropped."""
+    import flowmp.service.routers.deps as deps
+
+    monkeypatch.setattr(deps, "WARMUP_TIMEOUT_S", 10.0)
+    write_tiny_checkpoint(tmp_path)
+    card = write_tiny_checkpoint(tmp_path, "broken", seed=1)
+    _edit_card(lambda c: {**c, "recommended": {**c["recommended"], "steps": 10**6}})(tmp_path, card)
+    with run_server(tiny_settings(tmp_path, warmup=True)) as running:
+        with httpx.Client(base_url=running.base_url, timeout=30.0) as client:
+            health = client.get("/health").json()
+    assert health["models"] == [TINY_MODEL_ID] and health["status"] == "degraded"
+    assert len(health["errors"]) == 1 and "broken" in health["errors"][0] and "warm-up" in health["errors"][0]

@@ -13,12 +13,13 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
+from flowmp.models.budget import Deadline
 from flowmp.models.distance_grid import prepare_scene_field
 from flowmp.models.field.checkpoint import LoadedModel
-from flowmp.models.planner import plan, plan_resolved
+from flowmp.models.planner import plan_resolved
 from flowmp.models.registry import ModelRegistry, default_device, shipped_checkpoint_dir
-from flowmp.models.requests import FallbackMode, PlanRequest, PlanResult
-from flowmp.models.resolve import ResolvedRequest
+from flowmp.models.requests import FallbackMode, PlanRequest, PlanResult, PlanStatus
+from flowmp.models.resolve import ResolvedRequest, resolve_request
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene
 
@@ -30,6 +31,7 @@ log = logging.getLogger("flowmp.service")
 CLIENT_CLOSED = 499  # the status recorded where the client went away before its answer (nothing is sent)
 STOP_GRACE_S = 2.0   # how long past its deadline a plan may take to reach its next check
 DRAIN_ANSWER_S = 1.0  # of the shutdown grace period, kept for the answers of cancelled plans
+WARMUP_TIMEOUT_S = 60.0  # a model's warm-up plan that takes longer: that model is unavailable
 
 
 class ServiceNotReady(RuntimeError):
@@ -211,8 +213,12 @@ def warm_up(model: LoadedModel) -> None:
     start = tuple(float(x) for x in robot.lower + 0.25 * span)
     goal = tuple(float(x) for x in robot.upper - 0.25 * span)
     started = time.perf_counter()
-    plan(model, PlanRequest(robot=model.robot, model=model.id, start=start, goal=goal, num_trajectories=2,
-                            length=int(model.horizon), polish_iterations=2, seed=0, fallback=FallbackMode.NEVER))
+    request = PlanRequest(robot=model.robot, model=model.id, start=start, goal=goal, num_trajectories=2,
+                          length=int(model.horizon), polish_iterations=2, seed=0, fallback=FallbackMode.NEVER)
+    # bounded like any plan: a card whose recommended settings cannot finish a tiny plan is broken
+    result = plan_resolved(resolve_request(request, model, Deadline.after(WARMUP_TIMEOUT_S)))
+    if result.status is PlanStatus.TIMED_OUT:
+        raise TimeoutError(f"a 2-trajectory plan with the card's recommended settings took over {WARMUP_TIMEOUT_S:g} s")
     if model.scene not in (None, "random"):
         # a dense scene's distance grid (models.distance_grid) is built here, not in a first request
         scene = load_scene(model.scene)
