@@ -5,7 +5,7 @@
 answer's JSON. Each case runs in a fresh process (ru_maxrss is a high-water mark): its model
 loaded and warmed up with a small plan first, then the large one.
 
-    python -m flowmp.bench.peak_rss [--out bench/PEAK_RSS.md]
+    python -m flowmp.bench.peak_rss [--out bench/PEAK_RSS.md] [--panda]
 """
 from __future__ import annotations
 
@@ -18,11 +18,14 @@ import tempfile
 import time
 from pathlib import Path
 
-CASES = {  # name -> (robot, scene, model source)
+CASES = {  # name -> (robot, scene, model source, obstacle kinds)
     "point_mass_2d maze2d, 512 spheres": ("point_mass_2d", "maze2d", "shipped", "sphere"),
     "point_mass_2d maze2d, 256 spheres + 256 boxes": ("point_mass_2d", "maze2d", "shipped", "mixed"),
-    "panda (tiny random network), 512 spheres": ("panda", None, "tiny_panda", "sphere"),
 }
+# --panda: the guidance alone is 16,384 configurations x 75 spheres x 512 obstacles per network
+# evaluation, hours on a CPU without a deadline (the service's stops it); for a GPU machine
+PANDA_CASE = {"panda (tiny random network), 512 spheres": ("panda", None, "tiny_panda", "sphere")}
+CASES_ALL = {**CASES, **PANDA_CASE}
 LARGEST = {"num_trajectories": 256, "steps": 30, "solver": "rk4", "polish_iterations": 122, "length": 1024,
            "return": "all", "fallback": "never", "seed": 0}
 
@@ -66,12 +69,12 @@ def run_case(name: str) -> dict:
     from flowmp.models.robots import get_robot
     from flowmp.service.schemas import PlanRequestIn, plan_response, to_plan_request
 
-    robot_name, scene, source, kind = CASES[name]
+    robot_name, scene, source, kind = CASES_ALL[name]
     robot = get_robot(robot_name)
     if source == "shipped":
         registry = ModelRegistry.from_directory(None, "cpu")
-    else:  # no Panda checkpoint ships yet: a random network walks the same pipeline
-        sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    else:  # no Panda checkpoint ships yet: the test suite's random network walks the same pipeline
+        sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # a source checkout: tests/ beside bench/
         from tests.conftest import write_tiny_panda_checkpoint
 
         directory = Path(tempfile.mkdtemp())
@@ -109,17 +112,24 @@ def run_case(name: str) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="bench/PEAK_RSS.md")
+    parser.add_argument("--panda", action="store_true", help="also the Panda (a random network; slow on a CPU)")
     parser.add_argument("--case", default=None, help=argparse.SUPPRESS)  # one case, in a child process
     args = parser.parse_args(argv)
     if args.case is not None:
         print(json.dumps(run_case(args.case)))
         return 0
     rows = []
-    for name in CASES:
+    for name in (CASES_ALL if args.panda else CASES):
         child = subprocess.run([sys.executable, "-m", "flowmp.bench.peak_rss", "--case", name], capture_output=True,
                                text=True, check=True)
         rows.append(json.loads(child.stdout.strip().splitlines()[-1]))
         print(rows[-1], flush=True)
+        write_report(rows, Path(args.out))  # after every case: a long run keeps what it measured
+    print(f"wrote {args.out}")
+    return 0
+
+
+def write_report(rows: list[dict], out: Path) -> None:
     lines = ["# Peak memory of the largest request the cost bound allows", "",
              "`python -m flowmp.bench.peak_rss` (each case in a fresh process, one torch thread, CPU; a shared, "
              "loaded 2-core machine). The request: " + ", ".join(f"`{k}` {v}" for k, v in LARGEST.items()) +
@@ -129,9 +139,7 @@ def main(argv: list[str] | None = None) -> int:
              "|---|---|---|---|---|---|---|---|"]
     lines += [f"| {r['case']} | {r['obstacles']} | {r['status']} | {r['seconds']} | {r['answer_mb']} | "
               f"{r['baseline_mb']} | {r['peak_mb']} | {r['growth_mb']} |" for r in rows]
-    Path(args.out).write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out}")
-    return 0
+    out.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

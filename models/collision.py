@@ -48,8 +48,8 @@ __all__ = ["CollisionReport", "CollisionChecker", "CollisionScratch", "coal_geom
 PREFILTER_MARGIN = 1e-3
 # Points per torch signed-distance call: each call holds a few (points x obstacles) float64
 # arrays, so the chunk shrinks with the obstacle count to keep them near PAIR_BUDGET pairs
-# (measured: 65,536 points against 556 obstacles took the peak RSS of the largest bounded request
-# from 0.4 to 1.4 GB).
+# (measured, bench/peak_rss.py: with a fixed 65,536 points against 556 obstacles the largest
+# bounded request grew the RSS by 1.03 GB; with the chunk scaled, by 0.49 GB).
 _SDF_CHUNK = 1 << 16        # at most
 _SDF_CHUNK_MIN = 1 << 10    # at least (per-call overhead)
 PAIR_BUDGET = 1 << 22       # points x obstacles per call: 32 MB per float64 array

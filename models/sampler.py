@@ -46,13 +46,14 @@ def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
 
     `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
     (projected) state after every step, for the figures of the flow. `deadline` is checked
-    before every step (models.budget: PlanInterrupted once it passes or is cancelled)."""
+    before every evaluation of the field (models.budget: PlanInterrupted once it passes or is
+    cancelled): one RK4 step of 256 trajectories took 7 s on a loaded 2-core CPU."""
+    if deadline is not None:
+        field = _checked(field, deadline)
     dt = (1.0 - t_start) / steps
     x = x0
     times, states = ([t_start], [x0]) if keep_states else ([], [])
     for i in range(steps):
-        if deadline is not None:
-            deadline.check()
         t = t_start + i * dt
         if solver is Solver.EULER:
             x = x + dt * field(x, t)
@@ -73,6 +74,13 @@ def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
             times.append(t + dt)
             states.append(x)
     return FlowTrace(x, tuple(times), tuple(states))
+
+
+def _checked(field: Field, deadline: Deadline) -> Field:
+    def checked(x: torch.Tensor, t: float) -> torch.Tensor:
+        deadline.check()
+        return field(x, t)
+    return checked
 
 
 @dataclass(frozen=True)
@@ -212,7 +220,7 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     flow at time `t_start` from the path's interpolant between fresh noise and those channels
     instead of from pure noise at t = 0: the field then redraws them as it would its own
     samples, keeping their route (the larger t_start, the closer). `deadline` is checked before
-    every solver step."""
+    every evaluation of the field."""
     norm = model.normalisation
     as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
     condition = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
