@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .collision import CollisionReport
+from .collision import PAIR_BUDGET, CollisionReport
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, world_objects
 from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_jacobian_at
 from .robots import Robot
@@ -32,7 +32,7 @@ from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_
 
 __all__ = ["PandaClearance", "PandaChecker", "PandaStateChecker"]
 
-_CHUNK = 4096  # configurations per batch in the clearance
+_CHUNK = 4096  # configurations per batch in the clearance, at most
 POLISH_CAP = 0.25  # m: the polish, smoothing and guidance read clearances below ~5 cm; beyond this they are equal
 
 
@@ -58,6 +58,12 @@ def _sphere_groups(kin: PandaKinematics, dtype: torch.dtype) -> tuple[_SphereGro
         reach = float(((local - centre).norm(dim=1) + radii).max())
         groups.append(_SphereGroup(j, index, local, radii, centre, reach))
     return tuple(groups)
+
+
+def _chunk(spheres: int, obstacles: int) -> int:
+    """Configurations per batch: each holds a few (configurations x spheres x obstacles) arrays,
+    so the batch shrinks with the obstacle count (models.collision.PAIR_BUDGET pairs)."""
+    return int(min(_CHUNK, max(16, PAIR_BUDGET // max(1, spheres * obstacles))))
 
 
 class PandaClearance:
@@ -120,7 +126,7 @@ class PandaClearance:
         flat = self._flat(q)
         if not len(flat) or not self.count:
             return torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype)
-        out = torch.cat([self._nearest(part, gradient=False)[0] for part in flat.split(_CHUNK)])
+        out = torch.cat([self._nearest(part, gradient=False)[0] for part in flat.split(_chunk(len(self.kin.radii), self.count))])
         return out.reshape(q.shape[:-1]).to(q.dtype)
 
     def distance_with_gradient(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -132,7 +138,7 @@ class PandaClearance:
             return (torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype),
                     torch.zeros_like(q))
         clear, grad = [], []
-        for part in flat.split(_CHUNK):
+        for part in flat.split(_chunk(len(self.kin.radii), self.count)):
             best, nearest, direction, poses = self._nearest(part, gradient=True)
             g = torch.zeros_like(part)
             near = torch.nonzero(best < self.cap).flatten()

@@ -10,12 +10,12 @@ UnknownRobotError / UnknownSceneError -> 404.
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
+from .budget import NO_DEADLINE, Deadline, WorkCost, work_cost
 from .field.checkpoint import LoadedModel
 from .oriented import unit_quaternion
 from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode,
@@ -24,6 +24,13 @@ from .robots import Robot, get_robot
 from .scenes import Obstacle, load_scene
 from .splines import fixed_rate_steps
 
+# The shortest waypoint interval a request may ask for (s): a duration that leaves less per
+# segment (5e-324 s made dt 0) is refused instead of dividing by zero in the limit check.
+MIN_DT_S = 1e-9
+# The longest motion the wire allows (s, service.schemas.MAX_DURATION_S): limits so small that
+# the robot could not cross its position span in this time are refused (1e-300 made the
+# minimum duration infinite).
+MAX_MOTION_S = 1e5
 
 class PlanInputError(ValueError):
     """A request that is well-formed but cannot be planned as asked (wrong dimension, ...)."""
@@ -47,7 +54,7 @@ class ResolvedRequest:
 
     start, goal: (dof,) float64, finite; goal is None for a pose goal (`goal_pose`, the Panda's
     hand: the planner solves its inverse kinematics). obstacles: the scene's, then the request's,
-    each with `workspace_dim(robot)` coordinates. deadline: on the time.perf_counter() clock, or None."""
+    each with `workspace_dim(robot)` coordinates. deadline: when the work stops (models.budget)."""
 
     model: LoadedModel
     robot: Robot
@@ -64,7 +71,7 @@ class ResolvedRequest:
     duration: float | None
     seed: int
     return_mode: ReturnMode
-    deadline: float | None
+    deadline: Deadline = NO_DEADLINE
     min_valid: int = 1
     fallback: FallbackMode = FallbackMode.AUTO
     ranking: RankingWeights = RankingWeights()
@@ -94,9 +101,25 @@ def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
             return values
         return default * scale
 
-    return DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
-                         one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale, "max_acceleration"),
-                         one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+    resolved = DynamicLimits(one(limits.max_velocity, robot.max_velocity, limits.velocity_scale, "max_velocity"),
+                             one(limits.max_acceleration, robot.max_acceleration, limits.acceleration_scale,
+                                 "max_acceleration"),
+                             one(limits.max_jerk, robot.max_jerk, limits.jerk_scale, "max_jerk"))
+    # the slowest limits that still cross the position span within MAX_MOTION_S: rest to rest
+    # at constant velocity, bang-bang acceleration, bang-bang jerk (span / T^k times 1, 4, 32)
+    span = np.asarray(robot.upper - robot.lower, dtype=float)
+    for k, (name, scale_name, factor) in enumerate((("max_velocity", "velocity_scale", 1.0),
+                                                     ("max_acceleration", "acceleration_scale", 4.0),
+                                                     ("max_jerk", "jerk_scale", 32.0)), start=1):
+        values, floor = getattr(resolved, name.removeprefix("max_")), factor * span / MAX_MOTION_S**k
+        slow = np.flatnonzero(~(values >= floor))
+        if len(slow):
+            i = int(slow[0])
+            explicit = getattr(limits, name) is not None
+            raise PlanInputError(f"limits.{name}[{i}]" if explicit else f"limits.{scale_name}",
+                                 f"too small: {values[i]:.3g} on axis {i} of robot {robot.name}, at least "
+                                 f"{floor[i]:.3g} is needed to cross its position span within {MAX_MOTION_S:g} s")
+    return resolved
 
 
 def guidance_weights(recommended: GuidanceWeights, guidance: Guidance) -> GuidanceWeights:
@@ -202,11 +225,16 @@ def _check_ranges(request: PlanRequest) -> None:
         if request.duration is not None:  # the answer's size is known now: refused before planning
             steps = int(fixed_rate_steps(torch.tensor([float(request.duration)], dtype=torch.float64), request.dt))
             check_fixed_rate_size(request.num_trajectories, steps + 1, request.dt, steps * request.dt)
+    elif request.duration is not None and not request.duration / (request.length - 1) >= MIN_DT_S:
+        raise PlanInputError("duration", f"too short for {request.length} waypoints: {request.duration:.3g} s leaves "
+                                         f"less than {MIN_DT_S:g} s between waypoints (at least "
+                                         f"{MIN_DT_S * (request.length - 1):.3g} s)")
 
 
-def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest:
+def resolve_request(request: PlanRequest, model: LoadedModel, deadline: Deadline | None = None) -> ResolvedRequest:
     """The one place a plan request is checked against its robot, scene and model (the wire schema
-    has checked types and ranges before); options it leaves open come from the card."""
+    has checked types and ranges before); options it leaves open come from the card. `deadline`
+    (a caller's, e.g. the service's default and cancel flag) replaces the one `timeout_s` gives."""
     _check_ranges(request)
     robot = get_robot(request.robot)
     if model.robot != robot.name:
@@ -227,6 +255,12 @@ def resolve_request(request: PlanRequest, model: LoadedModel) -> ResolvedRequest
         guidance=guidance_weights(recommended.guidance, request.guidance),
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
-        deadline=time.perf_counter() + request.timeout_s if request.timeout_s is not None else None,
+        deadline=deadline if deadline is not None else Deadline.after(request.timeout_s),
         min_valid=request.min_valid, fallback=request.fallback, ranking=request.ranking,
         scene_obstacles=scene_obstacles, goal_pose=goal_pose, dt=request.dt)
+
+
+def request_cost(request: ResolvedRequest) -> WorkCost:
+    """What a resolved request asks of the planner (models.budget.WorkCost)."""
+    return work_cost(request.num_trajectories, request.steps, request.solver, request.model.horizon,
+                     request.polish_iterations, len(request.obstacles))

@@ -66,7 +66,7 @@ def test_card_json_card_is_the_same_card(tmp_path):
 
 
 def _broken(tmp_path, change) -> Path:
-    data = json.loads(SHIPPED[0].read_text())
+    data = json.loads(next(p for p in SHIPPED if p.stem.startswith("point_mass_2d")).read_text())  # a 2-D card
     change(data)
     path = tmp_path / "broken.json"
     path.write_text(json.dumps(data))
