@@ -79,7 +79,15 @@ class PandaRecheck:
             return RecheckVerdict(False, "velocity limits")
         if np.any(np.abs(qdd) > p.max_acceleration * (1 + LIMIT_SLACK)):
             return RecheckVerdict(False, "acceleration limits")
-        for i, c in enumerate(self.dense(q)):
-            if self.collides(c):
-                return RecheckVerdict(False, f"collision at dense configuration {i}")
+        dense = self.dense(q)
+        hits = np.flatnonzero(self.collisions(dense))
+        if len(hits):
+            return RecheckVerdict(False, f"collision at dense configuration {int(hits[0])} of {len(dense)}")
         return RecheckVerdict(True)
+
+    def collisions(self, configurations: np.ndarray) -> np.ndarray:
+        """(M,) bool for configurations (M, 7): this geometry model's verdict per configuration, in
+        one C++ loop (Pinocchio's computeCollisionsInParallel over a broadphase pool of one)."""
+        pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self.geometry, 1)
+        return np.asarray(pin.computeCollisionsInParallel(1, pool, np.asfortranarray(configurations.T), True),
+                          dtype=bool)
