@@ -7,7 +7,7 @@ import os
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from flowmp.models.budget import WorkLimits
@@ -52,6 +52,16 @@ class Settings(BaseSettings):
     metrics_need_key: bool = Field(True, description="GET /metrics needs the API key (when one is set)")
     docs_need_key: bool = Field(False, description="/docs, /redoc and /openapi.json need the API key")
     shutdown_grace_s: float = Field(20.0, ge=0, description="on SIGTERM, how long in-flight plans may finish")
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value):
+        # FLOWMP_API_KEY="" (a compose template's ${FLOWMP_API_KEY:-}) means no key, not a key no client can send
+        if isinstance(value, str) and not value.strip():
+            return None
+        if isinstance(value, SecretStr) and not value.get_secret_value().strip():
+            return None
+        return value
 
     @model_validator(mode="after")
     def _timeouts(self) -> "Settings":

@@ -74,3 +74,11 @@ def test_the_client_sends_its_api_key(keyed):
         with pytest.raises(UnauthorizedError) as err:
             client.plan(**BODY)
     assert err.value.status_code == 401 and err.value.field == "authorization"
+
+
+def test_an_empty_key_setting_means_no_key():
+    """FLOWMP_API_KEY="" (a compose template's default) must not lock every client out."""
+    from flowmp.service.settings import Settings
+
+    assert Settings(api_key="").api_key is None and Settings(api_key="  ").api_key is None
+    assert Settings(api_key="k").api_key.get_secret_value() == "k"

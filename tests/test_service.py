@@ -486,6 +486,13 @@ def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints,
                     err = info.value
                     assert err.status_code == 500 and not isinstance(err, ServiceUnavailableError)
                     assert err.request_id and err.request_id in err.reason and err.details[0]["type"] == "internal"
+            with monkeypatch.context() as patch:  # a TimeoutError of the planner's own is no TIMED_OUT answer
+                def library_timeout(*args, **kwargs):
+                    raise TimeoutError("a socket timed out inside the planner")
+
+                patch.setattr(deps, "plan_resolved", library_timeout)
+                response = http.post("/plan", json=body, headers={"x-request-id": "timeout-bug"})
+                assert response.status_code == 500 and response.json()["detail"][0]["type"] == "internal"
             with monkeypatch.context() as patch:
                 patch.setattr(deps, "plan_resolved", out_of_memory)
                 response = http.post("/plan", json=body, headers={"x-request-id": "oom"})
@@ -493,7 +500,7 @@ def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints,
                 detail = response.json()["detail"][0]
                 assert detail["type"] == "out_of_memory" and "oom" in detail["reason"]
             assert http.post("/plan", json=body).status_code == 200  # the service itself still serves
-            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 5' in http.get("/metrics").text
+            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 6' in http.get("/metrics").text
 
 
 # --- start-up states -------------------------------------------------------------------

@@ -158,7 +158,7 @@ def test_a_broken_checkpoint_costs_only_its_own_model(tmp_path, name):
     _with_broken(tmp_path, name)
     registry = ModelRegistry.from_directory(tmp_path, "cpu")
     assert sorted(registry.models) == [TINY_MODEL_ID]
-    assert len(registry.errors) == 1 and "broken" in registry.errors[0]
+    assert len(registry.errors) == 1 and "broken." in registry.errors[0]   # broken.json or broken.safetensors
 
 
 @pytest.mark.parametrize("name", ["card-is-a-list", "weights-bad-header", "weights-missing-tensor"])

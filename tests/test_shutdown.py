@@ -36,6 +36,7 @@ def _plan_in_background(base_url: str, body: dict) -> tuple[threading.Thread, li
             answers.append(httpx.post(f"{base_url}/plan", json=body, timeout=120))
         except httpx.HTTPError as exc:  # recorded: the test says what it expected
             answers.append(exc)
+        answers.append(time.perf_counter())  # when the answer (or the error) came
 
     thread = threading.Thread(target=run)
     thread.start()
@@ -65,10 +66,12 @@ def test_sigterm_finishes_the_plan_in_flight_and_exits_0(tiny_checkpoints):
         started = time.perf_counter()
         thread, answers = _plan_in_background(base_url, MEDIUM)
         time.sleep(0.5)  # the plan is on the worker by now
+        signalled = time.perf_counter()
         process.send_signal(signal.SIGTERM)
         time.sleep(0.3)
         refused = _refused(base_url)
         thread.join()
+        answered = answers[1]
         elapsed = time.perf_counter() - started
         code = _exit_code(process, 60.0)
     assert refused, "a new connection was still accepted after SIGTERM"
@@ -76,6 +79,7 @@ def test_sigterm_finishes_the_plan_in_flight_and_exits_0(tiny_checkpoints):
     assert isinstance(answer, httpx.Response) and answer.status_code == 200, answer
     assert answer.json()["status"] in {"SUCCESS", "NO_VALID_TRAJECTORY"}  # finished, not cut short
     assert answer.json()["timing_ms"]["sampling"] > 0 and elapsed > 0.5
+    assert answered > signalled, "the plan had finished before SIGTERM: the test proved nothing"
     assert code == 0
 
 

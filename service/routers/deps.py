@@ -42,6 +42,11 @@ class QueueFull(ServiceNotReady):
     """max_concurrency + max_queue plans are already queued or running: 503 with Retry-After."""
 
 
+class SafetyNetExpired(Exception):
+    """A plan ran STOP_GRACE_S past its deadline without reaching a check: answered TIMED_OUT.
+    Its own type, so that a TimeoutError raised inside the planner stays a 500."""
+
+
 class PlanFailed(RuntimeError):
     """The planner raised something other than a typed input error (already logged with its
     traceback): a failure of the service, answered 500 and never relabelled as the client's
@@ -170,7 +175,7 @@ class ServiceState:
                 return None
             # the safety net: a stage went on for STOP_GRACE_S past the deadline without a check
             log.warning("a plan ran %.1f s past its deadline; its worker was told to stop", STOP_GRACE_S)
-            raise asyncio.TimeoutError
+            raise SafetyNetExpired
         except asyncio.CancelledError:  # the handler itself was cancelled (shutdown): stop the worker too
             cancel.set()
             waiting.cancel()

@@ -26,7 +26,7 @@ from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_response,
                        timed_out_result, to_plan_request)
 from ..settings import BOUND_SETTINGS
-from .deps import CLIENT_CLOSED, PlanFailed, RequestId, ServiceNotReady, State
+from .deps import CLIENT_CLOSED, PlanFailed, RequestId, SafetyNetExpired, ServiceNotReady, State
 
 log = logging.getLogger("flowmp.service")
 router = APIRouter(tags=["plan"])
@@ -72,7 +72,7 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     started = time.perf_counter()
     try:
         result = await state.run_plan(resolved, lambda: _client_gone(http))
-    except asyncio.TimeoutError:
+    except SafetyNetExpired:
         result = timed_out_result(model_info(model), (time.perf_counter() - started) * 1e3)
     except (PlanInputError, SceneFormatError, UnknownRobotError, UnknownSceneError, UnknownModelError, NoModelError,
             ServiceNotReady):
