@@ -36,10 +36,12 @@ import numpy as np
 import torch
 
 from .arrays import as_float64, batched_paths
+from .deadline import NO_DEADLINE, Deadline
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors, signed_distance
 
-__all__ = ["CollisionReport", "CollisionChecker", "CollisionScratch", "coal_geometry", "PREFILTER_MARGIN"]
+__all__ = ["CollisionReport", "CollisionChecker", "CollisionScratch", "coal_geometry", "PREFILTER_MARGIN",
+           "checked_in_chunks"]
 
 # Analytic clearance above which a point is free without Coal. The float64 signed distance
 # agrees with coal.distance to ~1e-9 (tests/test_verify.py), so 1 mm leaves six orders of
@@ -61,6 +63,10 @@ def sdf_chunk(obstacles: int) -> int:
 # Longer paths get their waypoint clearance coarse-to-fine (CollisionChecker._waypoint_clearance):
 # the check then costs about the same at L = 256 as at L = 64.
 COARSE_SEGMENTS = 63
+# Trajectories per check between two looks at the deadline: each trajectory's verdict is its
+# own, so chunks change nothing but how soon a plan stops (256 trajectories of 1024 points
+# against 556 obstacles were 7.6 s in one uninterrupted call).
+CHECK_CHUNK = 16
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,21 @@ class CollisionReport:
     collision_free: np.ndarray
     min_clearance: np.ndarray
     first_collision: np.ndarray
+
+
+def checked_in_chunks(check, q: np.ndarray, deadline: Deadline, chunk: int = CHECK_CHUNK) -> CollisionReport:
+    """`check` (N, L, d) -> CollisionReport run on `chunk` trajectories at a time, the deadline
+    checked before each (models.budget); the reports joined in order."""
+    q = batched_paths(q)
+    if len(q) <= chunk:
+        deadline.check()
+        return check(q)
+    parts = []
+    for s in range(0, len(q), chunk):
+        deadline.check()
+        parts.append(check(q[s:s + chunk]))
+    return CollisionReport(*(np.concatenate([getattr(p, f) for p in parts])
+                             for f in ("collision_free", "min_clearance", "first_collision")))
 
 
 def _coal_transform(center3: np.ndarray):
@@ -239,8 +260,9 @@ class CollisionChecker:
             c_wp[tt, k_idx] = np.nan_to_num(self.clearance(q[tt, k_idx]), nan=-np.inf)
         return c_wp
 
-    def check(self, q: np.ndarray) -> CollisionReport:
-        """Collision report for (N, L, d) position paths (linear between waypoints).
+    def check(self, q: np.ndarray, deadline: Deadline = NO_DEADLINE) -> CollisionReport:
+        """Collision report for (N, L, d) position paths (linear between waypoints), CHECK_CHUNK
+        trajectories at a time with the deadline checked between them (checked_in_chunks).
 
         The checked points are `dense_points(q)`: every waypoint plus sub-steps, so that no
         point moves more than robot.check_step between two checks. Coal decides; the analytic
@@ -254,6 +276,9 @@ class CollisionChecker:
            trajectory stops at its first Coal collision.
         Safe to call from several threads on one checker (each call has its own scratch).
         """
+        return checked_in_chunks(self._check, q, deadline)
+
+    def _check(self, q: np.ndarray) -> CollisionReport:
         q = batched_paths(q)
         n, length, d = q.shape
         first = np.full(n, -1, dtype=np.int64)

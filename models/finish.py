@@ -163,9 +163,9 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     T = timed.duration.double().numpy()
     dt = np.full_like(T, timed.step) if timed.step is not None else T / (q.shape[1] - 1)
     t0 = time.perf_counter()
-    collision = checker.check(q)
+    collision = checker.check(q, deadline)
     if timed.check_q is not None:
-        collision = _with_curve(collision, checker.check(timed.check_q.double().numpy()), timed)
+        collision = _with_curve(collision, checker.check(timed.check_q.double().numpy(), deadline), timed)
     t1 = time.perf_counter()
     deadline.check()  # between Coal and Ruckig (models.budget)
     workspace_ok = positions_within_limits(robot, q)
@@ -177,13 +177,14 @@ def verify_and_rank(robot: Robot, checker: CollisionChecker, timed: Timed, limit
     certified = timed.certified.numpy()
     t2 = time.perf_counter()
     lim = check_limits(q, qd, qdd, dt, limits.velocity, limits.acceleration, limits.jerk,
-                       segments_for=candidates, certified=certified)
+                       segments_for=candidates, certified=certified, deadline=deadline)
     limits_ok, ratio, failing = lim.within_limits.copy(), lim.limit_ratio.copy(), lim.failing_segment.copy()
     costs = trajectory_costs(timed, ranking)
     valid = candidates & limits_ok
     # Ruckig still checks every segment of the best certified trajectory, so what the service
     # ranks first is Ruckig-verified whatever the certificate says (one trajectory: ~1 ms at L = 256)
     while True:
+        deadline.check()
         best = int(np.lexsort((costs, ~valid))[0])
         if not (valid[best] and certified[best]):
             break
@@ -263,17 +264,18 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     control = sanitise(control, robot, start, goal)
     deadline.check()  # between the stages of the finish (models.budget)
     t_smooth = time.perf_counter()
-    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth)
+    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth,
+                              deadline)
     t_retime = time.perf_counter()
     deadline.check()
     # retimed along the path within the limits (models.retime); the original polygon is a
     # candidate, so no motion gets longer
     # a refit moves the path by millimetres: it must keep the clearance the smoothing kept
     guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep,
-                           inputs.smooth.dense)
+                           inputs.smooth.dense, deadline)
     required = guard.requirement(control) if inputs.retime.enabled else None
     control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
-                              inputs.retime, acceptable=lambda c: guard.keeps(c, required))
+                              inputs.retime, acceptable=lambda c: guard.keeps(c, required), deadline=deadline)
     deadline.check()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration, inputs.dt)
     t1 = time.perf_counter()

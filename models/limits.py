@@ -23,6 +23,7 @@ import numpy as np
 import ruckig
 
 from .arrays import as_float64, batched_paths
+from .deadline import NO_DEADLINE, Deadline
 
 __all__ = ["LimitReport", "check_limits"]
 
@@ -75,7 +76,7 @@ def _per_axis(value, d: int) -> np.ndarray:
 
 
 def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
-                 segments_for=None, certified=None) -> LimitReport:
+                 segments_for=None, certified=None, deadline: Deadline = NO_DEADLINE) -> LimitReport:
     """Velocity / acceleration / jerk verification of (N, L, d) timed trajectories sampled
     at uniform time step dt (scalar or (N,)).
 
@@ -103,6 +104,7 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
     when all 1575 segments pass through Ruckig (~5 us per segment: ~3.8 us Ruckig's
     calculate with a minimum duration, ~0.6 us setting its input, the rest bookkeeping);
     ~3 ms for the same batch sped up 20 % (each trajectory stops at its first failure).
+    The deadline (models.budget) is checked before each trajectory's segments.
     """
     q, qd, qdd = batched_paths(q), batched_paths(qd), batched_paths(qdd)
     if not (q.shape == qd.shape == qdd.shape):
@@ -144,6 +146,7 @@ def check_limits(q, qd, qdd, dt, max_velocity, max_acceleration, max_jerk, *,
         inp.max_acceleration = a_max.tolist()
         inp.max_jerk = j_max.tolist()
         for i in np.flatnonzero(ruckig_upto > 0).tolist():
+            deadline.check()
             step = float(dt[i])
             limit = step + DURATION_TOLERANCE
             inp.minimum_duration = step

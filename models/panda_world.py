@@ -24,7 +24,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .collision import PAIR_BUDGET, CollisionReport
+from .deadline import NO_DEADLINE, Deadline
+from .collision import PAIR_BUDGET, CollisionReport, checked_in_chunks
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, world_objects
 from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_jacobian_at
 from .robots import Robot
@@ -177,9 +178,13 @@ class PandaChecker:
         q = np.asarray(q, dtype=np.float64)
         return np.nan_to_num(self._clearance.distance(torch.from_numpy(q)).numpy(), nan=-np.inf)
 
-    def check(self, q: np.ndarray) -> CollisionReport:
+    def check(self, q: np.ndarray, deadline: Deadline = NO_DEADLINE) -> CollisionReport:
         """Coal's report on (N, L, 7) trajectories (every waypoint and sub-step), with the spheres'
-        smallest clearance at the waypoints as `min_clearance` (+inf without world objects)."""
+        smallest clearance at the waypoints as `min_clearance` (+inf without world objects);
+        a chunk of trajectories at a time, the deadline checked between (checked_in_chunks)."""
+        return checked_in_chunks(self._check, np.asarray(q, dtype=np.float64), deadline)
+
+    def _check(self, q: np.ndarray) -> CollisionReport:
         q = np.asarray(q, dtype=np.float64)
         report = self.exact.check(q)
         if not self._clearance.count:

@@ -32,12 +32,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .deadline import NO_DEADLINE, Deadline
 from .splines import QuinticFit, rest_to_rest_projection
 
 __all__ = ["RetimeConfig", "optimal_profile", "retime_controls"]
 
 FINE_PATH = 513  # phase samples of the path, reparametrised by arc length
 SMOOTHING_PASSES = 2  # moving averages of the profile: continuous sddot and phase jerk
+DURATION_CHUNK = 64  # polygons per certified-duration call, the deadline checked between them
 
 
 @dataclass(frozen=True)
@@ -215,7 +217,7 @@ def _refit(control: np.ndarray, path: ArcLengthPath, sigma: np.ndarray) -> np.nd
 
 
 def retime_candidates(fit: QuinticFit, control: torch.Tensor, v_max: np.ndarray, a_max: np.ndarray,
-                      j_max: np.ndarray, config: RetimeConfig) -> list[torch.Tensor]:
+                      j_max: np.ndarray, config: RetimeConfig, deadline: Deadline = NO_DEADLINE) -> list[torch.Tensor]:
     """Control polygons (each (N, n_ctrl, d) float64) retimed at each (acceleration fraction,
     smoothing width); paths of (nearly) zero length keep their polygon. All candidates go
     through the passes as one batch (the passes' cost is per grid step, not per row)."""
@@ -238,6 +240,7 @@ def retime_candidates(fit: QuinticFit, control: torch.Tensor, v_max: np.ndarray,
     x_cap = None
     unusable = np.zeros(len(ck), dtype=bool)  # rows whose profile is not finite keep their polygon
     for _ in range(config.jerk_iterations + 1):
+        deadline.check()  # between the passes (models.budget)
         x = optimal_profile(d1k, d2k, v_max, a_rows, x_cap)
         times = profile_times(x)
         bad = ~np.isfinite(times).all(axis=1) | ~(times[:, -1] > 0)
@@ -269,11 +272,12 @@ def _spread(values: np.ndarray, radius: int) -> np.ndarray:
 
 
 def retime_controls(fit: QuinticFit, control: torch.Tensor, limits, duration_of, config: RetimeConfig = RetimeConfig(),
-                    acceptable=None) -> torch.Tensor:
+                    acceptable=None, deadline: Deadline = NO_DEADLINE) -> torch.Tensor:
     """Per trajectory, the candidate polygon (the original among them) whose certified
     duration `duration_of(polygons) -> (N,)` is shortest. `limits`: the finish's
     DynamicLimits. `acceptable(candidates (C, N, n, d)) -> (C, N) bool` rules refits out
-    (the finish's: no closer to the obstacles than the curve they replace, models.smooth)."""
+    (the finish's: no closer to the obstacles than the curve they replace, models.smooth).
+    The deadline is checked between the passes and before each batched judgement."""
     control = control.double()
     if not config.enabled:
         return control
@@ -286,12 +290,17 @@ def retime_controls(fit: QuinticFit, control: torch.Tensor, limits, duration_of,
             and bool(torch.isfinite(control).all())):
         return control  # limits no motion could use (validated > 0, but 1e-300 or 1e300): uniform timing
     with np.errstate(all="ignore"):
-        candidates = retime_candidates(fit, control, v_max, a_max, j_max, config)
+        candidates = retime_candidates(fit, control, v_max, a_max, j_max, config, deadline)
     options = [control, *candidates]
     stacked = torch.stack(options)                                            # (C, N, n, d)
-    durations = duration_of(stacked.flatten(0, 1)).reshape(stacked.shape[:2])  # one batched call
+    parts = []
+    for part in stacked.flatten(0, 1).split(DURATION_CHUNK):  # the peak bounds: seconds for a large batch
+        deadline.check()
+        parts.append(duration_of(part))
+    durations = torch.cat(parts).reshape(stacked.shape[:2])
     finite = torch.isfinite(stacked).all(dim=(2, 3))
     if acceptable is not None:
+        deadline.check()
         finite[1:] &= acceptable(stacked[1:])
     durations = torch.where(finite, durations, torch.full_like(durations, float("inf")))
     choice = durations.argmin(dim=0)

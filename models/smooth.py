@@ -23,11 +23,15 @@ from functools import lru_cache
 import numpy as np
 import torch
 
+from .deadline import NO_DEADLINE, Deadline
 from .distance_grid import ClearanceField
 from .scenes import ObstacleTensors
 from .splines import QuinticFit, basis_matrix
 
 FIXED = 3
+# curves per clearance call: the deadline is checked between them (against 556 obstacles a
+# 256-curve batch was seconds in one call)
+GUARD_CHUNK = 32
 
 __all__ = ["ClearanceGuard", "ClearanceRequirement", "SmoothConfig", "smooth_controls"]
 
@@ -82,6 +86,7 @@ class ClearanceGuard:
     upper: torch.Tensor
     keep: float = 0.01
     dense: int = 128
+    deadline: Deadline = NO_DEADLINE  # checked per GUARD_CHUNK curves (models.budget)
 
     def measure(self, polygons: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Clearance per dense point (N, dense) and whether each curve is inside the limits (N,)."""
@@ -89,7 +94,11 @@ class ClearanceGuard:
         if not self.obstacles.count:
             gap = torch.full(points.shape[:2], float("inf"), dtype=torch.float64)
         else:
-            gap = self.obstacles.distance(points.float()).double() - self.radius
+            parts = []
+            for part in points.split(GUARD_CHUNK):
+                self.deadline.check()
+                parts.append(self.obstacles.distance(part.float()).double() - self.radius)
+            gap = torch.cat(parts) if parts else points.new_empty(points.shape[:2])
         inside = ((points >= self.lower.double()) & (points <= self.upper.double())).all(dim=(1, 2))
         return gap, inside
 
@@ -108,13 +117,15 @@ class ClearanceGuard:
 
 
 def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
-                    lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig()) -> torch.Tensor:
-    """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring."""
+                    lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig(),
+                    deadline: Deadline = NO_DEADLINE) -> torch.Tensor:
+    """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring. The
+    deadline is checked per strength and per GUARD_CHUNK curves of each clearance call."""
     if not config.enabled or control.shape[1] <= 2 * FIXED + 1:
         return control
     dtype = control.dtype
     c = control.double()
-    guard = ClearanceGuard(fit, obstacles, radius, lower, upper, config.keep, config.dense)
+    guard = ClearanceGuard(fit, obstacles, radius, lower, upper, config.keep, config.dense, deadline)
     gram, coupling, unit = (torch.as_tensor(m, dtype=torch.float64) if isinstance(m, np.ndarray) else m
                             for m in _jerk_operators(fit.knots, fit.n_ctrl, config.dense))
     support = torch.as_tensor(_support(fit.knots, fit.n_ctrl, config.dense))
@@ -131,6 +142,7 @@ def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleT
     chosen = c.clone()
     settled = torch.zeros(c.shape[0], dtype=torch.bool)
     for strength in config.strengths:
+        deadline.check()
         weight = strength * unit * (1.0 + config.hold * tight)                  # (N, F)
         system = gram[None] + weight[:, :, None] * eye[None]
         candidate = c.clone()

@@ -11,13 +11,14 @@ import threading
 import time
 
 import httpx
+import numpy as np
 import pytest
 
 from flowmp.models.budget import NO_DEADLINE, CostBoundError, Deadline, PlanInterrupted, WorkLimits, work_cost
-from flowmp.models.requests import Solver
+from flowmp.models.requests import FallbackMode, Solver
 from flowmp_client import FlowMPClient, RetryPolicy, ServiceUnavailableError
 
-from .conftest import run_server, tiny_settings
+from .conftest import run_server, tiny_settings, write_tiny_checkpoint
 
 BODY = {"robot": "point_mass_2d", "scene": "simple2d", "start": [-0.9, -0.9], "goal": [0.9, 0.9],
         "num_trajectories": 4, "steps": 2, "polish_iterations": 5, "seed": 1, "fallback": "never"}
@@ -198,3 +199,70 @@ def test_retry_waits_are_bounded_and_jittered():
     backoffs = [policy.delay(k, None, rng) for k in range(3)]  # no Retry-After: exponential, jittered
     assert all(0.5 * 0.2 * 2**k <= w < 1.5 * 0.2 * 2**k for k, w in enumerate(backoffs))
     assert policy.delay(0, httpx.Response(503, headers={"retry-after": "60"}), rng) is None  # longer than max_wait_s
+
+
+# --- the deadline inside the verification stages ----------------------------------------------
+
+# in-process: 256 trajectories of 1024 points against maze2d's obstacles, the field's samples
+# raw (no polish): smoothing, retiming and Coal are each seconds here in one uninterrupted call
+HEAVY_VERIFICATION = dict(robot="point_mass_2d", scene="maze2d", start=(-0.9, -0.9), goal=(0.9, 0.9),
+                          num_trajectories=256, length=1024, steps=1, solver=Solver.EULER, polish_iterations=0,
+                          seed=1, fallback=FallbackMode.NEVER)
+STAGE_TIMEOUT_S = 1.0
+STOP_SLACK_S = 1.0  # one chunk of a stage, on a loaded machine
+
+
+def test_a_heavy_verification_stops_at_the_deadline(tmp_path):
+    from flowmp.models.field.checkpoint import load_checkpoint
+    from flowmp.models.planner import plan
+    from flowmp.models.requests import PlanRequest, PlanStatus
+
+    model = load_checkpoint(write_tiny_checkpoint(tmp_path))
+    started = time.perf_counter()
+    result = plan(model, PlanRequest(**HEAVY_VERIFICATION, timeout_s=STAGE_TIMEOUT_S))
+    elapsed = time.perf_counter() - started
+    assert result.status is PlanStatus.TIMED_OUT
+    assert elapsed < STAGE_TIMEOUT_S + STOP_SLACK_S, f"stopped {elapsed - STAGE_TIMEOUT_S:.2f} s past the deadline"
+
+
+@pytest.mark.parametrize("stage", ["smooth", "retime", "coal"])
+def test_each_long_stage_stops_once_cancelled(stage):
+    """Each stage alone on the heavy batch, cancelled 0.3 s in: it stops within one chunk."""
+    from flowmp.models.baselines.straight_lines import bent_lines
+    from flowmp.models.collision import CollisionChecker
+    from flowmp.models.finish import certified_duration, fit_for_horizon
+    from flowmp.models.requests import Limits
+    from flowmp.models.resolve import resolve_limits
+    from flowmp.models.retime import retime_controls
+    from flowmp.models.robots import get_robot
+    from flowmp.models.scenes import ObstacleTensors, load_scene
+    from flowmp.models.smooth import ClearanceGuard, smooth_controls
+    import torch
+
+    robot, scene = get_robot("point_mass_2d"), load_scene("maze2d")
+    fit = fit_for_horizon(64)
+    lines = bent_lines(np.array([-0.9, -0.9]), np.array([0.9, 0.9]), 256, generator=np.random.default_rng(0))
+    control = fit.fit(lines.q.double(), lines.qd.double(), lines.qdd.double())
+    obstacles = ObstacleTensors.from_obstacles(scene.obstacles, 2)
+    lower, upper = (torch.as_tensor(b, dtype=torch.float32) for b in (robot.lower, robot.upper))
+    limits = resolve_limits(robot, Limits())
+    cancel = threading.Event()
+    deadline = Deadline(None, cancel)
+    if stage == "smooth":
+        work = lambda: smooth_controls(control, fit, obstacles, robot.collision_radius, lower, upper, deadline=deadline)
+    elif stage == "retime":
+        guard = ClearanceGuard(fit, obstacles, robot.collision_radius, lower, upper, deadline=deadline)
+        required = guard.requirement(control)
+        work = lambda: retime_controls(fit, control, limits, lambda c: certified_duration(fit, c, limits),
+                                       acceptable=lambda c: guard.keeps(c, required), deadline=deadline)
+    else:
+        checker = CollisionChecker(robot, scene.obstacles)
+        q = fit.evaluate(control, 1024, (0,))[0].numpy()
+        work = lambda: checker.check(q, deadline)
+    timer = threading.Timer(0.3, cancel.set)
+    started = time.perf_counter()
+    timer.start()
+    with pytest.raises(PlanInterrupted) as err:
+        work()
+    elapsed = time.perf_counter() - started
+    assert err.value.cancelled and elapsed < 0.3 + STOP_SLACK_S, f"{stage} stopped after {elapsed:.2f} s"

@@ -86,8 +86,10 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
     _warn_if_rng_started(ompl_rrt)
     paths: list[np.ndarray | None] = [None] * len(seeds)
     for first in range(0, len(seeds), MAX_CHILDREN):  # in batches of at most MAX_CHILDREN
+        if cancelled is not None and cancelled():  # no more children for a cancelled plan
+            break
         batch = list(range(first, min(first + MAX_CHILDREN, len(seeds))))
-        slots = _Slots(len(batch), deadline_monotonic)
+        slots = _Slots(len(batch), deadline_monotonic, cancelled)
         if not slots.acquire():  # the deadline passed while other requests' runs held the cores
             break
         try:
@@ -113,24 +115,36 @@ def _warn_if_rng_started(ompl_rrt) -> None:
 class _Slots:
     """`count` child slots of the process-wide pool, taken all-or-nothing (one caller at a
     time takes its batch, which never exceeds the pool, so callers cannot deadlock holding
-    part each), waiting no later than `deadline` (time.monotonic)."""
+    part each), waiting no later than `deadline` (time.monotonic) and, with `cancelled`, in
+    slices of CANCEL_POLL_S that ask it between them: a cancelled plan stops waiting at once."""
 
     _lock = threading.Lock()
 
-    def __init__(self, count: int, deadline: float | None):
-        self.count, self.deadline, self.held = count, deadline, 0
+    def __init__(self, count: int, deadline: float | None, cancelled: Callable[[], bool] | None = None):
+        self.count, self.deadline, self.cancelled, self.held = count, deadline, cancelled, 0
 
     def _left(self) -> float | None:
         return None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
 
+    def _take(self, lock) -> bool:
+        """lock.acquire() until the deadline, or False once it passed or the plan was cancelled."""
+        while True:
+            if self.cancelled is not None and self.cancelled():
+                return False
+            left = self._left()
+            if self.cancelled is None:
+                return lock.acquire(timeout=left) if left is not None else lock.acquire()
+            if lock.acquire(timeout=CANCEL_POLL_S if left is None else min(left, CANCEL_POLL_S)):
+                return True
+            if left is not None and left <= CANCEL_POLL_S:
+                return False
+
     def acquire(self) -> bool:
-        left = self._left()
-        if not (self._lock.acquire(timeout=left) if left is not None else self._lock.acquire()):
+        if not self._take(self._lock):
             return False
         try:
             while self.held < self.count:
-                left = self._left()
-                if not (_slots.acquire(timeout=left) if left is not None else _slots.acquire()):
+                if not self._take(_slots):
                     self.release()
                     return False
                 self.held += 1

@@ -7,7 +7,7 @@ import logging
 import threading
 import time
 from collections.abc import Awaitable, Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -122,8 +122,10 @@ class ServiceState:
         if self.settings.warmup and self.executor is not None:
             loop = asyncio.get_running_loop()
             for model in list(registry.models.values()):
+                if self.draining:  # SIGTERM during start-up: no more warm-ups
+                    break
                 try:
-                    await loop.run_in_executor(self.executor, warm_up, model)
+                    await self._warm_up(model)
                 except Exception as exc:  # that model is unavailable, the others serve
                     log.exception("warm-up of model %s failed", model.id)
                     reason = f"warm-up failed: {type(exc).__name__}: {exc}"
@@ -135,6 +137,25 @@ class ServiceState:
         self.registry = registry
         self.loading = False
         log.info("ready on %s with models: %s", registry.device, ", ".join(sorted(registry.models)) or "none")
+
+    async def _warm_up(self, model: LoadedModel) -> None:
+        """One model's warm-up on the pool with its own cancel flag among `active`, so that a
+        shutdown during start-up stops it at its next check (cancel_all) instead of waiting
+        out WARMUP_TIMEOUT_S."""
+        cancel = threading.Event()
+        with self._lock:
+            self.active.add(cancel)
+        job = self.executor.submit(warm_up, model, cancel)
+        job.add_done_callback(lambda _: self._forget(cancel))  # when the worker is really free
+        try:
+            await asyncio.wrap_future(job)
+        except asyncio.CancelledError:  # the load itself was cancelled (shutdown)
+            cancel.set()
+            raise
+
+    def _forget(self, cancel: threading.Event) -> None:
+        with self._lock:
+            self.active.discard(cancel)
 
     async def run_plan(self, request: ResolvedRequest,
                        client_gone: Callable[[], Awaitable[object]]) -> PlanResult | None:
@@ -165,8 +186,9 @@ class ServiceState:
             if waiting in done:
                 return waiting.result()
             cancel.set()
+            waiting.cancel()  # a queued plan is dropped; a running one sees the flag
+            job.add_done_callback(_log_abandoned)
             if gone in done:
-                waiting.cancel()  # a queued plan is dropped; a running one sees the flag
                 return None
             # the safety net: a stage went on for STOP_GRACE_S past the deadline without a check
             log.warning("a plan ran %.1f s past its deadline; its worker was told to stop", STOP_GRACE_S)
@@ -174,6 +196,7 @@ class ServiceState:
         except asyncio.CancelledError:  # the handler itself was cancelled (shutdown): stop the worker too
             cancel.set()
             waiting.cancel()
+            job.add_done_callback(_log_abandoned)
             raise
         finally:
             gone.cancel()
@@ -205,7 +228,14 @@ class ServiceState:
         asyncio.get_running_loop().call_later(stop_after, self.cancel_all)
 
 
-def warm_up(model: LoadedModel) -> None:
+def _log_abandoned(job: Future) -> None:
+    """Done-callback of a plan nobody waits for any more (its client went away, the safety net,
+    a shutdown): a failure of it is still logged with its traceback."""
+    if not job.cancelled() and job.exception() is not None:
+        log.error("an abandoned plan failed", exc_info=job.exception())
+
+
+def warm_up(model: LoadedModel, cancel: threading.Event | None = None) -> None:
     """One small plan without obstacles, the field alone: first-call costs (kernels, caches) are
     paid here (the fallback's RRT-Connect runs in children: nothing of it stays warm)."""
     robot = get_robot(model.robot)
@@ -216,7 +246,9 @@ def warm_up(model: LoadedModel) -> None:
     request = PlanRequest(robot=model.robot, model=model.id, start=start, goal=goal, num_trajectories=2,
                           length=int(model.horizon), polish_iterations=2, seed=0, fallback=FallbackMode.NEVER)
     # bounded like any plan: a card whose recommended settings cannot finish a tiny plan is broken
-    result = plan_resolved(resolve_request(request, model, Deadline.after(WARMUP_TIMEOUT_S)))
+    result = plan_resolved(resolve_request(request, model, Deadline.after(WARMUP_TIMEOUT_S, cancel)))
+    if result.status is PlanStatus.TIMED_OUT and cancel is not None and cancel.is_set():
+        raise RuntimeError("the warm-up was cancelled: the service is shutting down")
     if result.status is PlanStatus.TIMED_OUT:
         raise TimeoutError(f"a 2-trajectory plan with the card's recommended settings took over {WARMUP_TIMEOUT_S:g} s")
     if robot.is_point and model.scene not in (None, "random"):
