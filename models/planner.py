@@ -20,7 +20,7 @@ from .polish import PolishConfig
 from .requests import FallbackMode, ModelInfo, PlanRequest, PlanResult, PlanStatus, StageTimings
 from .resolve import ResolvedRequest, resolve_request
 from .robots import Robot
-from .sampler import sample_flow
+from .sampler import FlowSampler, sample_flow
 from .worlds import collision_checker, guidance_field, polish_field
 
 # A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7)
@@ -89,8 +89,9 @@ def _late(request: ResolvedRequest) -> bool:
     return request.deadline is not None and time.perf_counter() > request.deadline
 
 
-def plan_resolved(request: ResolvedRequest) -> PlanResult:
-    """Run the pipeline on a resolved request (models.resolve); nothing is validated again."""
+def plan_resolved(request: ResolvedRequest, sampler: FlowSampler = sample_flow) -> PlanResult:
+    """Run the pipeline on a resolved request (models.resolve); nothing is validated again.
+    `sampler` is sample_flow, or a service's batcher that merges concurrent requests' calls."""
     started = time.perf_counter()
     model, robot, start = request.model, request.robot, request.start
     checker = collision_checker(robot, request.obstacles)
@@ -114,9 +115,9 @@ def plan_resolved(request: ResolvedRequest) -> PlanResult:
     # one share of the batch per goal; each goal is its share's endpoint (and the verifier's)
     for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
         t_sampling = time.perf_counter()
-        channels = sample_flow(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
-                               robot.collision_radius, request.guidance, request.steps, request.solver,
-                               generator).channels
+        channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
+                           robot.collision_radius, request.guidance, request.steps, request.solver,
+                           generator).channels
         stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
         if _late(request):
             return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)

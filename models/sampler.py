@@ -3,11 +3,16 @@ adds cost guidance to the learned prior, and endpoint inpainting.
 
 The solvers know only `field(x, t) -> dx/dt`; guidance wraps the prior field into the
 posterior field. t = 0 is noise, t = 1 a trajectory. The whole batch is one tensor.
+
+`sample_flow_batch` integrates several tasks (one request's start, goal, obstacles, guidance
+and noise generator each) in lockstep: one network evaluation over all their rows per solver
+stage, each task's guidance and inpainting on its own rows. `sample_flow` is the one-task case
+of the same code, so a seeded task gets the same samples alone or merged (ARCHITECTURE.md §4).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -133,7 +138,11 @@ class PosteriorField:
             return self.model.network(x, tt, self.cond)
 
     def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
-        f = self.prior(x, t)
+        return self.posterior(x, self.prior(x, t), t)
+
+    def posterior(self, x: torch.Tensor, f: torch.Tensor, t: float) -> torch.Tensor:
+        """F(X, t) from the prior's output f = f_theta(X, t, c) (evaluated by the caller,
+        possibly over more rows than this field's, models.sampler.MergedField)."""
         w = self.weights
         out = w.prior * self.path.state_derivative(x, f)
         if self._guided and t >= w.start_fraction - 1e-9:
@@ -192,6 +201,126 @@ class FlowSample:
     positions_by_time: tuple[tuple[float, np.ndarray], ...] = ()
 
 
+class FlowSampler(Protocol):
+    """What the planner calls to sample: `sample_flow`, or a service's batcher with the same
+    signature that merges concurrent calls (flowmp.service.batching)."""
+
+    def __call__(self, model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int,
+                 obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights, steps: int,
+                 solver: Solver, generator: torch.Generator | None = None) -> FlowSample: ...
+
+
+@dataclass(frozen=True)
+class SamplingTask:
+    """One caller's share of a (possibly merged) sampler call: `batch` trajectories from start
+    to goal (physical units), its own obstacles (on the model's device), guidance weights and
+    noise generator. `refine`/`t_start`: see sample_flow."""
+
+    start: np.ndarray
+    goal: np.ndarray
+    batch: int
+    obstacles: ObstacleTensors
+    collision_radius: float
+    weights: GuidanceWeights
+    generator: torch.Generator | None = None
+    refine: Channels | None = None
+    t_start: float = 0.0
+
+
+# Every network call of the sampler sees exactly this many rows (the last chunk padded). The
+# kernels pick their algorithm by shape: on the dev CPU a call of fewer than 16 rows rounds
+# differently (~2e-6) from a larger one. At one fixed shape a row's result depends on that row
+# alone, wherever it sits in the chunk, so a task gets the same bits alone or merged with others.
+# 32 rows cost about what 25 (the default request) do.
+NETWORK_ROWS = 32
+
+
+def evaluate_network(network: torch.nn.Module, x: torch.Tensor, t: float, cond: torch.Tensor) -> torch.Tensor:
+    """f_theta(x, t, cond) for (B, C, H) states, in chunks of NETWORK_ROWS rows."""
+    rows = x.shape[0]
+    pad = -rows % NETWORK_ROWS
+    if pad:
+        x = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))])
+        cond = torch.cat([cond, cond.new_zeros((pad, *cond.shape[1:]))])
+    tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
+    with torch.inference_mode():
+        out = [network(x[s:s + NETWORK_ROWS], tt[s:s + NETWORK_ROWS], cond[s:s + NETWORK_ROWS])
+               for s in range(0, x.shape[0], NETWORK_ROWS)]
+    return (out[0] if len(out) == 1 else torch.cat(out))[:rows]
+
+
+class MergedField:
+    """The tasks' posterior fields over their stacked rows: one network evaluation over all of
+    them (evaluate_network), each task's guidance on its own rows."""
+
+    def __init__(self, model: LoadedModel, fields: Sequence[PosteriorField], sizes: Sequence[int]):
+        self.model, self.fields, self.sizes = model, tuple(fields), tuple(sizes)
+        self.cond = torch.cat([f.cond for f in self.fields])
+
+    def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
+        f = evaluate_network(self.model.network, x, t, self.cond)
+        parts = []
+        for field, xi, fi in zip(self.fields, x.split(self.sizes), f.split(self.sizes)):
+            field.evaluations += 1
+            parts.append(field.posterior(xi, fi, t))
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def _prepare(model: LoadedModel, task: SamplingTask) -> tuple[PosteriorField, Projection, torch.Tensor, torch.Tensor]:
+    """A task's field, inpainting projection, initial state (projected) and noise."""
+    norm = model.normalisation
+    as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
+    condition = Condition(norm.normalise_positions(as_t(task.start)), norm.normalise_positions(as_t(task.goal)),
+                          task.batch)
+    d = condition.start.shape[0]
+    noise = torch.randn((task.batch, 3 * d, model.horizon), generator=task.generator,
+                        dtype=torch.float32).to(model.device)
+    field = PosteriorField(model, condition, task.obstacles, task.collision_radius, task.weights)
+    project = inpaint_endpoints(noise, condition, field.path)
+    if task.refine is None:
+        x0 = field.path.initial_state(noise)
+    else:
+        refine = task.refine
+        data = norm.encode(*(torch.as_tensor(c, dtype=torch.float32, device=model.device)
+                             for c in (refine.q, refine.qd, refine.qdd)))
+        x0 = field.path.interpolant(noise, data, torch.full((task.batch,), float(task.t_start), device=model.device))
+    return field, project, project(x0, task.t_start), noise
+
+
+def sample_flow_batch(model: LoadedModel, tasks: Sequence[SamplingTask], steps: int, solver: Solver,
+                      keep_states: bool = False) -> list[FlowSample]:
+    """Several tasks of one model integrated together (same solver, steps and start time): one
+    network evaluation over all their rows per solver stage. Each task draws its noise from its
+    own generator and keeps its own guidance and inpainting, so its samples are the ones
+    `sample_flow` gives it alone (tests/test_batching.py holds the two equal bit for bit)."""
+    if not tasks:
+        return []
+    t_start = tasks[0].t_start
+    if any(t.t_start != t_start for t in tasks):
+        raise ValueError("merged sampling tasks must start at the same flow time")
+    prepared = [_prepare(model, task) for task in tasks]
+    sizes = [task.batch for task in tasks]
+    fields, projects = [p[0] for p in prepared], [p[1] for p in prepared]
+    merged = MergedField(model, fields, sizes)
+
+    def project(x: torch.Tensor, t: float) -> torch.Tensor:
+        parts = [p(xi, t) for p, xi in zip(projects, x.split(sizes))]
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+    x0 = prepared[0][2] if len(tasks) == 1 else torch.cat([p[2] for p in prepared])
+    trace = integrate(merged, x0, steps, solver, project, keep_states, t_start)
+    norm = model.normalisation
+    samples = []
+    for i, (field, final) in enumerate(zip(fields, trace.final.split(sizes))):
+        d = field.cond.shape[1] // 2
+        q, qd, qdd = norm.decode(final[:, :3 * d])
+        positions = tuple((t, norm.decode(x.split(sizes)[i][:, :3 * d])[0].double().cpu().numpy())
+                          for t, x in zip(trace.times, trace.states))
+        samples.append(FlowSample(Channels(q.double().cpu(), qd.double().cpu(), qdd.double().cpu()),
+                                  field.evaluations, positions))
+    return samples
+
+
 def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int, obstacles: ObstacleTensors,
                 collision_radius: float, weights: GuidanceWeights, steps: int, solver: Solver,
                 generator: torch.Generator | None = None, keep_states: bool = False,
@@ -204,22 +333,6 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     flow at time `t_start` from the path's interpolant between fresh noise and those channels
     instead of from pure noise at t = 0: the field then redraws them as it would its own
     samples, keeping their route (the larger t_start, the closer)."""
-    norm = model.normalisation
-    as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
-    condition = Condition(norm.normalise_positions(as_t(start)), norm.normalise_positions(as_t(goal)), batch)
-    d = condition.start.shape[0]
-    noise = torch.randn((batch, 3 * d, model.horizon), generator=generator, dtype=torch.float32).to(model.device)
-    field = PosteriorField(model, condition, obstacles, collision_radius, weights)
-    project = inpaint_endpoints(noise, condition, field.path)
-    if refine is None:
-        t_start = 0.0
-        x0 = field.path.initial_state(noise)
-    else:
-        data = norm.encode(*(torch.as_tensor(c, dtype=torch.float32, device=model.device)
-                             for c in (refine.q, refine.qd, refine.qdd)))
-        x0 = field.path.interpolant(noise, data, torch.full((batch,), float(t_start), device=model.device))
-    trace = integrate(field, project(x0, t_start), steps, solver, project, keep_states, t_start)
-    q, qd, qdd = norm.decode(trace.final[:, :3 * d])
-    positions = tuple((t, norm.decode(x[:, :3 * d])[0].double().cpu().numpy())
-                      for t, x in zip(trace.times, trace.states))
-    return FlowSample(Channels(q.double().cpu(), qd.double().cpu(), qdd.double().cpu()), field.evaluations, positions)
+    task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, refine,
+                        0.0 if refine is None else float(t_start))
+    return sample_flow_batch(model, [task], steps, solver, keep_states)[0]

@@ -35,6 +35,8 @@ from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
+from .batching import PlanRunner
+from .logs import REQUEST_ID
 from .routers import health, models, plan
 from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
@@ -62,7 +64,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.resolved_torch_threads())
-        state.executor = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="flowmp-plan")
+        state.runner = PlanRunner(settings.max_concurrency, settings.max_batch, settings.batch_wait_ms, state.metrics)
+        state.runner.start()
+        state.executor = ThreadPoolExecutor(max_workers=state.runner.threads, thread_name_prefix="flowmp-plan")
         loading = asyncio.create_task(state.load(), name="flowmp-load-models")
         try:
             yield
@@ -71,6 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 loading.cancel()
             executor, state.executor = state.executor, None
             executor.shutdown(wait=False, cancel_futures=True)
+            state.runner.close()
 
     app = FastAPI(
         title="FlowMP planning service",
@@ -178,6 +183,7 @@ class RequestContextMiddleware:
         offered = headers.get(b"x-request-id", b"").decode("latin-1")
         request_id = offered if _REQUEST_ID.match(offered) else uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = request_id
+        token = REQUEST_ID.set(request_id)  # the log lines of this request name it (service.logs)
         started = time.perf_counter()
         status = {"code": 0}
 
@@ -199,6 +205,7 @@ class RequestContextMiddleware:
         finally:
             self.metrics.observe_request(scope.get("method", ""), scope.get("path", ""), status["code"] or CLIENT_CLOSED,
                                          time.perf_counter() - started)
+            REQUEST_ID.reset(token)
 
 
 class BodySizeLimitMiddleware:

@@ -16,10 +16,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from .app import create_app
+    from .logs import log_config
     from .settings import Settings
 
     settings = Settings(host=args.host, port=args.port, checkpoint_dir=args.checkpoints, device=args.device)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                log_config=log_config(args.log_level, settings.log_format))
     return 0
 
 

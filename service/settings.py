@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -33,6 +34,12 @@ class Settings(BaseSettings):
     max_concurrency: int = Field(2, ge=1, le=64, description="planner worker threads")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: cores / max_concurrency")
     warmup: bool = Field(True, description="run one tiny plan per model at start-up, before /plan opens")
+    # micro-batching of the sampler (service.batching): concurrent plans of one model and sampler
+    # setting share one network evaluation per solver stage
+    max_batch: int = Field(1, ge=1, le=256, description="plans merged into one sampler call; 1: off")
+    batch_wait_ms: float = Field(2.0, ge=0.0, le=1000.0,
+                                 description="how long a batch's first plan waits for others to join")
+    log_format: Literal["json", "text"] = Field("json", description="`flowmp serve`'s log lines")
 
     def resolved_torch_threads(self) -> int:
         # One intra-op thread per planner worker: on this 2-core CPU a plan took 123 ms (p50,

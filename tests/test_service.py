@@ -18,6 +18,7 @@ from flowmp.models.robots import get_robot
 from flowmp.models.scenes import ObstacleTensors, Sphere, load_scene, signed_distance
 from flowmp.service.app import create_app
 
+from . import prom
 from .conftest import TINY_MODEL_ID, run_server, shipped_cards, tiny_settings, write_tiny_checkpoint
 
 ROBOT = get_robot("point_mass_2d")
@@ -89,12 +90,14 @@ def test_docs_and_openapi(http):
 def test_metrics(http):
     http.get("/health")
     post(http, {**BODY, "robot": "nope"})
-    text = http.get("/metrics").text
-    assert 'flowmp_http_requests_total{path="/health",method="GET",status="200"}' in text
-    assert 'flowmp_http_requests_total{path="/plan",method="POST",status="404"}' in text
-    assert 'flowmp_http_request_duration_seconds_bucket{path="/health",le="+Inf"}' in text
-    assert "# TYPE flowmp_http_request_duration_seconds histogram" in text
-    assert "flowmp_models_loaded 1" in text and "flowmp_ready 1" in text
+    response = http.get("/metrics")
+    text = response.text
+    assert response.headers["content-type"].startswith("text/plain; version=0.0.4")
+    assert prom.value(text, "flowmp_http_requests_total", path="/health", method="GET", status="200") >= 1
+    assert prom.value(text, "flowmp_http_requests_total", path="/plan", method="POST", status="404") >= 1
+    assert prom.value(text, "flowmp_http_request_duration_seconds_bucket", path="/health", le="+Inf") >= 1
+    assert prom.types(text)["flowmp_http_request_duration_seconds"] == "histogram"
+    assert prom.value(text, "flowmp_models_loaded") == 1 and prom.value(text, "flowmp_ready") == 1
 
 
 # --- planning ----------------------------------------------------------------------------
@@ -139,9 +142,11 @@ def test_timing_reports_each_stage_once(http):
     metrics = http.get("/metrics").text
     for stage in ("sampling", "polish", "smoothing", "verification", "timing", "collision", "limits", "fallback",
                   "total", "validation", "serialisation"):
-        assert f'flowmp_plan_stage_milliseconds_total{{stage="{stage}"}}' in metrics
-    serialised = float(metrics.split('flowmp_plan_stage_milliseconds_total{stage="serialisation"} ')[1].split()[0])
-    assert serialised > 0
+        assert prom.value(metrics, "flowmp_plan_stage_milliseconds_total", stage=stage) is not None
+    assert prom.value(metrics, "flowmp_plan_stage_milliseconds_total", stage="serialisation") > 0
+    # and one histogram per stage: each plan observed once in sampling, total, ...
+    for stage in ("queue", "sampling", "polish", "verification", "total"):
+        assert prom.value(metrics, "flowmp_plan_stage_seconds_count", stage=stage) >= 1
 
 
 def test_same_request_and_seed_same_answer(http):
@@ -389,7 +394,9 @@ def test_unknown_route_and_method_keep_the_error_shape(http):
 def test_still_healthy_after_bad_inputs(http):
     assert http.get("/health").json()["status"] == "ok"
     text = http.get("/metrics").text
-    assert 'status="5' not in text  # no 5xx counted so far
+    assert prom.total(text, "flowmp_http_requests_total") > 0
+    assert not any(status.startswith("5") for (name, labels) in prom.samples(text)
+                   for key, status in labels if name == "flowmp_http_requests_total" and key == "status")
 
 
 # --- fuzz ------------------------------------------------------------------------------
@@ -486,7 +493,8 @@ def test_a_failure_of_the_service_is_a_500_with_the_request_id(tiny_checkpoints,
                 assert response.status_code == 503 and response.headers["retry-after"] == "1"
                 assert response.json()["detail"][0]["type"] == "out_of_memory"
             assert http.post("/plan", json=body).status_code == 200  # the service itself still serves
-            assert 'flowmp_http_requests_total{path="/plan",method="POST",status="500"} 4' in http.get("/metrics").text
+            assert prom.value(http.get("/metrics").text, "flowmp_http_requests_total", path="/plan", method="POST",
+                              status="500") == 4
 
 
 # --- start-up states -------------------------------------------------------------------

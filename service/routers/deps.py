@@ -20,6 +20,7 @@ from flowmp.models.resolve import ResolvedRequest
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene
 
+from ..batching import PlanRunner
 from ..settings import Settings
 from .metrics import Metrics
 
@@ -51,6 +52,7 @@ class ServiceState:
     metrics: Metrics = field(default_factory=Metrics)
     registry: ModelRegistry | None = None
     executor: ThreadPoolExecutor | None = None
+    runner: "PlanRunner | None" = None  # how the pool runs a plan (service.batching); set with the executor
     loading: bool = True
     errors: list[str] = field(default_factory=list)
 
@@ -108,10 +110,10 @@ class ServiceState:
     async def run_plan(self, request: ResolvedRequest, timeout_s: float | None) -> PlanResult:
         """The planner on the bounded pool; raises asyncio.TimeoutError after `timeout_s` (the
         worker finishes its plan in the background and the answer is dropped)."""
-        if self.executor is None:
+        if self.executor is None or self.runner is None:
             raise ServiceNotReady("the planner pool is not running")
         loop = asyncio.get_running_loop()
-        future = loop.run_in_executor(self.executor, plan_resolved, request)
+        future = loop.run_in_executor(self.executor, self.runner.job(plan_resolved, request))
         self.metrics.plans_in_flight(+1)
         try:
             if timeout_s is None:
