@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.flowmp-installed
 
-.PHONY: serve test install bench
+.PHONY: serve test install bench nginx
 
 $(STAMP): pyproject.toml clients/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -20,7 +20,16 @@ install: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/flowmp serve --host 127.0.0.1 --port 8000
 
-test: $(STAMP)
+# tests/test_replicas.py puts nginx in front of two replicas: installed here when missing and
+# possible (root with apt-get); without it that module skips and says why
+nginx:
+	@command -v nginx >/dev/null 2>&1 || test -x /usr/sbin/nginx || \
+	  { test "$$(id -u)" = 0 && command -v apt-get >/dev/null 2>&1 && \
+	    { apt-get install -y -q nginx >/dev/null 2>&1 || \
+	      { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q nginx >/dev/null 2>&1; }; }; } || \
+	  echo "nginx not installed (needs root and apt-get): tests/test_replicas.py will skip"
+
+test: $(STAMP) nginx
 	$(BIN)/python -m pytest -q tests
 
 bench: $(STAMP)

@@ -79,12 +79,12 @@ def _free_port() -> int:
 class Server:
     """`flowmp serve` in a subprocess on a free loopback port."""
 
-    def __init__(self, checkpoints: Path | None = None):
+    def __init__(self, checkpoints: Path | None = None, env: dict[str, str] | None = None):
         self.port = _free_port()
         args = [sys.executable, "-m", "flowmp.service.cli", "serve", "--port", str(self.port), "--log-level", "warning"]
         if checkpoints:
             args += ["--checkpoints", str(checkpoints)]
-        self.proc = subprocess.Popen(args)
+        self.proc = subprocess.Popen(args, env={**os.environ, **(env or {})})
         self.url = f"http://127.0.0.1:{self.port}"
 
     def __enter__(self):
