@@ -141,6 +141,10 @@ def _add_exception_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         status = exc.status_code
         reason = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
+        if status == 400:
+            # FastAPI's 400 is a body it could not decode (e.g. not UTF-8): malformed input, 422
+            # like any other body that is not JSON (ARCHITECTURE.md §7)
+            status, reason = 422, f"{reason}: the body must be UTF-8 encoded JSON"
         return _error(request, status, [{"field": "body" if status in (400, 413) else None, "reason": reason,
                                          "type": "http"}], headers=getattr(exc, "headers", None))
 

@@ -52,13 +52,14 @@ def wait_until(check, what: str, timeout: float = START_TIMEOUT_S) -> None:
 
 
 class Replica:
-    """One `flowmp serve` process, its log lines (stderr) in a file."""
+    """One `flowmp serve` process (FLOWMP_* settings from `env`), its log lines (stderr) in a file."""
 
-    def __init__(self, checkpoints: Path, log: Path):
+    def __init__(self, checkpoints: Path, log: Path, env: dict[str, str] | None = None):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = log
-        env = {**os.environ, "FLOWMP_LOG_FORMAT": "json", "FLOWMP_TORCH_THREADS": "1", "FLOWMP_MAX_CONCURRENCY": "1"}
+        env = {**os.environ, "FLOWMP_LOG_FORMAT": "json", "FLOWMP_TORCH_THREADS": "1", "FLOWMP_MAX_CONCURRENCY": "1",
+               **(env or {})}
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "flowmp.service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
              "--checkpoints", str(checkpoints), "--device", "cpu", "--log-level", "info"],
