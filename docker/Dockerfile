@@ -30,4 +30,5 @@ WORKDIR /tmp
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/ready', timeout=2)"]
-CMD ["flowmp", "serve", "--host", "0.0.0.0", "--port", "8000", "--device", "cpu"]
+# FLOWMP_* above (host, port, device, ...): every setting can be changed with -e
+CMD ["flowmp", "serve"]

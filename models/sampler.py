@@ -12,7 +12,7 @@ of the same code, so a seeded task gets the same samples alone or merged (ARCHIT
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Protocol, Sequence
+from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -22,6 +22,9 @@ from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Channels, GuidanceWeights, Solver
 from .scenes import ObstacleTensors
 from .splines import smoothing_operators
+
+if TYPE_CHECKING:  # models.budget imports this module
+    from .budget import Deadline
 
 Field = Callable[[torch.Tensor, float], torch.Tensor]
 Projection = Callable[[torch.Tensor, float], torch.Tensor]
@@ -42,15 +45,19 @@ class FlowTrace:
 
 
 def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
-              project: Projection | None = None, keep_states: bool = False, t_start: float = 0.0) -> FlowTrace:
+              project: Projection | None = None, keep_states: bool = False, t_start: float = 0.0,
+              deadline: Deadline | None = None) -> FlowTrace:
     """Integrate dx/dt = field(x, t) from t = t_start (default 0) to 1 in `steps` equal steps.
 
     `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
-    (projected) state after every step, for the figures of the flow."""
+    (projected) state after every step, for the figures of the flow. `deadline` is checked
+    before every step (models.budget: PlanInterrupted once it passes or is cancelled)."""
     dt = (1.0 - t_start) / steps
     x = x0
     times, states = ([t_start], [x0]) if keep_states else ([], [])
     for i in range(steps):
+        if deadline is not None:
+            deadline.check()
         t = t_start + i * dt
         if solver is Solver.EULER:
             x = x + dt * field(x, t)
@@ -207,14 +214,17 @@ class FlowSampler(Protocol):
 
     def __call__(self, model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int,
                  obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights, steps: int,
-                 solver: Solver, generator: torch.Generator | None = None) -> FlowSample: ...
+                 solver: Solver, generator: torch.Generator | None = None, *,
+                 deadline: Deadline | None = None) -> FlowSample: ...
 
 
 @dataclass(frozen=True)
 class SamplingTask:
     """One caller's share of a (possibly merged) sampler call: `batch` trajectories from start
     to goal (physical units), its own obstacles (on the model's device), guidance weights and
-    noise generator. `refine`/`t_start`: see sample_flow."""
+    noise generator. `refine`/`t_start`: see sample_flow. `deadline` is checked before every
+    solver step when the task is integrated alone; a merged call is not interrupted (it is one
+    short call: service.batching leaves out the tasks already past their deadline)."""
 
     start: np.ndarray
     goal: np.ndarray
@@ -225,6 +235,7 @@ class SamplingTask:
     generator: torch.Generator | None = None
     refine: Channels | None = None
     t_start: float = 0.0
+    deadline: Deadline | None = None
 
 
 # Every network call of the sampler sees exactly this many rows (the last chunk padded). The
@@ -308,7 +319,8 @@ def sample_flow_batch(model: LoadedModel, tasks: Sequence[SamplingTask], steps: 
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     x0 = prepared[0][2] if len(tasks) == 1 else torch.cat([p[2] for p in prepared])
-    trace = integrate(merged, x0, steps, solver, project, keep_states, t_start)
+    trace = integrate(merged, x0, steps, solver, project, keep_states, t_start,
+                      tasks[0].deadline if len(tasks) == 1 else None)
     norm = model.normalisation
     samples = []
     for i, (field, final) in enumerate(zip(fields, trace.final.split(sizes))):
@@ -324,7 +336,8 @@ def sample_flow_batch(model: LoadedModel, tasks: Sequence[SamplingTask], steps: 
 def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int, obstacles: ObstacleTensors,
                 collision_radius: float, weights: GuidanceWeights, steps: int, solver: Solver,
                 generator: torch.Generator | None = None, keep_states: bool = False,
-                refine: Channels | None = None, t_start: float = 0.0) -> FlowSample:
+                refine: Channels | None = None, t_start: float = 0.0,
+                deadline: Deadline | None = None) -> FlowSample:
     """The one FlowMP sampling path (service, benchmark, paper tables, figures): `batch`
     trajectories from start to goal (physical units) through the posterior field, integrated
     from noise with `solver` in `steps` steps. `obstacles` live on the model's device.
@@ -332,7 +345,8 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     `refine` (channels of `batch` trajectories, e.g. the fallback planner's paths) starts the
     flow at time `t_start` from the path's interpolant between fresh noise and those channels
     instead of from pure noise at t = 0: the field then redraws them as it would its own
-    samples, keeping their route (the larger t_start, the closer)."""
+    samples, keeping their route (the larger t_start, the closer). `deadline` is checked before
+    every solver step."""
     task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, refine,
-                        0.0 if refine is None else float(t_start))
+                        0.0 if refine is None else float(t_start), deadline)
     return sample_flow_batch(model, [task], steps, solver, keep_states)[0]

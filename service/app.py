@@ -5,8 +5,9 @@ exception handlers that give every error the same JSON shape:
 
     {"detail": [{"field": "start", "reason": "...", ...}], "request_id": "..."}
 
-Status codes (ARCHITECTURE.md §7): malformed input 422, unknown robot / scene / model 404, oversized
-body 413, not ready or out of memory 503 (with Retry-After). Input never causes a 500: a 500 is a
+Status codes (ARCHITECTURE.md §7): malformed input or work over a server bound 422, missing or
+wrong API key 401, unknown robot / scene / model 404, oversized body 413, not ready, shutting down
+or a full queue 503 (with Retry-After). Input never causes a 500: a 500 is a
 failure of the service itself (an untyped exception from the planner, or anything that escaped
 the app), logged with its traceback and answered with the request id to report, never
 relabelled as a 4xx or 503.
@@ -14,9 +15,11 @@ relabelled as a 4xx or 503.
 from __future__ import annotations
 
 import asyncio
+import hmac
 import json
 import logging
 import re
+import signal
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -24,28 +27,29 @@ from contextlib import asynccontextmanager
 from importlib import metadata
 
 import torch
+import uvicorn
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from flowmp.models.budget import CostBoundError
 from flowmp.models.resolve import PlanInputError
 from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
 from .batching import PlanRunner
-from .logs import REQUEST_ID
+from .logs import REQUEST_ID, log_config
 from .routers import health, models, plan
-from .routers.deps import PlanFailed, ServiceNotReady, ServiceState
+from .routers.deps import CLIENT_CLOSED, PlanFailed, QueueFull, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
-from .schemas import error_body, internal_error_item, validation_items
+from .schemas import capped, error_body, internal_error_item, validation_items
 from .settings import Settings, get_settings
 
 log = logging.getLogger("flowmp.service")
 
-CLIENT_CLOSED = 499  # metrics only: no answer was sent because the client went away (not a failure of ours)
 DRAIN_LIMIT_BYTES = 64 << 20  # an oversized body is read and dropped up to this, so the client sees the 413
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
 
@@ -64,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.resolved_torch_threads())
+        state.loop = asyncio.get_running_loop()
         state.runner = PlanRunner(settings.max_concurrency, settings.max_batch, settings.batch_wait_ms, state.metrics)
         state.runner.start()
         state.executor = ThreadPoolExecutor(max_workers=state.runner.threads, thread_name_prefix="flowmp-plan")
@@ -73,6 +78,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             if not loading.done():
                 loading.cancel()
+            state.draining = True
+            if state.cancel_all():  # plans still in flight: each stops at its next check
+                log.warning("stopping the plans still in flight")
             executor, state.executor = state.executor, None
             executor.shutdown(wait=False, cancel_futures=True)
             state.runner.close()
@@ -89,6 +97,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(router)
     _add_exception_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    if settings.api_key is not None:  # before the body is read: an unauthenticated body is never buffered
+        app.add_middleware(ApiKeyMiddleware, key=settings.api_key.get_secret_value(), open_paths=open_paths(settings))
     app.add_middleware(RequestContextMiddleware, metrics=state.metrics)  # added last = outermost
     return app
 
@@ -116,7 +126,7 @@ def _add_exception_handlers(app: FastAPI) -> None:
             for i in items:
                 if i["field"] == "body":
                     i["reason"] += f" (the body must be a JSON object sent as application/json, got {content_type!r})"
-        return _error(request, 422, items)
+        return _error(request, 422, capped(items))
 
     async def plan_input(request: Request, exc: PlanInputError) -> JSONResponse:
         return _error(request, 422, [{"field": exc.field, "reason": exc.reason, "type": "plan_input"}])
@@ -129,8 +139,12 @@ def _add_exception_handlers(app: FastAPI) -> None:
             return _error(request, 404, [{"field": field, "reason": _message(exc), "type": "not_found"}])
         return handler
 
+    async def cost_bound(request: Request, exc: CostBoundError) -> JSONResponse:
+        return _error(request, 422, [{"field": exc.field, "reason": exc.reason, "type": "cost_bound"}])
+
     async def not_ready(request: Request, exc: ServiceNotReady) -> JSONResponse:
-        return _error(request, 503, [{"field": None, "reason": _message(exc), "type": "not_ready"}],
+        kind = "queue_full" if isinstance(exc, QueueFull) else "not_ready"
+        return _error(request, 503, [{"field": None, "reason": _message(exc), "type": kind}],
                       headers={"Retry-After": "1"})
 
     async def plan_failed(request: Request, exc: PlanFailed) -> JSONResponse:
@@ -151,6 +165,7 @@ def _add_exception_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, validation)
     app.add_exception_handler(PlanInputError, plan_input)
     app.add_exception_handler(SceneFormatError, scene_format)
+    app.add_exception_handler(CostBoundError, cost_bound)
     app.add_exception_handler(UnknownRobotError, not_found("robot"))
     app.add_exception_handler(UnknownSceneError, not_found("scene"))
     app.add_exception_handler(UnknownModelError, not_found("model"))
@@ -212,6 +227,50 @@ class RequestContextMiddleware:
             REQUEST_ID.reset(token)
 
 
+ALWAYS_OPEN = frozenset({"/health", "/ready"})  # the probes of an orchestrator carry no key
+DOCS_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+
+
+def open_paths(settings: Settings) -> frozenset[str]:
+    """The paths answered without the API key: the probes, and /metrics and the docs where the
+    settings leave them open."""
+    return (ALWAYS_OPEN | (frozenset() if settings.metrics_need_key else {"/metrics"})
+            | (frozenset() if settings.docs_need_key else DOCS_PATHS))
+
+
+def offered_key(headers: dict[bytes, bytes]) -> bytes | None:
+    """The key of `Authorization: Bearer <key>` or `X-API-Key: <key>` (the first that is there)."""
+    scheme, _, token = headers.get(b"authorization", b"").partition(b" ")
+    if scheme.lower() == b"bearer" and token.strip():
+        return token.strip()
+    return headers.get(b"x-api-key") or None
+
+
+class ApiKeyMiddleware:
+    """401 for a request without the server's API key (FLOWMP_API_KEY), except on `open_paths`.
+    The key is compared in constant time (hmac.compare_digest), so its bytes do not leak
+    through the answer's timing."""
+
+    def __init__(self, app: ASGIApp, key: str, open_paths: frozenset[str]):
+        self.app = app
+        self.key = key.encode()
+        self.open_paths = open_paths
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope.get("path") in self.open_paths:
+            await self.app(scope, receive, send)
+            return
+        offered = offered_key(dict(scope.get("headers") or []))
+        if offered is not None and hmac.compare_digest(offered, self.key):
+            await self.app(scope, receive, send)
+            return
+        reason = ("missing API key: send Authorization: Bearer <key> or X-API-Key: <key>" if offered is None
+                  else "wrong API key")
+        await _send_json(send, 401, error_body([{"field": "authorization", "reason": reason, "type": "unauthorized"}],
+                                               scope.get("state", {}).get("request_id")),
+                         [(b"www-authenticate", b'Bearer realm="flowmp"')])
+
+
 class BodySizeLimitMiddleware:
     """413 for a body over `max_body_bytes`: at once when Content-Length says so, else when the
     streamed bytes pass the limit. The body is buffered (it is at most the limit) and replayed
@@ -267,3 +326,33 @@ class BodySizeLimitMiddleware:
         await _send_json(send, 413, error_body(
             [{"field": "body", "reason": f"request body larger than {self.limit} bytes", "type": "too_large"}],
             request_id), [(b"connection", b"close")])
+
+
+# --- running it ----------------------------------------------------------------------------
+
+class _Server(uvicorn.Server):
+    """uvicorn's server, drained on SIGTERM: /ready answers 503 at once, the plans in flight get
+    the grace period (settings.shutdown_grace_s) to finish, and the process exits 0 (uvicorn
+    would re-raise the signal after its shutdown, and a SIGTERM exit is not a clean one)."""
+
+    def __init__(self, config: uvicorn.Config, state: ServiceState):
+        super().__init__(config)
+        self.state = state
+
+    def handle_exit(self, sig: int, frame) -> None:
+        if sig != signal.SIGTERM:
+            super().handle_exit(sig, frame)
+            return
+        self.should_exit = True  # not recorded as a captured signal: nothing is re-raised
+        loop = self.state.loop
+        if loop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(self.state.begin_drain, self.state.settings.shutdown_grace_s)
+
+
+def serve(settings: Settings) -> None:
+    """`flowmp serve`: the app on settings.host:settings.port until SIGTERM or Ctrl+C."""
+    app = create_app(settings)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                            log_config=log_config(settings.log_level, settings.log_format),
+                            timeout_graceful_shutdown=settings.shutdown_grace_s)
+    _Server(config, app.state.flowmp).run()

@@ -22,7 +22,7 @@ import logging
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future
+from concurrent.futures import Executor, Future
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable, Iterator
@@ -30,6 +30,7 @@ from typing import Callable, Iterator
 import numpy as np
 import torch
 
+from flowmp.models.budget import Deadline, PlanInterrupted
 from flowmp.models.field.checkpoint import LoadedModel
 from flowmp.models.requests import GuidanceWeights, PlanResult, Solver
 from flowmp.models.resolve import ResolvedRequest
@@ -122,9 +123,10 @@ class SamplerBatcher:
 
     def __call__(self, model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int,
                  obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights, steps: int,
-                 solver: Solver, generator: torch.Generator | None = None) -> FlowSample:
+                 solver: Solver, generator: torch.Generator | None = None, *,
+                 deadline: Deadline | None = None) -> FlowSample:
         """Called by a plan worker that holds a compute slot (PlanRunner)."""
-        task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator)
+        task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, deadline=deadline)
         call = _Call(BatchKey(model.id, solver, steps), model, task, Future())
         with self._changed:
             if self._closed:
@@ -178,6 +180,13 @@ class SamplerBatcher:
                 self._run(batch)
 
     def _run(self, batch: list[_Call]) -> None:
+        # a plan already past its deadline (or cancelled) is not sampled: its planner answers TIMED_OUT
+        late = [c for c in batch if c.task.deadline is not None and c.task.deadline.expired()]
+        for call in late:
+            call.future.set_exception(PlanInterrupted(call.task.deadline.cancelled))
+        batch = [c for c in batch if c not in late]
+        if not batch:
+            return
         key, model = batch[0].key, batch[0].model
         # the noise generators' states, so that a call run again alone draws the same noise
         states = [None if c.task.generator is None else c.task.generator.get_state() for c in batch]
@@ -224,9 +233,9 @@ class PlanRunner:
         if self.batcher is not None:
             self.batcher.close()
 
-    def job(self, plan: Callable[..., PlanResult], request: ResolvedRequest) -> Callable[[], PlanResult]:
-        """The pool's callable for one plan, made on the event loop: it counts the plan as queued
-        until it computes and runs in the caller's context (the logs' request id)."""
+    def submit(self, executor: Executor, plan: Callable[..., PlanResult], request: ResolvedRequest) -> Future:
+        """One plan on the pool (called on the event loop): counted as queued until it computes
+        or is dropped before it started, run in the caller's context (the logs' request id)."""
         enqueued = time.perf_counter()
         context = contextvars.copy_context()
         self.metrics.plans_queued(+1)
@@ -243,4 +252,6 @@ class PlanRunner:
                 started()
                 return plan(request, sampler=self.batcher)
 
-        return lambda: context.run(run)
+        future = executor.submit(context.run, run)
+        future.add_done_callback(lambda f: self.metrics.plans_queued(-1) if f.cancelled() else None)
+        return future

@@ -227,7 +227,7 @@ def test_whole_plans_are_the_same_merged_or_not(dense_model):
     runner.start()
     try:
         with ThreadPoolExecutor(runner.threads) as pool:
-            merged = [f.result(timeout=300) for f in [pool.submit(runner.job(plan_resolved, r)) for r in requests]]
+            merged = [f.result(timeout=300) for f in [runner.submit(pool, plan_resolved, r) for r in requests]]
     finally:
         runner.close()
     for request, got in zip(requests, merged):
