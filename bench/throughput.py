@@ -71,7 +71,8 @@ def _mean_batch(base_url: str) -> tuple[float, float]:
 
 async def _load(base_url: str, clients: int, warmup_s: float, window_s: float, seed: int) -> tuple[list[float], int]:
     """Closed loop: `clients` tasks each send the next query as soon as the last answered.
-    Latencies (s) of the plans answered inside the window, and the errors there."""
+    Latencies (s) of the plans answered inside the window, and the errors there (a client
+    error, or a TIMED_OUT answer)."""
     from flowmp_client import AsyncFlowMPClient, FlowMPError
 
     robot = get_robot("point_mass_2d")
@@ -89,9 +90,12 @@ async def _load(base_url: str, clients: int, warmup_s: float, window_s: float, s
             q = queries[i % len(queries)]
             sent = time.perf_counter()
             try:
-                await client.plan(robot="point_mass_2d", scene=SCENE, start=q.start, goal=q.goal,
-                                  num_trajectories=25, length=64, seed=i, return_="best", timeout_s=60)
+                result = await client.plan(robot="point_mass_2d", scene=SCENE, start=q.start, goal=q.goal,
+                                           num_trajectories=25, length=64, seed=i, return_="best", timeout_s=60)
+                failed = result.status.value == "TIMED_OUT"
             except FlowMPError:
+                failed = True
+            if failed:
                 if begin <= time.perf_counter() <= end:
                     errors += 1
                 continue
@@ -109,7 +113,8 @@ def measure(setting: Setting, clients_list: tuple[int, ...], warmup_s: float, wi
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         env = {"FLOWMP_MAX_BATCH": str(setting.max_batch), "FLOWMP_BATCH_WAIT_MS": str(setting.wait_ms),
-               "FLOWMP_DEVICE": device, "FLOWMP_LOG_FORMAT": "text"}
+               "FLOWMP_DEVICE": device, "FLOWMP_LOG_FORMAT": "text", "FLOWMP_MAX_QUEUE": "256",
+               "FLOWMP_MAX_TIMEOUT_S": "120"}
         with Server(_checkpoint_dir(Path(tmp)), env=env) as server:
             for clients in clients_list:
                 before = _mean_batch(server.url)

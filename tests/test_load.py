@@ -20,7 +20,7 @@ LOAD_WARMUP_S = 5.0
 LOAD_WINDOW_S = 15.0
 RSS_GROWTH = 0.05
 BODY = {"robot": "point_mass_2d", "scene": "simple2d", "start": [-0.8, -0.8], "goal": [0.8, 0.75],
-        "num_trajectories": 8, "fallback": "never"}
+        "num_trajectories": 8, "fallback": "never", "timeout_s": 120.0}
 
 
 def rss_bytes(pid: int) -> int:
@@ -35,7 +35,8 @@ def served(tiny_checkpoints, tmp_path_factory):
     if not Path("/proc/self/status").exists():
         pytest.skip("resident memory is read from /proc")
     replica = Replica(tiny_checkpoints, tmp_path_factory.mktemp("load") / "server.log",
-                      env={"FLOWMP_MAX_BATCH": "8", "FLOWMP_BATCH_WAIT_MS": "2", "FLOWMP_MAX_CONCURRENCY": "2"})
+                      env={"FLOWMP_MAX_BATCH": "8", "FLOWMP_BATCH_WAIT_MS": "2", "FLOWMP_MAX_CONCURRENCY": "2",
+                           "FLOWMP_MAX_QUEUE": str(2 * LOAD_CLIENTS), "FLOWMP_MAX_TIMEOUT_S": "120"})
     try:
         wait_until(replica.ready, "server")
         yield replica
@@ -59,8 +60,10 @@ async def _load(url: str, pid: int) -> tuple[list[float], list[str], list[int], 
             sent = time.perf_counter()
             try:
                 result = await client.plan(**{**BODY, "seed": 10_000 * k + i})
-                assert result.request_id
-                answered[k] += 1
+                if result.status.value == "TIMED_OUT":
+                    errors.append(f"TIMED_OUT after {time.perf_counter() - sent:.1f} s")
+                else:
+                    answered[k] += 1
             except FlowMPError as exc:
                 errors.append(f"{type(exc).__name__}: {exc}")
             done = time.perf_counter()
