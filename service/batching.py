@@ -79,7 +79,7 @@ class BatchKey:
     steps: int
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # compared by identity
 class _Call:
     key: BatchKey
     model: LoadedModel
@@ -87,8 +87,13 @@ class _Call:
     future: Future
 
 
-class BatcherClosed(RuntimeError):
-    """The service is shutting down: a sampler call that was still waiting is not run."""
+class BatcherClosed(PlanInterrupted):
+    """The service is shutting down: a sampler call that was still waiting is not run (its plan
+    is interrupted like a cancelled one and answers TIMED_OUT)."""
+
+    def __init__(self) -> None:
+        super().__init__(cancelled=True)
+        self.args = ("the service is shutting down",)
 
 
 class SamplerBatcher:
@@ -117,7 +122,7 @@ class SamplerBatcher:
             self._queue.clear()
             self._changed.notify_all()
         for call in waiting:
-            call.future.set_exception(BatcherClosed("the service is shutting down"))
+            call.future.set_exception(BatcherClosed())
         if self._thread is not None:
             self._thread.join(timeout=30)
 
@@ -130,7 +135,7 @@ class SamplerBatcher:
         call = _Call(BatchKey(model.id, solver, steps), model, task, Future())
         with self._changed:
             if self._closed:
-                raise BatcherClosed("the service is shutting down")
+                raise BatcherClosed()
             self._queue.append(call)
             self.metrics.sampler_queue(len(self._queue))
             self._changed.notify_all()
@@ -177,7 +182,13 @@ class SamplerBatcher:
     def _serve(self) -> None:
         while (batch := self._next_batch()) is not None:
             with self.slots.held():
-                self._run(batch)
+                try:
+                    self._run(batch)
+                except BaseException as exc:  # noqa: BLE001 - no caller may wait forever
+                    log.exception("the sampler's batcher failed")
+                    for call in batch:
+                        if not call.future.done():
+                            call.future.set_exception(exc)
 
     def _run(self, batch: list[_Call]) -> None:
         # a plan already past its deadline (or cancelled) is not sampled: its planner answers TIMED_OUT

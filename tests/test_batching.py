@@ -31,6 +31,16 @@ ROBOT = get_robot("point_mass_2d")
 DENSE = shipped_checkpoint_dir() / "point_mass_2d-dense2d.json"
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One intra-op thread, as each planner worker of the service has: on a busy 2-core machine
+    two threads per call slow these small convolutions down many times over."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def tiny_model(tmp_path_factory):
     return load_checkpoint(write_tiny_checkpoint(tmp_path_factory.mktemp("batching")))
@@ -68,21 +78,25 @@ def assert_same_samples(a, b) -> None:
     assert a.evaluations == b.evaluations
 
 
-@pytest.mark.parametrize("solver, steps", [(Solver.RK4, 1), (Solver.EULER, 3), (Solver.MIDPOINT, 2)])
-def test_merged_sampling_gives_each_task_its_own_samples_bit_for_bit(dense_model, solver, steps):
-    batch = tasks(dense_model, 6)
-    merged = sample_flow_batch(dense_model, batch, steps, solver)
+@pytest.mark.parametrize("which, solver, steps", [("dense", Solver.RK4, 1), ("tiny", Solver.EULER, 3),
+                                                  ("tiny", Solver.MIDPOINT, 2)])
+def test_merged_sampling_gives_each_task_its_own_samples_bit_for_bit(request, which, solver, steps):
+    """dense2d's shipped model at its recommended setting, the tiny network for the other solvers;
+    the tasks' batch sizes (3 to 28) put them across and inside the network's 32-row chunks."""
+    model = request.getfixturevalue(f"{which}_model")
+    batch = tasks(model, 6)
+    merged = sample_flow_batch(model, batch, steps, solver)
     assert [m.channels.q.shape[0] for m in merged] == [t.batch for t in batch]
     for i, (task, got) in enumerate(zip(batch, merged)):
-        alone = sample_flow(dense_model, task.start, task.goal, task.batch, task.obstacles, task.collision_radius,
+        alone = sample_flow(model, task.start, task.goal, task.batch, task.obstacles, task.collision_radius,
                             task.weights, steps, solver, torch.Generator().manual_seed(100 + i))
         assert_same_samples(got, alone)
         assert got.evaluations == steps * {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}[solver]
     # the guidance is each task's own: the same noise under other weights gives other samples
-    other = sample_flow_batch(dense_model, [fresh(batch[1], 101)], steps, solver)[0]
+    other = sample_flow_batch(model, [fresh(batch[1], 101)], steps, solver)[0]
     changed = SamplingTask(batch[1].start, batch[1].goal, batch[1].batch, batch[1].obstacles, ROBOT.collision_radius,
                            GuidanceWeights(collision=5.0, start_fraction=0.0), torch.Generator().manual_seed(101))
-    assert not torch.equal(sample_flow_batch(dense_model, [changed], steps, solver)[0].channels.q, other.channels.q)
+    assert not torch.equal(sample_flow_batch(model, [changed], steps, solver)[0].channels.q, other.channels.q)
 
 
 def test_merged_tasks_must_share_the_start_time(tiny_model):
@@ -216,13 +230,13 @@ def test_closing_fails_waiting_calls_and_refuses_new_ones(tiny_model):
                 2, Solver.EULER, task.generator)
 
 
-def test_whole_plans_are_the_same_merged_or_not(dense_model):
+def test_whole_plans_are_the_same_merged_or_not(tiny_model):
     """The planner with the batcher as its sampler answers as it does alone (the finish after
     the sampler is each plan's own)."""
-    requests = [resolve_request(PlanRequest(robot="point_mass_2d", scene="dense2d", start=(-0.8, -0.8 + 0.1 * i),
+    requests = [resolve_request(PlanRequest(robot="point_mass_2d", scene="simple2d", start=(-0.8, -0.8 + 0.1 * i),
                                             goal=(0.8, 0.7), num_trajectories=4 + 3 * i, seed=i,
-                                            fallback=FallbackMode.NEVER),
-                                dense_model) for i in range(4)]
+                                            fallback=FallbackMode.NEVER, timeout_s=120.0),
+                                tiny_model) for i in range(4)]
     runner = PlanRunner(max_concurrency=2, max_batch=4, batch_wait_ms=1000.0, metrics=Metrics())
     runner.start()
     try:
@@ -242,7 +256,7 @@ def test_whole_plans_are_the_same_merged_or_not(dense_model):
 # --- through a real server ---------------------------------------------------------------------
 
 BODY = {"robot": "point_mass_2d", "scene": "simple2d", "start": [-0.8, -0.8], "goal": [0.8, 0.75],
-        "num_trajectories": 6, "seed": 11, "return": "all", "fallback": "never"}
+        "num_trajectories": 6, "seed": 11, "return": "all", "fallback": "never", "timeout_s": 60.0}
 
 
 def _answers(base_url: str, bodies: list[dict]) -> list[dict]:
@@ -278,8 +292,39 @@ def test_concurrent_seeded_requests_answer_as_an_unbatched_server(tiny_checkpoin
         text = httpx.get(f"{batched.base_url}/metrics").text
     assert reference["status"] == "SUCCESS" and len(reference["trajectories"]) == 6
     canon = json.dumps(reference, sort_keys=True)
+    assert [a["status"] for a in identical + unbatched_identical] == ["SUCCESS"] * 16
     assert all(json.dumps(a, sort_keys=True) == canon for a in identical + unbatched_identical)
     assert [json.dumps(a, sort_keys=True) for a in mixed] == [json.dumps(a, sort_keys=True) for a in expected]
     # and they were merged: fewer sampler calls than plans
     plans = prom.value(text, "flowmp_sampler_batch_size_sum")
     assert plans == 12 and prom.value(text, "flowmp_sampler_batch_size_count") < plans
+
+
+def test_a_call_past_its_deadline_is_not_sampled(tiny_model):
+    from flowmp.models.budget import Deadline, PlanInterrupted
+
+    metrics = Metrics()
+    slots = ComputeSlots(1)
+    batcher = SamplerBatcher(max_batch=2, wait_s=2.0, slots=slots, metrics=metrics)
+    batcher.start()
+    live, late = tasks(tiny_model, 2)
+    barrier = threading.Barrier(2)
+
+    def one(task, deadline):
+        barrier.wait()
+        with slots.held():
+            return batcher(tiny_model, task.start, task.goal, task.batch, task.obstacles, task.collision_radius,
+                           task.weights, 2, Solver.EULER, task.generator, deadline=deadline)
+
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            ok = pool.submit(one, live, Deadline.after(60.0))
+            gone = pool.submit(one, late, Deadline(at=0.0))  # long past
+            with pytest.raises(PlanInterrupted):
+                gone.result(timeout=120)
+            sample = ok.result(timeout=120)
+    finally:
+        batcher.close()
+    assert_same_samples(sample, sample_flow_batch(tiny_model, [fresh(live, 100)], 2, Solver.EULER)[0])
+    text = metrics.render(1, True)
+    assert prom.value(text, "flowmp_sampler_batch_trajectories_sum") == live.batch  # the late one never ran
