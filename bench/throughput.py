@@ -4,13 +4,14 @@ For each setting of the sampler's batcher (FLOWMP_MAX_BATCH 1 = off, and on) a `
 subprocess serves the dense2d checkpoint alone; closed-loop clients (1, 8, 32 at once, the
 project's AsyncFlowMPClient in this process) send point_mass_2d plans in dense2d (25
 trajectories, length 64, the card's recommended settings, free start/goal queries drawn with a
-fixed seed) for a warm-up and then a measured window. Reported: plans per second over the
-window, p50 / p99 client latency, errors, the mean merged-call size from the server's
-/metrics. Written to bench/THROUGHPUT.md (and .csv)."""
+fixed seed) for a warm-up and then a measured window; the two servers take turns, each window
+repeated. Reported: plans per second over the window, p50 / p99 client latency, errors, the
+mean merged-call size from the server's /metrics. Written to bench/THROUGHPUT.md (and .csv)."""
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import csv
 import os
 import sys
@@ -108,26 +109,48 @@ async def _load(base_url: str, clients: int, warmup_s: float, window_s: float, s
     return latencies, errors
 
 
-def measure(setting: Setting, clients_list: tuple[int, ...], warmup_s: float, window_s: float, seed: int,
-            device: str) -> list[Measurement]:
-    out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        env = {"FLOWMP_MAX_BATCH": str(setting.max_batch), "FLOWMP_BATCH_WAIT_MS": str(setting.wait_ms),
-               "FLOWMP_DEVICE": device, "FLOWMP_LOG_FORMAT": "text", "FLOWMP_MAX_QUEUE": "256",
-               "FLOWMP_MAX_TIMEOUT_S": "120"}
-        with Server(_checkpoint_dir(Path(tmp)), env=env) as server:
-            for clients in clients_list:
-                before = _mean_batch(server.url)
-                latencies, errors = asyncio.run(_load(server.url, clients, warmup_s, window_s, seed))
-                after = _mean_batch(server.url)
-                calls = after[1] - before[1]
-                lat = np.asarray(latencies) * 1e3
-                out.append(Measurement(setting.label, clients, len(lat), errors, window_s, len(lat) / window_s,
-                                       float(np.percentile(lat, 50)) if len(lat) else float("nan"),
-                                       float(np.percentile(lat, 99)) if len(lat) else float("nan"),
-                                       (after[0] - before[0]) / calls if calls else 1.0))
-                print(out[-1], flush=True)
-    return out
+def _run_once(server: Server, label: str, clients: int, warmup_s: float, window_s: float, seed: int) -> Measurement:
+    before = _mean_batch(server.url)
+    latencies, errors = asyncio.run(_load(server.url, clients, warmup_s, window_s, seed))
+    after = _mean_batch(server.url)
+    calls = after[1] - before[1]
+    lat = np.asarray(latencies) * 1e3
+    row = Measurement(label, clients, len(lat), errors, window_s, len(lat) / window_s,
+                      float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+                      float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+                      (after[0] - before[0]) / calls if calls else 1.0)
+    print(row, flush=True)
+    return row
+
+
+def measure(settings: list[Setting], clients_list: tuple[int, ...], repeats: int, warmup_s: float, window_s: float,
+            seed: int, device: str) -> list[list[Measurement]]:
+    """Both servers run side by side (an idle one costs nothing); for each client count the
+    settings take turns, `repeats` times, so that a change in the machine's other load falls on
+    both alike. One list of `repeats` measurements per (setting, client count)."""
+    out: dict[tuple[str, int], list[Measurement]] = {}
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
+        servers = []
+        for setting in settings:
+            env = {"FLOWMP_MAX_BATCH": str(setting.max_batch), "FLOWMP_BATCH_WAIT_MS": str(setting.wait_ms),
+                   "FLOWMP_DEVICE": device, "FLOWMP_LOG_FORMAT": "text", "FLOWMP_MAX_QUEUE": "256",
+                   "FLOWMP_MAX_TIMEOUT_S": "120"}
+            directory = Path(tmp) / setting.label.split()[0]
+            directory.mkdir()
+            servers.append(stack.enter_context(Server(_checkpoint_dir(directory), env=env)))
+        for clients in clients_list:
+            for _ in range(repeats):
+                for setting, server in zip(settings, servers):
+                    out.setdefault((setting.label, clients), []).append(
+                        _run_once(server, setting.label, clients, warmup_s, window_s, seed))
+    return list(out.values())
+
+
+def median_row(runs: list[Measurement]) -> Measurement:
+    """The run of median throughput (its own latencies), with the errors of all runs."""
+    ordered = sorted(runs, key=lambda r: r.plans_per_s)
+    row = ordered[(len(ordered) - 1) // 2]
+    return Measurement(**{**asdict(row), "errors": sum(r.errors for r in runs)})
 
 
 def _load_average() -> str:
@@ -137,12 +160,15 @@ def _load_average() -> str:
         return "n/a"
 
 
-def write_report(rows: list[Measurement], out: Path, command: str, load_before: str, load_after: str,
+def write_report(runs: list[list[Measurement]], out: Path, command: str, load_before: str, load_after: str,
                  elapsed_s: float, device: str) -> None:
     with out.with_suffix(".csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=[fl.name for fl in fields(Measurement)])
+        writer = csv.DictWriter(f, fieldnames=["run", *[fl.name for fl in fields(Measurement)]])
         writer.writeheader()
-        writer.writerows(asdict(r) for r in rows)
+        writer.writerows({"run": i, **asdict(r)} for group in runs for i, r in enumerate(group))
+    rows = [median_row(group) for group in runs]
+    spread = {(g[0].batching, g[0].clients): (min(r.plans_per_s for r in g), max(r.plans_per_s for r in g))
+              for g in runs}
     base = {r.clients: r for r in rows if r.batching == "off"}
     lines = [
         "# Service throughput, with and without micro-batching",
@@ -155,15 +181,20 @@ def write_report(rows: list[Measurement], out: Path, command: str, load_before: 
         "clients in the benchmark's process (the project's AsyncFlowMPClient); point_mass_2d plans in dense2d, "
         "25 trajectories, length 64, the card's recommended settings, `return: best` (so that the clients' "
         "parsing stays small beside the server's work), a fresh free query and seed per plan. "
-        "Throughput counts the plans answered inside the measured window (after the warm-up).",
+        "Throughput counts the plans answered inside the measured window (after the warm-up). Both servers "
+        "run side by side and take turns for each client count, each window repeated; a row is the run of "
+        "median throughput (its latencies), the range is over the repeats, errors are summed over them "
+        "(a client error or a TIMED_OUT answer).",
         "",
-        "| batching | clients | plans/s | vs off | p50 ms | p99 ms | p99 / p50 | plans per sampler call | errors |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| batching | clients | plans/s | range | vs off | p50 ms | p99 ms | p99 / p50 | plans per sampler call "
+        "| errors |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = r.plans_per_s / base[r.clients].plans_per_s if r.clients in base and base[r.clients].plans_per_s else 1.0
-        lines.append(f"| {r.batching} | {r.clients} | {r.plans_per_s:.2f} | {ratio:.2f}x | {r.p50_ms:.0f} | "
-                     f"{r.p99_ms:.0f} | {r.p99_ms / r.p50_ms:.2f} | {r.mean_batch:.1f} | {r.errors} |")
+        low, high = spread[r.batching, r.clients]
+        lines.append(f"| {r.batching} | {r.clients} | {r.plans_per_s:.2f} | {low:.2f}-{high:.2f} | {ratio:.2f}x | "
+                     f"{r.p50_ms:.0f} | {r.p99_ms:.0f} | {r.p99_ms / r.p50_ms:.2f} | {r.mean_batch:.1f} | {r.errors} |")
     out.write_text("\n".join(lines) + "\n")
 
 
@@ -171,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, nargs="+", default=list(CLIENTS))
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds of load before the window")
-    parser.add_argument("--window", type=float, default=20.0, help="seconds measured per row")
+    parser.add_argument("--window", type=float, default=15.0, help="seconds measured per run")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per setting and client count (taking turns)")
     parser.add_argument("--max-batch", type=int, default=32, help="FLOWMP_MAX_BATCH of the batched rows")
     parser.add_argument("--wait-ms", type=float, default=2.0, help="FLOWMP_BATCH_WAIT_MS of the batched rows")
     parser.add_argument("--device", default="cpu")
@@ -180,11 +212,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     command = "python -m flowmp.bench.throughput " + " ".join(sys.argv[1:] if argv is None else argv)
     load_before, started = _load_average(), time.perf_counter()
-    rows = []
-    for setting in (Setting("off", 1, 0.0), Setting(f"on ({args.max_batch}, {args.wait_ms:g} ms)", args.max_batch,
-                                                    args.wait_ms)):
-        rows += measure(setting, tuple(args.clients), args.warmup, args.window, args.seed, args.device)
-    write_report(rows, args.out, command.strip(), load_before, _load_average(), time.perf_counter() - started,
+    settings = [Setting("off", 1, 0.0), Setting(f"on ({args.max_batch}, {args.wait_ms:g} ms)", args.max_batch,
+                                                args.wait_ms)]
+    runs = measure(settings, tuple(args.clients), args.repeats, args.warmup, args.window, args.seed, args.device)
+    write_report(runs, args.out, command.strip(), load_before, _load_average(), time.perf_counter() - started,
                  args.device)
     print(args.out.read_text())
     return 0

@@ -85,6 +85,7 @@ class _Call:
     model: LoadedModel
     task: SamplingTask
     future: Future
+    queued: float  # time.monotonic()
 
 
 class BatcherClosed(PlanInterrupted):
@@ -132,7 +133,7 @@ class SamplerBatcher:
                  deadline: Deadline | None = None) -> FlowSample:
         """Called by a plan worker that holds a compute slot (PlanRunner)."""
         task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, deadline=deadline)
-        call = _Call(BatchKey(model.id, solver, steps), model, task, Future())
+        call = _Call(BatchKey(model.id, solver, steps), model, task, Future(), time.monotonic())
         with self._changed:
             if self._closed:
                 raise BatcherClosed()
@@ -156,14 +157,15 @@ class SamplerBatcher:
         return plans, rows
 
     def _next_batch(self) -> list[_Call] | None:
-        """Wait for a call, then up to wait_s for company (less when the batch fills up)."""
+        """Wait for a call, then for company until the oldest call has waited wait_s (at once
+        when the batch is full; calls that queued while a batch ran have waited already)."""
         with self._changed:
             while not self._queue and not self._closed:
                 self._changed.wait()
             if self._closed:
                 return None
             key = self._queue[0].key
-            closes = time.monotonic() + self.wait_s
+            closes = self._queue[0].queued + self.wait_s
             while True:
                 plans, rows = self._fits(key)
                 left = closes - time.monotonic()
