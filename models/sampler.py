@@ -51,13 +51,14 @@ def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
 
     `project(x, t)` runs after every step (endpoint inpainting); `keep_states` keeps the
     (projected) state after every step, for the figures of the flow. `deadline` is checked
-    before every step (models.budget: PlanInterrupted once it passes or is cancelled)."""
+    before every evaluation of the field (models.budget: PlanInterrupted once it passes or is
+    cancelled): one RK4 step of 256 trajectories took 7 s on a loaded 2-core CPU."""
+    if deadline is not None:
+        field = _checked(field, deadline)
     dt = (1.0 - t_start) / steps
     x = x0
     times, states = ([t_start], [x0]) if keep_states else ([], [])
     for i in range(steps):
-        if deadline is not None:
-            deadline.check()
         t = t_start + i * dt
         if solver is Solver.EULER:
             x = x + dt * field(x, t)
@@ -78,6 +79,13 @@ def integrate(field: Field, x0: torch.Tensor, steps: int, solver: Solver,
             times.append(t + dt)
             states.append(x)
     return FlowTrace(x, tuple(times), tuple(states))
+
+
+def _checked(field: Field, deadline: Deadline) -> Field:
+    def checked(x: torch.Tensor, t: float) -> torch.Tensor:
+        deadline.check()
+        return field(x, t)
+    return checked
 
 
 @dataclass(frozen=True)
@@ -223,8 +231,8 @@ class SamplingTask:
     """One caller's share of a (possibly merged) sampler call: `batch` trajectories from start
     to goal (physical units), its own obstacles (on the model's device), guidance weights and
     noise generator. `refine`/`t_start`: see sample_flow. `deadline` is checked before every
-    solver step when the task is integrated alone; a merged call is not interrupted (it is one
-    short call: service.batching leaves out the tasks already past their deadline)."""
+    evaluation of the field; a merged call stops only once every task's deadline has passed
+    (one task's does not stop the others; service.batching leaves out tasks already past theirs)."""
 
     start: np.ndarray
     goal: np.ndarray
@@ -277,6 +285,18 @@ class MergedField:
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
+@dataclass(frozen=True)
+class _EveryDeadline:
+    """The deadline of a merged call: passed once every task's has (then it raises the first's
+    PlanInterrupted, models.budget)."""
+
+    deadlines: tuple[Deadline, ...]
+
+    def check(self) -> None:
+        if all(d.expired() for d in self.deadlines):
+            self.deadlines[0].check()
+
+
 def _prepare(model: LoadedModel, task: SamplingTask) -> tuple[PosteriorField, Projection, torch.Tensor, torch.Tensor]:
     """A task's field, inpainting projection, initial state (projected) and noise."""
     norm = model.normalisation
@@ -319,8 +339,10 @@ def sample_flow_batch(model: LoadedModel, tasks: Sequence[SamplingTask], steps: 
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     x0 = prepared[0][2] if len(tasks) == 1 else torch.cat([p[2] for p in prepared])
-    trace = integrate(merged, x0, steps, solver, project, keep_states, t_start,
-                      tasks[0].deadline if len(tasks) == 1 else None)
+    deadlines = [task.deadline for task in tasks]
+    deadline = (None if any(d is None for d in deadlines) else
+                deadlines[0] if len(deadlines) == 1 else _EveryDeadline(tuple(deadlines)))
+    trace = integrate(merged, x0, steps, solver, project, keep_states, t_start, deadline)
     norm = model.normalisation
     samples = []
     for i, (field, final) in enumerate(zip(fields, trace.final.split(sizes))):
@@ -346,7 +368,7 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
     flow at time `t_start` from the path's interpolant between fresh noise and those channels
     instead of from pure noise at t = 0: the field then redraws them as it would its own
     samples, keeping their route (the larger t_start, the closer). `deadline` is checked before
-    every solver step."""
+    every evaluation of the field."""
     task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, refine,
                         0.0 if refine is None else float(t_start), deadline)
     return sample_flow_batch(model, [task], steps, solver, keep_states)[0]

@@ -206,8 +206,9 @@ class SamplerBatcher:
         try:
             samples = sample_flow_batch(model, [c.task for c in batch], key.steps, key.solver)
         except Exception as exc:  # noqa: BLE001 - handed to the callers, whose plans answer it
-            if len(batch) == 1:
-                batch[0].future.set_exception(exc)
+            if len(batch) == 1 or isinstance(exc, PlanInterrupted):  # every deadline passed: all answer TIMED_OUT
+                for call in batch:
+                    call.future.set_exception(exc)
                 return
             # one call's trouble must not fail the others: each alone, and its own error to each
             log.warning("a merged sampler call of %d plans failed (%s: %s); running them one by one",
