@@ -8,7 +8,7 @@ STAMP := $(VENV)/.flowmp-installed
 QUICK_BENCH_MIN := 10
 FULL_BENCH_MIN := 85
 
-.PHONY: serve test install bench
+.PHONY: serve test install bench nginx
 
 $(STAMP): pyproject.toml clients/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -22,7 +22,16 @@ install: $(STAMP)
 serve: $(STAMP)
 	$(BIN)/flowmp serve --host 127.0.0.1 --port 8000
 
-test: $(STAMP)
+# tests/test_replicas.py puts nginx in front of two replicas: installed here when missing and
+# possible (root with apt-get); without it that module skips and says why
+nginx:
+	@command -v nginx >/dev/null 2>&1 || test -x /usr/sbin/nginx || \
+	  { test "$$(id -u)" = 0 && command -v apt-get >/dev/null 2>&1 && \
+	    { apt-get install -y -q nginx >/dev/null 2>&1 || \
+	      { apt-get update -q >/dev/null 2>&1 && apt-get install -y -q nginx >/dev/null 2>&1; }; }; } || \
+	  echo "nginx not installed (needs root and apt-get): tests/test_replicas.py will skip"
+
+test: $(STAMP) nginx
 	$(BIN)/python -m pytest -q tests
 
 # The quick benchmark, written to runs/bench-quick (bench/ keeps the committed results).

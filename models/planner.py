@@ -22,7 +22,7 @@ from .smooth import SmoothConfig
 from .requests import FallbackMode, ModelInfo, PlanRequest, PlanResult, PlanStatus, StageTimings
 from .resolve import ResolvedRequest, resolve_request
 from .robots import Robot
-from .sampler import sample_flow
+from .sampler import FlowSampler, sample_flow
 from .worlds import collision_checker, guidance_field, polish_field
 
 # A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7)
@@ -100,20 +100,21 @@ def _late(request: ResolvedRequest) -> bool:
     return request.deadline.expired()
 
 
-def plan_resolved(request: ResolvedRequest) -> PlanResult:
+def plan_resolved(request: ResolvedRequest, sampler: FlowSampler = sample_flow) -> PlanResult:
     """Run the pipeline on a resolved request (models.resolve); nothing is validated again.
     The request's deadline (models.budget) stops the work between steps of every stage: past
-    it, or cancelled, the answer is TIMED_OUT with what was spent."""
+    it, or cancelled, the answer is TIMED_OUT with what was spent. `sampler` is sample_flow, or
+    a service's batcher that merges concurrent requests' calls (the same samples)."""
     started = time.perf_counter()
     if _late(request):  # it waited in a queue past its deadline (or was cancelled there)
         return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
     try:
-        return _pipeline(request, started)
+        return _pipeline(request, started, sampler)
     except PlanInterrupted:
         return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
 
 
-def _pipeline(request: ResolvedRequest, started: float) -> PlanResult:
+def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) -> PlanResult:
     model, robot, start = request.model, request.robot, request.start
     checker = collision_checker(robot, request.obstacles)
     status = endpoint_status(robot, checker, start, request.goal)
@@ -136,9 +137,9 @@ def _pipeline(request: ResolvedRequest, started: float) -> PlanResult:
     # one share of the batch per goal; each goal is its share's endpoint (and the verifier's)
     for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
         t_sampling = time.perf_counter()
-        channels = sample_flow(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
-                               robot.collision_radius, request.guidance, request.steps, request.solver,
-                               generator, deadline=request.deadline).channels
+        channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
+                           robot.collision_radius, request.guidance, request.steps, request.solver,
+                           generator, deadline=request.deadline).channels
         stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
         if _late(request):
             return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)

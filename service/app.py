@@ -40,6 +40,8 @@ from flowmp.models.registry import NoModelError, UnknownModelError
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
+from .batching import PlanRunner
+from .logs import REQUEST_ID, log_config
 from .routers import catalog, health, models, plan
 from .routers.deps import CLIENT_CLOSED, PlanFailed, QueueFull, ServiceNotReady, ServiceState
 from .routers.metrics import Metrics
@@ -67,7 +69,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.resolved_torch_threads())
         state.loop = asyncio.get_running_loop()
-        state.executor = ThreadPoolExecutor(max_workers=settings.max_concurrency, thread_name_prefix="flowmp-plan")
+        state.runner = PlanRunner(settings.max_concurrency, settings.max_batch, settings.batch_wait_ms, state.metrics)
+        state.runner.start()
+        state.executor = ThreadPoolExecutor(max_workers=state.runner.threads, thread_name_prefix="flowmp-plan")
         loading = asyncio.create_task(state.load(), name="flowmp-load-models")
         try:
             yield
@@ -79,6 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 log.warning("stopping the plans still in flight")
             executor, state.executor = state.executor, None
             executor.shutdown(wait=False, cancel_futures=True)
+            state.runner.close()
 
     app = FastAPI(
         title="FlowMP planning service",
@@ -150,6 +155,10 @@ def _add_exception_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         status = exc.status_code
         reason = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail, default=str)
+        if status == 400:
+            # FastAPI's 400 is a body it could not decode (e.g. not UTF-8): malformed input, 422
+            # like any other body that is not JSON (ARCHITECTURE.md §7)
+            status, reason = 422, f"{reason}: the body must be UTF-8 encoded JSON"
         return _error(request, status, [{"field": "body" if status in (400, 413) else None, "reason": reason,
                                          "type": "http"}], headers=getattr(exc, "headers", None))
 
@@ -193,6 +202,7 @@ class RequestContextMiddleware:
         offered = headers.get(b"x-request-id", b"").decode("latin-1")
         request_id = offered if _REQUEST_ID.match(offered) else uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = request_id
+        token = REQUEST_ID.set(request_id)  # the log lines of this request name it (service.logs)
         started = time.perf_counter()
         status = {"code": 0}
 
@@ -214,6 +224,7 @@ class RequestContextMiddleware:
         finally:
             self.metrics.observe_request(scope.get("method", ""), scope.get("path", ""), status["code"] or CLIENT_CLOSED,
                                          time.perf_counter() - started)
+            REQUEST_ID.reset(token)
 
 
 ALWAYS_OPEN = frozenset({"/health", "/ready"})  # the probes of an orchestrator carry no key
@@ -342,5 +353,6 @@ def serve(settings: Settings) -> None:
     """`flowmp serve`: the app on settings.host:settings.port until SIGTERM or Ctrl+C."""
     app = create_app(settings)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level,
+                            log_config=log_config(settings.log_level, settings.log_format),
                             timeout_graceful_shutdown=settings.shutdown_grace_s)
     _Server(config, app.state.flowmp).run()

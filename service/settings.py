@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -52,6 +53,12 @@ class Settings(BaseSettings):
     metrics_need_key: bool = Field(True, description="GET /metrics needs the API key (when one is set)")
     docs_need_key: bool = Field(False, description="/docs, /redoc and /openapi.json need the API key")
     shutdown_grace_s: float = Field(20.0, ge=0, description="on SIGTERM, how long in-flight plans may finish")
+    # micro-batching of the sampler (service.batching): concurrent plans of one model and sampler
+    # setting share one network evaluation per solver stage
+    max_batch: int = Field(1, ge=1, le=256, description="plans merged into one sampler call; 1: off")
+    batch_wait_ms: float = Field(2.0, ge=0.0, le=1000.0,
+                                 description="how long a batch's first plan waits for others to join")
+    log_format: Literal["json", "text"] = Field("json", description="`flowmp serve`'s log lines")
 
     @field_validator("api_key", mode="before")
     @classmethod

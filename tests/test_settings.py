@@ -33,6 +33,9 @@ SAMPLES = {
     "metrics_need_key": ("false", False, None),
     "docs_need_key": ("true", True, None),
     "shutdown_grace_s": ("3", 3.0, None),
+    "max_batch": ("16", 16, None),
+    "batch_wait_ms": ("5", 5.0, None),
+    "log_format": ("text", "text", None),
 }
 FLAG_OF = {field: flag for flag, field in SERVE_FLAGS.items()}
 

@@ -23,6 +23,7 @@ from flowmp.models.resolve import ResolvedRequest, resolve_request
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import load_scene
 
+from ..batching import PlanRunner
 from ..settings import Settings
 from .metrics import Metrics
 
@@ -67,6 +68,7 @@ class ServiceState:
     metrics: Metrics = field(default_factory=Metrics)
     registry: ModelRegistry | None = None
     executor: ThreadPoolExecutor | None = None
+    runner: "PlanRunner | None" = None  # how the pool runs a plan (service.batching); set with the executor
     loading: bool = True
     draining: bool = False  # set on SIGTERM: /ready answers 503, new plans are refused
     errors: list[str] = field(default_factory=list)
@@ -168,7 +170,7 @@ class ServiceState:
         worker itself stops at it and answers TIMED_OUT. None when `client_gone()` finished first:
         the plan is cancelled (a queued one never starts, a running one stops at its next check).
         QueueFull (503) when max_concurrency + max_queue plans are already in flight."""
-        if self.executor is None:
+        if self.executor is None or self.runner is None:
             raise ServiceNotReady("the planner pool is not running")
         cancel = request.deadline.cancel
         if cancel is None:
@@ -181,7 +183,7 @@ class ServiceState:
             self.in_flight += 1
             self.active.add(cancel)
         self.metrics.plans_in_flight(+1)
-        job = self.executor.submit(plan_resolved, request)
+        job = self.runner.submit(self.executor, plan_resolved, request)  # service.batching
         job.add_done_callback(lambda _: self._finished(cancel))  # when the worker is really free
         waiting, gone = asyncio.wrap_future(job), asyncio.ensure_future(client_gone())
         remaining = request.deadline.remaining()
