@@ -28,6 +28,8 @@ services:
       retries: 3
       start_period: 60s
     restart: unless-stopped
+    # SIGTERM drains in-flight plans for FLOWMP_SHUTDOWN_GRACE_S (20 s): Docker's default 10 s would kill them
+    stop_grace_period: 25s
 
   nginx:
     image: nginx:1.27.3-alpine

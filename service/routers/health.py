@@ -20,7 +20,7 @@ async def health(state: State) -> HealthResponse:
     models = sorted(state.registry.models) if state.registry is not None else []
     errors = list(state.errors) + (["loading models"] if state.loading else [])
     return HealthResponse(status=state.health_status(), device=state.device, models=models,
-                          version=state.version, ready=state.not_ready_reason() is None, errors=errors)
+                          version=state.version, ready=state.ready, errors=errors)
 
 
 @router.get("/ready", response_model=ReadyResponse, summary="Readiness",
