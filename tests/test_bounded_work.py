@@ -208,21 +208,26 @@ def test_retry_waits_are_bounded_and_jittered():
 HEAVY_VERIFICATION = dict(robot="point_mass_2d", scene="maze2d", start=(-0.9, -0.9), goal=(0.9, 0.9),
                           num_trajectories=256, length=1024, steps=1, solver=Solver.EULER, polish_iterations=0,
                           seed=1, fallback=FallbackMode.NEVER)
-STAGE_TIMEOUT_S = 1.0
-STOP_SLACK_S = 2.0  # a chunk of a stage, on a loaded 2-core machine (the stages uncut take several seconds)
 
 
 def test_a_heavy_verification_stops_at_the_deadline(tmp_path):
+    """Timed against the same plan uncut on this machine: with a deadline at 30 % of its time it
+    answers TIMED_OUT well before the uncut plan's end (the stages check it inside, in chunks)."""
     from flowmp.models.field.checkpoint import load_checkpoint
     from flowmp.models.planner import plan
     from flowmp.models.requests import PlanRequest, PlanStatus
 
     model = load_checkpoint(write_tiny_checkpoint(tmp_path))
+    plan(model, PlanRequest(**{**HEAVY_VERIFICATION, "num_trajectories": 8}))  # first-call costs paid here
     started = time.perf_counter()
-    result = plan(model, PlanRequest(**HEAVY_VERIFICATION, timeout_s=STAGE_TIMEOUT_S))
+    uncut = plan(model, PlanRequest(**HEAVY_VERIFICATION))
+    full = time.perf_counter() - started
+    assert uncut.status is not PlanStatus.TIMED_OUT
+    started = time.perf_counter()
+    result = plan(model, PlanRequest(**HEAVY_VERIFICATION, timeout_s=0.3 * full))
     elapsed = time.perf_counter() - started
     assert result.status is PlanStatus.TIMED_OUT
-    assert elapsed < STAGE_TIMEOUT_S + STOP_SLACK_S, f"stopped {elapsed - STAGE_TIMEOUT_S:.2f} s past the deadline"
+    assert elapsed < 0.8 * full, f"stopped after {elapsed:.2f} s of an uncut {full:.2f} s"
 
 
 @pytest.mark.parametrize("stage", ["smooth", "retime", "coal"])
