@@ -144,6 +144,8 @@ def _plan_in_process(args: argparse.Namespace, raw: dict) -> tuple[dict, list[di
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)
     answer = plan_response(plan(model, request), request_id="local").model_dump(mode="json")
+    if not args.plot:  # the scene and the robot's catalogue entry are only for the figure
+        return answer, [], {}
     scene = [o.to_dict() for o in load_scene(body.scene).obstacles] if body.scene else []
     robot = next(r for r in robots_response(registry).model_dump(mode="json")["robots"] if r["name"] == body.robot)
     return answer, scene, robot
@@ -152,6 +154,8 @@ def _plan_in_process(args: argparse.Namespace, raw: dict) -> tuple[dict, list[di
 def _plan_over_http(args: argparse.Namespace, raw: dict) -> tuple[dict, list[dict], dict]:
     with _http(args) as http:
         answer = _answer(http.post("/plan", json=raw))
+        if not args.plot:  # the catalogue is only for the figure
+            return answer, [], {}
         scene = []
         if raw.get("scene"):
             scenes = _answer(http.get("/scenes"))["scenes"]

@@ -68,3 +68,11 @@ def alias_conflicts(data: Any) -> list[InitErrorDetails]:
 def or_alias(alias: float | None, ours: Any) -> Any:
     """Our field's value, or the alias's where it is set (MoveIt's 0 = not set)."""
     return alias if alias else ours
+
+
+def moveit_field(body: Any, field: str) -> str:
+    """The name the client used for `field`: its MoveIt alias where the body gave that instead."""
+    for alias, ours in ALIASES.items():
+        if field == ".".join(ours) and getattr(body, alias, None):
+            return alias
+    return field

@@ -249,8 +249,11 @@ def test_moveit_scaling_factors_are_the_limits_scales(http):
     ({"max_velocity_scaling_factor": 1.5}, "max_velocity_scaling_factor"),
     ({"allowed_planning_time": -1.0}, "allowed_planning_time"),
     # a scale and an explicit list of the same limit: the contract's "or", not a silent choice
-    ({"max_velocity_scaling_factor": 0.5, "limits": {"max_velocity": [0.5, 0.5]}}, "limits.velocity_scale"),
+    ({"max_velocity_scaling_factor": 0.5, "limits": {"max_velocity": [0.5, 0.5]}}, "max_velocity_scaling_factor"),
     ({"limits": {"acceleration_scale": 0.5, "max_acceleration": [1.0, 1.0]}}, "limits.acceleration_scale"),
+    # a factor so small that no motion fits: the 422 names the name the client used
+    ({"max_velocity_scaling_factor": 5e-324}, "max_velocity_scaling_factor"),
+    ({"limits": {"velocity_scale": 5e-324}}, "limits.velocity_scale"),
 ])
 def test_moveit_names_bad_input_names_the_field(http, change, field):
     response = http.post("/plan", json={**BODY, **change})

@@ -23,6 +23,7 @@ from flowmp.models.resolve import PlanInputError, request_cost, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
+from ..moveit import moveit_field
 from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_response,
                        timed_out_result, to_plan_request)
 from ..settings import BOUND_SETTINGS
@@ -67,7 +68,10 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
                                     f"(FLOWMP_MAX_TIMEOUT_S), got {request.timeout_s:g}")
     model = registry.select(request.robot, request.scene, request.model)  # 404s
     timeout_s = request.timeout_s if request.timeout_s is not None else settings.default_timeout_s
-    resolved = resolve_request(request, model, Deadline.after(timeout_s, threading.Event()))  # 422s / 404s
+    try:
+        resolved = resolve_request(request, model, Deadline.after(timeout_s, threading.Event()))  # 422s / 404s
+    except PlanInputError as exc:  # a limit's scale the client gave by its MoveIt name is named so
+        raise PlanInputError(moveit_field(body, exc.field), exc.reason) from exc
     request_cost(resolved).check(settings.work_limits(), BOUND_SETTINGS)  # 422 naming the bound
     started = time.perf_counter()
     try:
