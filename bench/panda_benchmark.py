@@ -156,7 +156,7 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
         ok.append(bool(best.valid))
         if best.valid:
             motion.add(best.t, best.q, best.qddd)
-            answers.items.append((q, [_as_record(best)], q.goal, None))
+            answers.items.append((q, [best], q.goal, None))
     checked, rejected, reasons = answers.recheck()
     nan = float("nan")
     return PandaRow(scene, extra, "OMPL RRT-Connect + simplify + the service's finish", len(queries), nan,
@@ -164,17 +164,6 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
                     float(np.mean(ruckig)), nan, checked, rejected, **motion.fields(),
                     note=motion.note(f"to the goal configuration; time limit {OMPL_TIME_LIMIT} s; in-process"
                                      + ("; " + "; ".join(reasons[:3]) if reasons else "")))
-
-
-@dataclass(frozen=True)
-class _TrajectoryRecord:
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-
-
-def _as_record(trajectory) -> _TrajectoryRecord:
-    return _TrajectoryRecord(np.asarray(trajectory.q), np.asarray(trajectory.qd), np.asarray(trajectory.qdd))
 
 
 def _percentiles(latencies: list[float]) -> tuple[float, float]:

@@ -8,18 +8,16 @@ A random network samples little that is valid by itself; the requests ask for `f
 and `min_valid` 2, so that RRT-Connect's paths through the same finish give valid ones too."""
 from __future__ import annotations
 
-import math
-
-import coal
 import httpx
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from flowmp_client import Box, FlowMPClient, GoalPose, PlanStatus
+from flowmp.bench.panda_recheck import PandaRecheck
 from flowmp.models.panda import panda_model
-from flowmp.models.panda_collision import joint_reach
 from flowmp.models.panda_ik import pose_errors
+from flowmp.models.scenes import Box as SceneBox
 
 from .conftest import TINY_MODEL_ID, TINY_PANDA_ID, run_server, tiny_settings, write_tiny_checkpoint, \
     write_tiny_panda_checkpoint
@@ -34,7 +32,6 @@ OBSTACLES = [{"type": "box", "center": list(c), "size": list(s)} for c, s in BOX
 BODY = {"robot": "panda", "start": READY, "goal": GOAL, "obstacles": OBSTACLES, "num_trajectories": 6, "length": 48,
         "seed": 1, "min_valid": 2, "fallback": "auto", "return": "all"}
 REASONS = ["collision", "limits", "workspace", "endpoints"]
-CHECK_STEP = 0.01   # m: the most any point of the arm moves between two configurations checked here
 COVERAGE = 2e-3     # m: the spheres hold every link vertex, its surface to within 1.5 mm
 
 
@@ -53,37 +50,20 @@ def http(panda_server):
         yield client
 
 
-class World:
-    """The arm and the boxes in one Pinocchio GeometryModel, built here: the arm's solid
-    geometry with the SRDF's self pairs, every (arm geometry, box) pair."""
+class World(PandaRecheck):
+    """The arm and the boxes in one Pinocchio GeometryModel (the benchmark's re-check, built from
+    the arm's solid geometry with the SRDF's self pairs and every (arm geometry, box) pair), and
+    Coal's distance to the boxes."""
 
     def __init__(self, boxes):
-        self.geometry = PANDA.solid_model.copy()
-        arm = self.geometry.ngeoms
-        for k, (center, size) in enumerate(boxes):
-            index = self.geometry.addGeometryObject(pin.GeometryObject(
-                f"box_{k}", 0, 0, pin.SE3(np.eye(3), np.array(center, dtype=float)), coal.Box(*size)))
-            for g in range(arm):
-                self.geometry.addCollisionPair(pin.CollisionPair(g, index))
+        super().__init__([SceneBox(tuple(center), tuple(size)) for center, size in boxes])
+        arm = PANDA.solid_model.ngeoms
         self.world_pairs = [i for i, p in enumerate(self.geometry.collisionPairs) if p.second >= arm]
-        self.data, self.geometry_data = PANDA.model.createData(), self.geometry.createData()
-        self.reach = joint_reach(PANDA)
-
-    def collides(self, q) -> bool:
-        return bool(pin.computeCollisions(PANDA.model, self.data, self.geometry, self.geometry_data, q, True))
 
     def distance(self, q) -> float:
         """Coal's smallest distance from the arm to a box at configuration q."""
         pin.computeDistances(PANDA.model, self.data, self.geometry, self.geometry_data, q)
         return min(self.geometry_data.distanceResults[i].min_distance for i in self.world_pairs)
-
-    def dense(self, q: np.ndarray) -> np.ndarray:
-        """Every waypoint, and sub-steps so that no point of the arm moves more than CHECK_STEP."""
-        out = [q[:1]]
-        for a, b in zip(q[:-1], q[1:]):
-            n = max(1, math.ceil(float(np.abs(b - a) @ self.reach) / CHECK_STEP))
-            out.append(a + np.arange(1, n + 1)[:, None] / n * (b - a))
-        return np.concatenate(out)
 
 
 WORLD = World(BOXES)
