@@ -140,7 +140,7 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
     for i, q in enumerate(tqdm(queries, desc=f"panda {scene}{'+extra' if extra else ''} OMPL", leave=False)):
         t = time.perf_counter()
         path = plan_rrt_connect(robot, q.all_obstacles, q.start, q.goal, time_limit=OMPL_TIME_LIMIT,
-                                simplify=True, seed=i)
+                                simplify=True, seed=i, margin=0.0)  # OMPL as it comes: Coal's verdict, no margin
         if path is None:
             latencies.append((time.perf_counter() - t) * 1e3)
             ok.append(False), coal_ms.append(0.0), ruckig.append(0.0)

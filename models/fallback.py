@@ -6,7 +6,9 @@ samples (fit -> polish -> time -> verify -> rank, the verdict Coal's and Ruckig'
 Each path becomes rest-to-rest channels: the polyline resampled at `path_horizon` phases
 whose arc-length fraction follows the quintic smoothstep 10s^3 - 15s^4 + 6s^5 (at rest at
 both ends), with its phase derivatives by finite differences, fitted with `path_control_points`
-(twice the field's density: a maze corridor's corners need it). Optionally the field also
+(twice the field's density: a maze corridor's corners need it), polished once per clearance
+goal, and first as the polyline itself (at rest at each vertex, fitted tightly, unpolished),
+which is slower but stays as free as the path where every polish fails. Optionally the field also
 redraws each path `refine_copies` times from flow time `refine_t0` (the path's interpolant
 with fresh noise, then the request's guided field to t = 1), and the ranking picks whichever is
 best; measured on held-out maze2d queries the redraws answered no more queries and were best
@@ -25,6 +27,7 @@ import torch
 
 from .baselines.ompl_forked import plan_rrt_isolated_many
 from .baselines.ompl_rrt import resample_path
+from .deadline import PlanInterrupted
 from .finish import FinishInputs, Verified, finish, fit_for_horizon
 from .requests import Channels, Source, StageTimings
 from .resolve import ResolvedRequest
@@ -57,6 +60,14 @@ class FallbackSettings:
     # keeps paths off the walls, 5 mm lets a path settle in a gap only just wider than the robot
     # (measured: 9 of the 12 maze2d + extra queries the default left unanswered, against 3)
     polish_margins: tuple[float, ...] = (0.02, 0.005)
+    # each path is also finished as the polyline itself, first: at rest at each vertex, fitted
+    # tightly (256 phases, 128 control points: within 3 mrad), neither polished, smoothed nor
+    # retimed; slow (the ranking prefers a polished one), but as free as the path (measured: a held-out cage +
+    # extra query whose one RRT path every polish left colliding, the arm's covering spheres
+    # reading -3 cm where Coal found the meshes clear; 128 / 64 or a smoothing still cut a corner)
+    exact_path: bool = True
+    exact_horizon: int = 256
+    exact_control_points: int = 128
     polish_iterations: int = 60  # at least; the request's when it asks for more
     refine_copies: int = 0
     refine_t0: float = 0.6
@@ -66,12 +77,45 @@ class FallbackSettings:
     finish_reserve_s: float = 0.1  # kept for the finish of the paths (measured: 15-70 ms)
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
+    @staticmethod
+    def for_robot(robot) -> "FallbackSettings":
+        """The point robots' defaults, or the arm's: 7-D searches need longer runs and more
+        rounds, each towards other IK solutions of a pose goal (measured on held-out cage
+        queries: 0.3-3 s to a reachable solution, none to some), the world objects grown by
+        1 cm on one run of each round so its path survives the finish (0 on the other, for the
+        gaps only just wide enough), and a second of the finish reserved (its polish of 75
+        spheres per configuration costs 0.3-0.8 s)."""
+        if robot.is_point:
+            return FallbackSettings()
+        return FallbackSettings(margins=(0.01, 0.0), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0)
 
-def path_channels(paths: list[np.ndarray], horizon: int) -> Channels:
-    """Rest-to-rest channels (N, H, d) along each polyline (K, d), in phase units."""
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    return s**3 * (10.0 - 15.0 * s + 6.0 * s**2)  # 0 -> 1 with zero slope and curvature at both ends
+
+
+def _stopping_at_vertices(path: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """The polyline at phases s, each segment a rest-to-rest smoothstep over its share of the
+    phase (its share of the length): the curve is the polyline itself, at rest at each vertex."""
+    lengths = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    if not lengths.sum() > 0:
+        return np.repeat(path[:1], len(s), axis=0)
+    at = np.concatenate([[0.0], np.cumsum(lengths) / lengths.sum()])
+    segment = np.clip(np.searchsorted(at, s, side="right") - 1, 0, len(path) - 2)
+    span = np.maximum(at[segment + 1] - at[segment], 1e-12)
+    local = _smoothstep(np.clip((s - at[segment]) / span, 0.0, 1.0))
+    return path[segment] + local[:, None] * (path[segment + 1] - path[segment])
+
+
+def path_channels(paths: list[np.ndarray], horizon: int, stop_at_vertices: bool = False) -> Channels:
+    """Rest-to-rest channels (N, H, d) along each polyline (K, d), in phase units: the arc
+    length follows one smoothstep (corners are rounded by the fit), or with `stop_at_vertices`
+    one per segment (the fit then keeps to the polyline, within ~0.01 rad at 128 / 64)."""
     s = np.linspace(0.0, 1.0, horizon)
-    fraction = s**3 * (10.0 - 15.0 * s + 6.0 * s**2)  # 0 -> 1 with zero slope and curvature at both ends
-    q = np.stack([resample_path(p, horizon, fraction) for p in paths])
+    if stop_at_vertices:
+        q = np.stack([_stopping_at_vertices(np.asarray(p, dtype=np.float64), s) for p in paths])
+    else:
+        q = np.stack([resample_path(p, horizon, _smoothstep(s)) for p in paths])
     step = 1.0 / (horizon - 1)
     qd = np.gradient(q, step, axis=1)
     qdd = np.gradient(qd, step, axis=1)
@@ -120,13 +164,23 @@ def _round_budget(request: ResolvedRequest, settings: FallbackSettings) -> tuple
     return budget, time.monotonic() + left
 
 
+def _by_goal(paths: list[np.ndarray], goals: np.ndarray) -> list[tuple[np.ndarray, list[np.ndarray]]]:
+    """Paths grouped by the goal each ends at (plan_rrt_connect ends a path exactly on one)."""
+    reached = [int(np.argmin(np.abs(goals - p[-1]).max(axis=1))) for p in paths]
+    return [(goals[g], [p for p, r in zip(paths, reached) if r == g]) for g in sorted(set(reached))]
+
+
 def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: int,
-                 settings: FallbackSettings = FallbackSettings()) -> FallbackOutcome:
+                 settings: FallbackSettings | None = None, goals: np.ndarray | None = None) -> FallbackOutcome:
     """Plan with RRT-Connect and finish the paths until `needed` valid trajectories are found,
     the rounds are spent or the deadline is near. `finish_inputs` are the planner's (same
-    checker, fit, limits, length, polish)."""
+    checker, fit, limits, length, polish). `goals` (G, d): configurations any of which will do
+    (a pose goal's IK solutions; default the request's goal): each run searches towards all of
+    them, and each path is finished towards the one it reached."""
     started = time.perf_counter()
     robot, horizon = request.robot, request.model.horizon
+    settings = settings or FallbackSettings.for_robot(robot)
+    goals = np.asarray(request.goal if goals is None else goals, dtype=np.float64).reshape(-1, robot.dof)
     verified, redrawn, paths = [], [], []
     found = 0
     for round_index in range(settings.rounds):
@@ -136,8 +190,13 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
                  for k in range(settings.paths_per_round)]
         margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
-        new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, request.goal, budget,
-                                                  seeds, margins=margins, settle_s=settings.settle_s,
+        # run k of a round searches towards its own goal, in turn: one RRT-Connect tree grown from
+        # all of a pose goal's IK solutions at once stayed with the first (OMPL adds goal roots
+        # slowly) and failed where a run to the third solution took 0.3 s (held-out cage queries)
+        towards = [goals[(round_index * settings.paths_per_round + k) % len(goals)]
+                   for k in range(settings.paths_per_round)]
+        new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
+                                                  seeds, margins=margins, settle_s=settings.settle_s, goals=towards,
                                                   deadline_monotonic=deadline,
                                                   simplify_time=settings.simplify_time_s,
                                                   cancelled=lambda: request.deadline.cancelled)
@@ -145,26 +204,50 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         if not new:
             continue
         paths.extend(new)
-        fit = fit_for_horizon(settings.path_horizon, settings.path_control_points)
-        channels = path_channels(new, settings.path_horizon)
-        # at least the fallback's own polish, unless the request turned polish off (0)
-        iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
-        ours = replace(finish_inputs, source=Source.FALLBACK)
-        batches = [(finish(channels, replace(ours, fit=fit, polish=replace(
-            ours.polish, iterations=iterations, margin=margin)))[0], False)
-                   for margin in settings.polish_margins]
-        if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
-            redraws = _refined(request, path_channels(new, horizon), settings.refine_copies, settings.refine_t0,
-                               seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
-            batches.append((finish(redraws, ours)[0], True))
-        answered_paths = set()  # a path counts once towards min_valid, however many finishes made it valid
-        for batch, is_redraw in batches:
-            verified.append(batch)
-            redrawn.append(np.full(len(batch.trajectories), is_redraw))
-            per_path = settings.refine_copies if is_redraw else 1  # redraws come copies-per-path in a row
-            answered_paths |= {i // per_path for i, t in enumerate(batch.trajectories) if t.valid}
-        found += len(answered_paths)
+        try:
+            found += _finish_round(request, finish_inputs, settings, new, goals, seeds, verified, redrawn)
+        except PlanInterrupted as interrupted:  # past the deadline: what was verified is the answer
+            if interrupted.cancelled:
+                raise
+            break
         if found >= needed:
             break
     elapsed = (time.perf_counter() - started) * 1e3
     return FallbackOutcome(tuple(verified), tuple(redrawn), tuple(paths), StageTimings(fallback=elapsed))
+
+
+def _finish_round(request: ResolvedRequest, finish_inputs: FinishInputs, settings: FallbackSettings,
+                  new: list[np.ndarray], goals: np.ndarray, seeds: list[int], verified: list, redrawn: list) -> int:
+    """Finish a round's paths, each towards the goal it reached, into `verified` (and which
+    trajectories are redraws into `redrawn`) as each batch is done, so that a deadline met
+    between them keeps the earlier ones; returns how many paths became valid. The exact
+    polyline goes first: it costs least (no polish) and fails least."""
+    found = 0
+    fit = fit_for_horizon(settings.path_horizon, settings.path_control_points)
+    # at least the fallback's own polish, unless the request turned polish off (0)
+    iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
+    for goal, reaching in _by_goal(new, goals):
+        ours = replace(finish_inputs, source=Source.FALLBACK, goal=goal)
+        answered = set()  # a path counts once towards min_valid, however many finishes made it valid
+
+        def keep(batch: Verified, per_path: int = 1, is_redraw: bool = False) -> None:
+            verified.append(batch)
+            redrawn.append(np.full(len(batch.trajectories), is_redraw))
+            answered.update(i // per_path for i, t in enumerate(batch.trajectories) if t.valid)
+
+        if settings.exact_path:
+            exact = replace(ours, fit=fit_for_horizon(settings.exact_horizon, settings.exact_control_points),
+                            polish=replace(ours.polish, iterations=0), smooth=replace(ours.smooth, enabled=False),
+                            retime=replace(ours.retime, enabled=False))
+            keep(finish(path_channels(reaching, settings.exact_horizon, stop_at_vertices=True), exact)[0])
+        channels = path_channels(reaching, settings.path_horizon)
+        for margin in settings.polish_margins:
+            keep(finish(channels, replace(ours, fit=fit, polish=replace(ours.polish, iterations=iterations,
+                                                                         margin=margin)))[0])
+        if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
+            redraws = _refined(replace(request, goal=goal), path_channels(reaching, request.model.horizon),
+                               settings.refine_copies, settings.refine_t0,
+                               seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
+            keep(finish(redraws, ours)[0], settings.refine_copies, True)  # copies-per-path in a row
+        found += len(answered)
+    return found

@@ -35,7 +35,7 @@ from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
-__all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_objects", "joint_reach",
+__all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_objects", "inflated", "joint_reach",
            "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
@@ -96,6 +96,18 @@ class WorldCylinder:
 
 
 WorldObject = WorldSphere | WorldBox | WorldCylinder
+
+
+def inflated(objects: Sequence[WorldObject], margin: float) -> tuple[WorldObject, ...]:
+    """Each object grown by `margin` on every side: a sphere's radius, a box's edges (by 2
+    margins), a cylinder's radius and length. Each contains every point within `margin` of
+    the original, so a configuration free of them keeps that clearance."""
+    if margin <= 0:
+        return tuple(objects)
+    grow = {WorldSphere: lambda o: WorldSphere(o.center, o.radius + margin),
+            WorldBox: lambda o: WorldBox(o.center, tuple(s + 2 * margin for s in o.size), o.orientation),
+            WorldCylinder: lambda o: WorldCylinder(o.center, o.radius + margin, o.length + 2 * margin, o.orientation)}
+    return tuple(grow[type(o)](o) for o in objects)
 
 
 def world_objects(obstacles: Sequence[Obstacle]) -> tuple[WorldObject, ...]:

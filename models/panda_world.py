@@ -26,7 +26,7 @@ import torch
 
 from .deadline import NO_DEADLINE, Deadline
 from .collision import PAIR_BUDGET, CollisionReport, checked_in_chunks
-from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, world_objects
+from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, inflated, world_objects
 from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_jacobian_at
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_with_gradient
@@ -196,14 +196,16 @@ class PandaChecker:
 
 class PandaStateChecker:
     """OMPL's validity of one configuration: inside the joint limits and free, self and world
-    (Coal through Pinocchio, stopping at the first colliding pair). One per planning process;
-    `margin` is not used (Coal's verdict has none; the finish's polish keeps the clearance)."""
+    (Coal through Pinocchio, stopping at the first colliding pair), the world objects grown by
+    `margin` (panda_collision.inflated): a path kept that far from them survives the finish's
+    fit and polish, where one that grazes an object between OMPL's checks does not. One per
+    planning process."""
 
     def __init__(self, robot: Robot, obstacles: Sequence[Obstacle], margin: float = 0.0):
         self.dim = robot.dof
         self.lower = np.asarray(robot.lower, dtype=np.float64)
         self.upper = np.asarray(robot.upper, dtype=np.float64)
-        self.checker = PandaCollisionChecker(world_objects(tuple(obstacles)))
+        self.checker = PandaCollisionChecker(inflated(world_objects(tuple(obstacles)), margin))
         self._scratch = PandaCollisionScratch(self.checker)
 
     def valid_point(self, q) -> bool:

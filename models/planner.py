@@ -25,8 +25,14 @@ from .robots import Robot
 from .sampler import FlowSampler, sample_flow
 from .worlds import collision_checker, guidance_field, polish_field
 
-# A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7)
+# A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7);
+# the fallback searches towards up to FALLBACK_GOALS of them at once (the nearest solution is not
+# always reachable: measured on held-out cage queries, a path existed to the third and not the first)
 IK_GOALS = 3
+FALLBACK_GOALS = 8
+# IK seeds: IK_SEEDS random ones, and IK_RETRY_SEEDS more when none of those gave a free solution
+# (measured: 2 held-out cage and spheres3d goals with 64 seeds, all solved with 256 more)
+IK_SEEDS, IK_RETRY_SEEDS = 64, 256
 
 
 def endpoint_status(robot: Robot, checker, start: np.ndarray, goal: np.ndarray | None) -> PlanStatus | None:
@@ -74,16 +80,38 @@ def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
-    """A pose goal's configurations (K, 7), best first, at most IK_GOALS: models.panda_ik seeded
-    from the request's seed, the start a given seed (and the ranking's reference), collision-free
-    by the request's own checker."""
+    """A pose goal's configurations (K, 7), best first (nearest the start): models.panda_ik
+    seeded from the request's seed, the start a given seed (and the ranking's reference),
+    collision-free by the request's own checker; IK_RETRY_SEEDS more random seeds when the
+    first IK_SEEDS found none."""
     from .panda_ik import solve_ik  # Pinocchio: only for a pose goal
 
     pose = request.goal_pose
-    result = solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=request.seed,
-                      checker=checker.exact, position_tolerance=pose.position_tolerance,
-                      orientation_tolerance=pose.orientation_tolerance)
-    return result.solutions[:IK_GOALS]
+    solve = lambda count, rng: solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng,
+                                        random_seeds=count, checker=checker.exact,
+                                        position_tolerance=pose.position_tolerance,
+                                        orientation_tolerance=pose.orientation_tolerance).solutions
+    solutions = solve(IK_SEEDS, request.seed)
+    if not len(solutions) and not _late(request):
+        solutions = solve(IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
+    return solutions
+
+
+def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:
+    """`solutions` and, after them, the new ones IK_RETRY_SEEDS more random seeds find (at least
+    0.05 rad from every one kept in some joint): the fallback's searches get more goals to try."""
+    from .panda_ik import solve_ik
+
+    pose = request.goal_pose
+    more = solve_ik(pose.position, pose.orientation, seeds=request.start[None],
+                    rng=np.random.default_rng((request.seed, 2)), random_seeds=IK_RETRY_SEEDS, checker=checker.exact,
+                    position_tolerance=pose.position_tolerance,
+                    orientation_tolerance=pose.orientation_tolerance).solutions
+    kept = list(solutions)
+    for candidate in more:
+        if not kept or np.abs(np.asarray(kept) - candidate).max(axis=1).min() >= 0.05:
+            kept.append(candidate)
+    return np.asarray(kept).reshape(-1, request.robot.dof)
 
 
 def _shares(total: int, parts: int) -> list[int]:
@@ -122,10 +150,11 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
         return _empty_result(status, model, started)
     stages = StageTimings()
     if request.goal_pose is None:
-        goals = request.goal[None]
+        goals = solutions = request.goal[None]
     else:
         t_ik = time.perf_counter()
-        goals = ik_goals(request, checker)
+        solutions = ik_goals(request, checker)
+        goals = solutions[:IK_GOALS]
         stages = StageTimings(ik=(time.perf_counter() - t_ik) * 1e3)
         if not len(goals):
             return _empty_result(PlanStatus.NO_IK_SOLUTION, model, started, stages)
@@ -134,33 +163,42 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
 
     generator = torch.Generator().manual_seed(request.seed)
     inputs, batches = None, []
-    # one share of the batch per goal; each goal is its share's endpoint (and the verifier's)
+    # one share of the batch per goal; each goal is its share's endpoint (and the verifier's). Past
+    # the deadline the work stops, and what was verified by then is the answer (TIMED_OUT if nothing)
     for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
-        t_sampling = time.perf_counter()
-        channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
-                           robot.collision_radius, request.guidance, request.steps, request.solver,
-                           generator, deadline=request.deadline).channels
-        stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
-        if _late(request):
-            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
-        inputs = finish_inputs(replace(request, goal=goal), checker) if inputs is None else replace(inputs, goal=goal)
-        verified, finished = finish(channels, inputs)
+        if batches and _late(request):
+            break
+        try:
+            t_sampling = time.perf_counter()
+            channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
+                               robot.collision_radius, request.guidance, request.steps, request.solver,
+                               generator, deadline=request.deadline).channels
+            stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
+            inputs = finish_inputs(replace(request, goal=goal), checker) if inputs is None else replace(inputs, goal=goal)
+            request.deadline.check()
+            verified, finished = finish(channels, inputs)
+        except PlanInterrupted as interrupted:
+            if interrupted.cancelled or not batches:
+                raise
+            break
         batches.append(verified)
         stages = _added(stages, replace(finished, total=0.0))
-        if _late(request):
-            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     verified = batches[0] if len(batches) == 1 else Verified.merged(batches)
     num_valid = sum(t.valid for t in verified.trajectories)
-    if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid:
+    if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid and not _late(request):
         # too few from the field: sampling-based paths through the same finish (models.fallback),
-        # towards the first goal (a pose goal's best IK solution)
+        # towards any of the goals (a pose goal's IK solutions, more of them when it has few)
+        t_fallback = time.perf_counter()
+        if request.goal_pose is not None and len(solutions) < FALLBACK_GOALS:
+            solutions = more_ik_goals(request, checker, solutions)
         first = replace(request, goal=goals[0])
-        outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid)
+        outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid,
+                               goals=solutions[:FALLBACK_GOALS])
         verified = Verified.merged((verified, *outcome.verified))
         num_valid = sum(t.valid for t in verified.trajectories)
-        stages = replace(stages, fallback=outcome.timing.fallback)
-        if _late(request):
-            return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
+        stages = replace(stages, fallback=(time.perf_counter() - t_fallback) * 1e3)
+    if _late(request) and not num_valid:
+        return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     returned, best = select_returned(verified, request.return_mode)
     timing = replace(stages, total=(time.perf_counter() - started) * 1e3)
     return PlanResult(PlanStatus.SUCCESS if num_valid else PlanStatus.NO_VALID_TRAJECTORY, best, returned,

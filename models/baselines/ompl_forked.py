@@ -62,7 +62,8 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
                            margins: Sequence[float] | None = None, settle_s: float | None = None,
                            deadline_monotonic: float | None = None,
                            simplify_time: float = 0.0,
-                           cancelled: Callable[[], bool] | None = None) -> list[np.ndarray | None]:
+                           cancelled: Callable[[], bool] | None = None,
+                           goals: Sequence | None = None) -> list[np.ndarray | None]:
     """One RRT-Connect per seed, each in its own forked child, all running at once (up to
     MAX_CHILDREN); the paths (or None) in the order of `seeds`.
 
@@ -71,18 +72,22 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
     long (faster, but which runs finish first is then a matter of timing, not of the seed).
     deadline_monotonic: no child outlives it (time.monotonic clock). simplify_time: OMPL's
     simplification budget per path (0: until it converges). cancelled: polled while the
-    children run; once it answers True they are killed (a plan cancelled by its caller)."""
+    children run; once it answers True they are killed (a plan cancelled by its caller).
+    goals: one goal per seed ((d,) or a set (G, d), see plan_rrt_connect), instead of `goal`."""
     from . import ompl_rrt
 
     resolution = ompl_rrt.DEFAULT_RESOLUTION if resolution is None else resolution
     margins = list(margins) if margins is not None else [ompl_rrt.DEFAULT_MARGIN] * len(seeds)
     if len(margins) != len(seeds):
         raise ValueError(f"{len(seeds)} seeds but {len(margins)} margins")
-    plan = lambda seed, margin: ompl_rrt.plan_rrt_connect(robot, obstacles, start, goal, time_limit=time_limit,
-                                                          seed=seed, resolution=resolution, margin=margin,
-                                                          simplify_time=simplify_time)
+    goals = list(goals) if goals is not None else [goal] * len(seeds)
+    if len(goals) != len(seeds):
+        raise ValueError(f"{len(seeds)} seeds but {len(goals)} goals")
+    plan = lambda seed, margin, towards: ompl_rrt.plan_rrt_connect(
+        robot, obstacles, start, towards, time_limit=time_limit, seed=seed, resolution=resolution, margin=margin,
+        simplify_time=simplify_time)
     if not hasattr(os, "fork"):  # no fork (Windows): in-process, seeded only on a first call
-        return [plan(seed, margin) for seed, margin in zip(seeds, margins)]
+        return [plan(*job) for job in zip(seeds, margins, goals)]
     _warn_if_rng_started(ompl_rrt)
     paths: list[np.ndarray | None] = [None] * len(seeds)
     for first in range(0, len(seeds), MAX_CHILDREN):  # in batches of at most MAX_CHILDREN
@@ -96,7 +101,7 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
             give_up_at = time.monotonic() + time_limit + GRACE_S  # per batch: each gets its time limit
             if deadline_monotonic is not None:
                 give_up_at = min(give_up_at, deadline_monotonic)
-            children = _fork_children([(seeds[i], margins[i]) for i in batch], plan)
+            children = _fork_children([(seeds[i], margins[i], goals[i]) for i in batch], plan)
             for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s, cancelled)):
                 paths[index] = path
         finally:
@@ -158,12 +163,13 @@ class _Slots:
         self.held = 0
 
 
-def _fork_children(jobs: list[tuple[int, float]], plan) -> dict[int, tuple[int, int]]:
-    """Fork one child per (seed, margin); read fd -> (index, pid). On a failure to fork,
-    the children already started are killed and reaped before the error propagates."""
+def _fork_children(jobs: list[tuple], plan) -> dict[int, tuple[int, int]]:
+    """Fork one child per job (seed, margin, goal), each running plan(*job); read fd -> (index,
+    pid). On a failure to fork, the children already started are killed and reaped before the
+    error propagates."""
     children: dict[int, tuple[int, int]] = {}
     try:
-        for index, (seed, margin) in enumerate(jobs):
+        for index, job in enumerate(jobs):
             read_fd, write_fd = os.pipe()
             try:
                 pid = os.fork()
@@ -172,7 +178,7 @@ def _fork_children(jobs: list[tuple[int, float]], plan) -> dict[int, tuple[int, 
                 os.close(write_fd)
                 raise
             if pid == 0:
-                _child(read_fd, write_fd, lambda: plan(seed, margin))
+                _child(read_fd, write_fd, lambda: plan(*job))
             os.close(write_fd)
             children[read_fd] = (index, pid)
     except BaseException:

@@ -135,7 +135,9 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
     """RRT-Connect from `start` to `goal` among the obstacles (a Scene or a sequence of
     Sphere/Box); returns the path's waypoints (K, d) (float64, first = start, last = goal),
     or None when no exact solution was found within `time_limit` seconds, or when start or
-    goal is invalid.
+    goal is invalid. `goal` may also be several configurations (G, d), e.g. a pose goal's IK
+    solutions: OMPL's GoalStates, whose tree grows from each valid one; the path then ends
+    at whichever it reached (None when none is valid).
 
     simplify: OMPL's `simplifySolution` (shortcutting, B-spline smoothing, vertex reduction;
     `simplify_time` seconds, 0 = until it converges). seed: OMPL's global RNG seed, honoured
@@ -148,10 +150,17 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
 
     d = robot.dof
     start = np.asarray(start, dtype=np.float64).reshape(d)
-    goal = np.asarray(goal, dtype=np.float64).reshape(d)
-    checker = state_checker(robot, _obstacles_of(scene_obstacles), margin)  # the Panda's: Coal (models.worlds)
-    if not (checker.valid_point(start) and checker.valid_point(goal)):
+    goals = np.asarray(goal, dtype=np.float64).reshape(-1, d)
+    obstacles = _obstacles_of(scene_obstacles)
+    checker = state_checker(robot, obstacles, margin)  # the Panda's: Coal (models.worlds)
+    valid = lambda: goals[[checker.valid_point(g) for g in goals]] if checker.valid_point(start) else goals[:0]
+    reachable = valid()
+    if not len(reachable) and margin > 0 and not robot.is_point:  # an endpoint lies within the margin
+        checker = state_checker(robot, obstacles, 0.0)
+        reachable = valid()
+    if not len(reachable):
         return None
+    goals = reachable
 
     ou.setLogLevel(ou.LOG_ERROR)
     if seed is not None and not _rng_started:
@@ -169,11 +178,17 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
     si.setStateValidityCheckingResolution(float(resolution))
     si.setup()
     ss = og.SimpleSetup(si)
-    s_state, g_state = si.allocState(), si.allocState()
+    s_state = si.allocState()
     for i in range(d):
         s_state[i] = float(start[i])
-        g_state[i] = float(goal[i])
-    ss.setStartAndGoalStates(s_state, g_state)
+    goal_states = ob.GoalStates(si)
+    for g in goals:
+        g_state = si.allocState()
+        for i in range(d):
+            g_state[i] = float(g[i])
+        goal_states.addState(g_state)
+    ss.setStartState(s_state)
+    ss.setGoal(goal_states)
     ss.setPlanner(og.RRTConnect(si))
     ss.solve(float(time_limit))
     if not ss.haveExactSolutionPath():
@@ -182,7 +197,7 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
         ss.simplifySolution(float(simplify_time))
     path = ss.getSolutionPath()
     out = np.array([[s[i] for i in range(d)] for s in path.getStates()], dtype=np.float64)
-    out[0], out[-1] = start, goal
+    out[0], out[-1] = start, goals[np.argmin(np.abs(goals - out[-1]).max(axis=1))]  # the goal it reached, exactly
     return out
 
 
