@@ -6,8 +6,8 @@
   fingers' boxes: `PandaModel.solid_model`) and the world objects on the base, with the
   SRDF-filtered self-collision pairs and every (arm geometry, world object) pair. It can be
   shared by threads.
-- What a query writes is its own: a broadphase pool of one (Pinocchio's, over
-  coal.DynamicAABBTreeCollisionManager, ~2 ms to make) for the batched verdicts, and a
+- What a query writes is its own: a broadphase pool (Pinocchio's, over
+  coal.DynamicAABBTreeCollisionManager, ~2 ms a manager to make; one per Coal thread) for the batched verdicts, and a
   `PandaCollisionScratch` (Data, GeometryData, manager, callback) to name a colliding pair.
 
 Per configuration Pinocchio runs forward kinematics, the geometry placements and the broadphase
@@ -23,6 +23,7 @@ every point carried by joint i, in every configuration (`joint_reach`).
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -39,6 +40,10 @@ __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_obj
            "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
+# Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each): the
+# machine's cores, at most 4 (25 trajectories x 64 waypoints are ~23,000 configurations with
+# their sub-steps: 215 ms on one core of the 2-core dev CPU, 105 ms on two)
+COAL_THREADS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
@@ -233,8 +238,10 @@ class PandaCollisionChecker:
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.panda.dof)
         out = ~np.isfinite(q).all(axis=1)
         if not out.all():
-            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, 1)
-            out[~out] = np.asarray(pin.computeCollisionsInParallel(1, pool, np.asfortranarray(q[~out].T), True, False),
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry,
+                                                                             COAL_THREADS)
+            out[~out] = np.asarray(pin.computeCollisionsInParallel(COAL_THREADS, pool, np.asfortranarray(q[~out].T),
+                                                                   True, False),
                                    dtype=bool)
         return out
 
@@ -279,8 +286,8 @@ class PandaCollisionChecker:
 
         Every trajectory is checked in path order at its dense configurations and stops at the
         first one in collision (a non-finite configuration counts as one, unchecked). All
-        trajectories go to Coal in one C++ call (Pinocchio's computeCollisionsInParallel on one
-        thread, over a broadphase pool of one made for this call): a call per configuration
+        trajectories go to Coal in one C++ call (Pinocchio's computeCollisionsInParallel on
+        COAL_THREADS threads, over a broadphase pool made for this call): a call per configuration
         from Python cost 1.6x as much. Only a trajectory that collides is checked again, at
         its first colliding configuration, for the pair. Safe to call from several threads on
         one checker: each call has its own pool and scratch."""
@@ -300,9 +307,10 @@ class PandaCollisionChecker:
         checked = ends - bounds[:-1]
         todo = [i for i in range(n) if ends[i] > bounds[i]]
         if todo:
-            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, 1)
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry,
+                                                                             COAL_THREADS)
             batches = [np.asfortranarray(configs[bounds[i]:ends[i]].T) for i in todo]
-            verdicts = pin.computeCollisionsInParallel(1, pool, batches, True)
+            verdicts = pin.computeCollisionsInParallel(COAL_THREADS, pool, batches, True)
             scratch = None
             for i, verdict in zip(todo, verdicts):
                 hits = np.flatnonzero(np.asarray(verdict, dtype=bool))
