@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 class PlanInterrupted(Exception):
     """Raised by `Deadline.check` inside a stage: the deadline passed, or the caller cancelled
-    the plan. The planner answers TIMED_OUT; nothing of the stage's work is kept."""
+    the plan. Nothing of the interrupted stage's work is kept; the planner answers with what
+    earlier stages verified (a cancelled plan, or one with nothing valid: TIMED_OUT)."""
 
     def __init__(self, cancelled: bool):
         super().__init__("the plan was cancelled" if cancelled else "the plan's deadline passed")

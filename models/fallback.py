@@ -41,8 +41,10 @@ __all__ = ["FallbackSettings", "path_channels", "run_fallback"]
 class FallbackSettings:
     """paths_per_round RRT-Connect runs at once (one per core here), up to `rounds` rounds
     until enough valid trajectories exist; each run gets at most `time_limit_s` and never
-    more than the deadline leaves after `finish_reserve_s` for the finish. Run k of a round
-    demands the clearance margins[k % len(margins)] beyond the robot's radius: a margin keeps
+    more than the deadline leaves after `finish_reserve_s` for the finish. Run j (counted over
+    the rounds) searches towards goal j mod G and demands a clearance from the margins in turn
+    (beyond a point robot's radius; the arm's world objects grown by it), their order flipped
+    on each pass over the goals when G would pair each goal with one margin: a margin keeps
     paths away from the walls, and a run without one still finds the gaps only just wider
     than the robot (measured: maze2d with its extra obstacles has queries whose only way
     through keeps 1 mm)."""
@@ -62,7 +64,7 @@ class FallbackSettings:
     polish_margins: tuple[float, ...] = (0.02, 0.005)
     # each path is also finished as the polyline itself, first: at rest at each vertex, fitted
     # tightly (256 phases, 128 control points: within 3 mrad), neither polished, smoothed nor
-    # retimed; slow (the ranking prefers a polished one), but as free as the path (measured: a held-out cage +
+    # retimed; cheap to compute, a slow motion (the ranking prefers a polished one), but as free as the path (measured: a held-out cage +
     # extra query whose one RRT path every polish left colliding, the arm's covering spheres
     # reading -3 cm where Coal found the meshes clear; 128 / 64 or a smoothing still cut a corner)
     exact_path: bool = True
@@ -82,12 +84,12 @@ class FallbackSettings:
         """The point robots' defaults, or the arm's: 7-D searches need longer runs and more
         rounds, each towards other IK solutions of a pose goal (measured on held-out cage
         queries: 0.3-3 s to a reachable solution, none to some), the world objects grown by
-        1 cm on one run of each round so its path survives the finish (0 on the other, for the
-        gaps only just wide enough), and a second of the finish reserved (its polish of 75
+        1 cm on one run of each round so its path is likelier to survive the finish (none on the
+        other, first, for the gaps only just wide enough), and a second of the finish reserved (its polish of 75
         spheres per configuration costs 0.3-0.8 s)."""
         if robot.is_point:
             return FallbackSettings()
-        return FallbackSettings(margins=(0.01, 0.0), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0)
+        return FallbackSettings(margins=(0.0, 0.01), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0)
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
@@ -141,7 +143,7 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
 @dataclass(frozen=True)
 class FallbackOutcome:
     """The fallback's finished trajectories (source "fallback"), in one Verified batch per
-    round, and per batch which of its trajectories (in sample order) are field redraws rather
+    finish (per round, goal reached and variant), and per batch which of its trajectories (in sample order) are field redraws rather
     than the paths themselves; the RRT paths it found, and its wall time."""
 
     verified: tuple[Verified, ...]
@@ -175,8 +177,8 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
     """Plan with RRT-Connect and finish the paths until `needed` valid trajectories are found,
     the rounds are spent or the deadline is near. `finish_inputs` are the planner's (same
     checker, fit, limits, length, polish). `goals` (G, d): configurations any of which will do
-    (a pose goal's IK solutions; default the request's goal): each run searches towards all of
-    them, and each path is finished towards the one it reached."""
+    (a pose goal's IK solutions; default the request's goal): each run searches towards one of
+    them, in turn, and each path is finished towards the one it reached."""
     started = time.perf_counter()
     robot, horizon = request.robot, request.model.horizon
     settings = settings or FallbackSettings.for_robot(robot)
@@ -187,20 +189,22 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         budget, deadline = _round_budget(request, settings)
         if budget < settings.min_time_s:
             break
-        seeds = [(request.seed + 7919 * (round_index * settings.paths_per_round + k)) % (2**31 - 1)
-                 for k in range(settings.paths_per_round)]
-        margins = [settings.margins[k % len(settings.margins)] for k in range(settings.paths_per_round)]
-        # run k of a round searches towards its own goal, in turn: one RRT-Connect tree grown from
-        # all of a pose goal's IK solutions at once stayed with the first (OMPL adds goal roots
-        # slowly) and failed where a run to the third solution took 0.3 s (held-out cage queries)
-        towards = [goals[(round_index * settings.paths_per_round + k) % len(goals)]
-                   for k in range(settings.paths_per_round)]
+        runs = [round_index * settings.paths_per_round + k for k in range(settings.paths_per_round)]
+        seeds = [(request.seed + 7919 * j) % (2**31 - 1) for j in runs]
+        # each run searches towards its own goal, in turn: one RRT-Connect tree grown from all of a
+        # pose goal's IK solutions at once stayed with the first (OMPL adds goal roots slowly) and
+        # failed where a run to the third solution took 0.3 s (held-out cage queries)
+        towards = [goals[j % len(goals)] for j in runs]
+        paired = len(goals) % len(settings.margins) == 0  # then each pass over the goals flips the order
+        margins = [settings.margins[(j + (j // len(goals) if paired else 0)) % len(settings.margins)] for j in runs]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
                                                   seeds, margins=margins, settle_s=settings.settle_s, goals=towards,
                                                   deadline_monotonic=deadline,
                                                   simplify_time=settings.simplify_time_s,
                                                   cancelled=lambda: request.deadline.cancelled)
                if p is not None and len(p) >= 2]
+        if request.deadline.cancelled:  # its children were killed: the plan answers TIMED_OUT
+            raise PlanInterrupted(True)
         if not new:
             continue
         paths.extend(new)

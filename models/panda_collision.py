@@ -40,10 +40,24 @@ __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_obj
            "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
-# Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each): the
-# machine's cores, at most 4 (25 trajectories x 64 waypoints are ~23,000 configurations with
-# their sub-steps: 215 ms on one core of the 2-core dev CPU, 105 ms on two)
-COAL_THREADS = max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)))
+# Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each, ~2 ms to
+# make): the machine's cores, at most MAX_COAL_THREADS, for batches of PARALLEL_FROM configurations
+# or more (25 trajectories x 64 waypoints are ~23,000 with their sub-steps: 215 ms on one core of
+# the 2-core dev CPU, 105 ms on two); one in a forked child, where the parent's OpenMP threads are
+# gone (a parallel call there waits for them forever) and each worker is meant to hold one core.
+MAX_COAL_THREADS = 4
+PARALLEL_FROM = 1024
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+_forked = [False]
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=lambda: _forked.__setitem__(0, True))
+
+
+def coal_threads(configurations: int) -> int:
+    """Coal's threads for a batched call over `configurations` configurations."""
+    if _forked[0] or configurations < PARALLEL_FROM:
+        return 1
+    return max(1, min(MAX_COAL_THREADS, _CORES))
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
@@ -238,9 +252,9 @@ class PandaCollisionChecker:
         q = np.asarray(q, dtype=np.float64).reshape(-1, self.panda.dof)
         out = ~np.isfinite(q).all(axis=1)
         if not out.all():
-            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry,
-                                                                             COAL_THREADS)
-            out[~out] = np.asarray(pin.computeCollisionsInParallel(COAL_THREADS, pool, np.asfortranarray(q[~out].T),
+            threads = coal_threads(int((~out).sum()))
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, threads)
+            out[~out] = np.asarray(pin.computeCollisionsInParallel(threads, pool, np.asfortranarray(q[~out].T),
                                                                    True, False),
                                    dtype=bool)
         return out
@@ -287,7 +301,7 @@ class PandaCollisionChecker:
         Every trajectory is checked in path order at its dense configurations and stops at the
         first one in collision (a non-finite configuration counts as one, unchecked). All
         trajectories go to Coal in one C++ call (Pinocchio's computeCollisionsInParallel on
-        COAL_THREADS threads, over a broadphase pool made for this call): a call per configuration
+        `coal_threads` threads, over a broadphase pool made for this call): a call per configuration
         from Python cost 1.6x as much. Only a trajectory that collides is checked again, at
         its first colliding configuration, for the pair. Safe to call from several threads on
         one checker: each call has its own pool and scratch."""
@@ -307,10 +321,10 @@ class PandaCollisionChecker:
         checked = ends - bounds[:-1]
         todo = [i for i in range(n) if ends[i] > bounds[i]]
         if todo:
-            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry,
-                                                                             COAL_THREADS)
+            threads = min(coal_threads(int(checked.sum())), len(todo))
+            pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, threads)
             batches = [np.asfortranarray(configs[bounds[i]:ends[i]].T) for i in todo]
-            verdicts = pin.computeCollisionsInParallel(COAL_THREADS, pool, batches, True)
+            verdicts = pin.computeCollisionsInParallel(threads, pool, batches, True)
             scratch = None
             for i, verdict in zip(todo, verdicts):
                 hits = np.flatnonzero(np.asarray(verdict, dtype=bool))

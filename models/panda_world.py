@@ -197,8 +197,8 @@ class PandaChecker:
 class PandaStateChecker:
     """OMPL's validity of one configuration: inside the joint limits and free, self and world
     (Coal through Pinocchio, stopping at the first colliding pair), the world objects grown by
-    `margin` (panda_collision.inflated): a path kept that far from them survives the finish's
-    fit and polish, where one that grazes an object between OMPL's checks does not. One per
+    `margin` (panda_collision.inflated): a path kept that far from them is more likely to
+    survive the finish's fit and polish than one that grazes an object between OMPL's checks. One per
     planning process."""
 
     def __init__(self, robot: Robot, obstacles: Sequence[Obstacle], margin: float = 0.0):

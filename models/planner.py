@@ -26,7 +26,7 @@ from .sampler import FlowSampler, sample_flow
 from .worlds import collision_checker, guidance_field, polish_field
 
 # A pose goal's batch is shared between the best this many IK solutions (ARCHITECTURE.md §7);
-# the fallback searches towards up to FALLBACK_GOALS of them at once (the nearest solution is not
+# the fallback searches towards up to FALLBACK_GOALS of them in turn (the nearest solution is not
 # always reachable: measured on held-out cage queries, a path existed to the third and not the first)
 IK_GOALS = 3
 FALLBACK_GOALS = 8
@@ -99,9 +99,13 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
 
 def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:
     """`solutions` and, after them, the new ones IK_RETRY_SEEDS more random seeds find (at least
-    0.05 rad from every one kept in some joint): the fallback's searches get more goals to try."""
+    0.05 rad from every one kept in some joint): the fallback's searches get more goals to try.
+    Only while the deadline leaves a second for the searches (~0.15-0.3 s of IK)."""
     from .panda_ik import solve_ik
 
+    remaining = request.deadline.remaining()
+    if remaining is not None and remaining < 1.0:
+        return solutions
     pose = request.goal_pose
     more = solve_ik(pose.position, pose.orientation, seeds=request.start[None],
                     rng=np.random.default_rng((request.seed, 2)), random_seeds=IK_RETRY_SEEDS, checker=checker.exact,
@@ -131,7 +135,8 @@ def _late(request: ResolvedRequest) -> bool:
 def plan_resolved(request: ResolvedRequest, sampler: FlowSampler = sample_flow) -> PlanResult:
     """Run the pipeline on a resolved request (models.resolve); nothing is validated again.
     The request's deadline (models.budget) stops the work between steps of every stage: past
-    it, or cancelled, the answer is TIMED_OUT with what was spent. `sampler` is sample_flow, or
+    it, the answer holds the valid trajectories verified by then (TIMED_OUT, with what was
+    spent, when there is none); cancelled, it is TIMED_OUT. `sampler` is sample_flow, or
     a service's batcher that merges concurrent requests' calls (the same samples)."""
     started = time.perf_counter()
     if _late(request):  # it waited in a queue past its deadline (or was cancelled there)
@@ -167,6 +172,8 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
     # the deadline the work stops, and what was verified by then is the answer (TIMED_OUT if nothing)
     for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
         if batches and _late(request):
+            if request.deadline.cancelled:  # a cancelled plan answers TIMED_OUT, whatever it found
+                raise PlanInterrupted(True)
             break
         try:
             t_sampling = time.perf_counter()
@@ -188,16 +195,18 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
     if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid and not _late(request):
         # too few from the field: sampling-based paths through the same finish (models.fallback),
         # towards any of the goals (a pose goal's IK solutions, more of them when it has few)
-        t_fallback = time.perf_counter()
         if request.goal_pose is not None and len(solutions) < FALLBACK_GOALS:
+            t_ik = time.perf_counter()
             solutions = more_ik_goals(request, checker, solutions)
+            stages = replace(stages, ik=stages.ik + (time.perf_counter() - t_ik) * 1e3)
+        t_fallback = time.perf_counter()
         first = replace(request, goal=goals[0])
         outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid,
                                goals=solutions[:FALLBACK_GOALS])
         verified = Verified.merged((verified, *outcome.verified))
         num_valid = sum(t.valid for t in verified.trajectories)
         stages = replace(stages, fallback=(time.perf_counter() - t_fallback) * 1e3)
-    if _late(request) and not num_valid:
+    if request.deadline.cancelled or (_late(request) and not num_valid):
         return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
     returned, best = select_returned(verified, request.return_mode)
     timing = replace(stages, total=(time.perf_counter() - started) * 1e3)

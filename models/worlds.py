@@ -61,7 +61,7 @@ def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | to
 
 def state_checker(robot: Robot, obstacles: Sequence[Obstacle], margin: float):
     """OMPL's state validity: within the limits and clear (point robots: by `margin` beyond the
-    radius, analytic; the Panda: free by Coal's verdict, no margin)."""
+    radius, analytic; the Panda: free by Coal's verdict of the world objects grown by `margin`)."""
     if robot.is_point:
         from .baselines.ompl_rrt import StateChecker
         return StateChecker(robot, obstacles, margin)

@@ -3,6 +3,7 @@ several goals (a pose goal's IK solutions), world objects grown by a margin for 
 search, the polyline finished as it is, and the deadline keeping what was verified."""
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 
 import coal
@@ -20,8 +21,8 @@ from flowmp.models.panda import READY
 from flowmp.models.panda_collision import WorldBox, WorldCylinder, WorldSphere, inflated
 from flowmp.models.panda_ik import hand_pose
 from flowmp.models.panda_world import PandaStateChecker
-from flowmp.models.planner import finish_inputs
-from flowmp.models.requests import PlanRequest, ReturnMode, Source
+from flowmp.models.planner import finish_inputs, plan_resolved
+from flowmp.models.requests import PlanRequest, PlanStatus, ReturnMode, Source
 from flowmp.models.resolve import resolve_request
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, Sphere
@@ -157,3 +158,48 @@ def test_past_the_deadline_the_fallback_keeps_what_it_verified(tiny, monkeypatch
     assert len(calls) == 2  # the exact path; the first polish saw the deadline and stopped
     assert len(outcome.verified) == 1 and len(outcome.paths) == 2
     assert any(t.valid for t in outcome.verified[0].trajectories)
+
+
+def _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, deadline, passes):
+    """Plan with the fallback forced (min_valid above the batch); `passes()` runs right after the
+    fallback's first finish (its exact polyline)."""
+    real_finish = fallback_module.finish
+
+    def finish_then_pass(channels, finishing):
+        out = real_finish(channels, finishing)
+        passes()
+        return out
+
+    monkeypatch.setattr(fallback_module, "finish", finish_then_pass)
+    request = replace(_request(tiny, deadline), min_valid=100)
+    return plan_resolved(request)
+
+
+def test_past_the_deadline_the_answer_holds_what_was_verified(tiny, monkeypatch):
+    deadline = _ExpiresOnDemand()
+    result = _plan_with_the_deadline_after_the_first_fallback_finish(
+        tiny, monkeypatch, deadline, lambda: deadline.passed.__setitem__(0, True))
+    assert result.status is PlanStatus.SUCCESS and result.num_valid > 0
+    assert any(t.valid and t.source is Source.FALLBACK for t in result.trajectories)
+
+
+def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch):
+    cancel = threading.Event()
+    result = _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, Deadline(None, cancel),
+                                                                     cancel.set)
+    assert cancel.is_set() and result.status is PlanStatus.TIMED_OUT and not result.trajectories
+
+
+def test_paths_to_different_goals_are_finished_each_towards_its_own(tiny):
+    other = np.array([0.7, -0.6])
+    closed = replace(_request(tiny), obstacles=POCKET)
+    inputs = finish_inputs(closed, CollisionChecker(ROBOT, POCKET))
+    settings = FallbackSettings(rounds=1, time_limit_s=1.0)
+    outcome = run_fallback(closed, inputs, needed=2, settings=settings, goals=np.stack([OUTSIDE, other]))
+    ends = sorted(tuple(p[-1]) for p in outcome.paths)
+    assert ends == sorted([tuple(OUTSIDE), tuple(other)])
+    assert len(outcome.verified) == 2 * (1 + len(settings.polish_margins))  # per goal: exact + polishes
+    for batch in outcome.verified:
+        (end,) = {tuple(np.round(t.q[-1], 9)) for t in batch.trajectories}  # one goal per batch
+        assert end in {tuple(OUTSIDE), tuple(other)}
+    assert sum(t.valid for batch in outcome.verified for t in batch.trajectories) >= 2

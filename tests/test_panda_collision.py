@@ -253,3 +253,23 @@ def test_check_agrees_with_every_pair_checked_at_every_dense_configuration():
     assert 0 < np.isnan(expected).sum() < len(q), "some trajectories collide, some do not"
     np.testing.assert_array_equal(checker.configurations_in_collision(configs),
                                   [pin.computeCollisions(panda.model, data, geometry, gdata, c, True) for c in configs])
+
+
+def test_a_forked_child_checks_a_batch_after_the_parent_checked_one_in_parallel():
+    """OpenMP's threads do not survive a fork: a child's batched check runs on one thread
+    (panda_collision.coal_threads), where a parallel one would wait for them forever."""
+    import os
+    import signal
+
+    from flowmp.models.panda_collision import PARALLEL_FROM, coal_threads
+
+    checker = PandaCollisionChecker(())
+    batch = np.tile(np.asarray(READY), (PARALLEL_FROM, 1))
+    assert not checker.configurations_in_collision(batch).any()
+    pid = os.fork()
+    if pid == 0:  # the child: done within 20 s, or the alarm ends it with a failing status
+        signal.alarm(20)
+        ok = coal_threads(PARALLEL_FROM) == 1 and not checker.configurations_in_collision(batch).any()
+        os._exit(0 if ok else 3)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0

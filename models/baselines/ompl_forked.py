@@ -52,9 +52,11 @@ def array_from_bytes(data: bytes) -> np.ndarray:
 
 
 def plan_rrt_isolated(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float, seed: int,
-                      resolution: float | None = None) -> np.ndarray | None:
-    """plan_rrt_connect in a forked child, seeded with `seed` for this call alone."""
-    return plan_rrt_isolated_many(robot, obstacles, start, goal, time_limit, (seed,), resolution)[0]
+                      resolution: float | None = None, margin: float | None = None) -> np.ndarray | None:
+    """plan_rrt_connect in a forked child, seeded with `seed` for this call alone (`margin`:
+    default ompl_rrt.DEFAULT_MARGIN)."""
+    return plan_rrt_isolated_many(robot, obstacles, start, goal, time_limit, (seed,), resolution,
+                                  margins=None if margin is None else [margin])[0]
 
 
 def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float,

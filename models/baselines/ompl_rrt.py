@@ -10,7 +10,7 @@ by OMPL's discrete motion validator at a resolution of `resolution` x the space'
 (0.002 x 2.83 = 5.7 mm in the 2-D unit square: maze walls are 50 mm thick, 70 mm with the
 robot's radius and the margin). The Panda plans in joint space (RealVectorStateSpace(7) within
 its joint limits) with `models.panda_world.PandaStateChecker` (Coal's verdict on one
-configuration, self-collision included, no margin), chosen by `models.worlds.state_checker`;
+configuration, self-collision included, the world objects grown by the margin), chosen by `models.worlds.state_checker`;
 its motions are checked every 0.002 x 13.0 rad = 0.026 rad, so a path may still touch between
 checks: the finish's polish and Coal's sub-stepped verdict decide (the fallback, ARCHITECTURE.md §5).
 
@@ -135,7 +135,8 @@ def plan_rrt_connect(robot: Robot, scene_obstacles: Scene | Sequence[Obstacle], 
     """RRT-Connect from `start` to `goal` among the obstacles (a Scene or a sequence of
     Sphere/Box); returns the path's waypoints (K, d) (float64, first = start, last = goal),
     or None when no exact solution was found within `time_limit` seconds, or when start or
-    goal is invalid. `goal` may also be several configurations (G, d), e.g. a pose goal's IK
+    goal is invalid (the arm: a margin that leaves start or every goal invalid is dropped and the
+    run plans in Coal's own world). `goal` may also be several configurations (G, d), e.g. a pose goal's IK
     solutions: OMPL's GoalStates, whose tree grows from each valid one; the path then ends
     at whichever it reached (None when none is valid).
 

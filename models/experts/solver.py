@@ -281,7 +281,9 @@ def solve_context(robot: Robot, obstacles: Sequence[Obstacle] | None, index: int
         phases = (1.0 - cfg.seed_profile) * s_via + cfg.seed_profile * _phase_profile(s_via)
         means = []
         for k, rrt_seed in enumerate(rrt_ss.generate_state(cfg.rrt_seeds)):
-            path = plan_rrt_isolated(robot, obstacles, start, goal, cfg.rrt_time, int(rrt_seed), cfg.rrt_resolution)
+            # the arm's seeds in Coal's own world (no margin): the exact filter below judges them
+            path = plan_rrt_isolated(robot, obstacles, start, goal, cfg.rrt_time, int(rrt_seed), cfg.rrt_resolution,
+                                     margin=None if robot.is_point else 0.0)
             if path is not None:
                 means.append(resample_path(path, cfg.n_via, fractions=phases))
         candidates = _cmaes(problem, means, cfg.rrt_sigma0, cma_seeds[cfg.restarts:], cfg) if means else []
