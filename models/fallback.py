@@ -50,7 +50,10 @@ class FallbackSettings:
     through keeps 1 mm)."""
 
     paths_per_round: int = 2
-    margins: tuple[float, ...] = (0.005, 0.0)
+    # measured on held-out maze2d + extra queries the field left (23 of 100): margins (0.005, 0)
+    # and polish goals (2 cm, 5 mm) answered 18; (0.002, 0) and (2 cm, 5 mm, 1 mm) 22, the gaps
+    # the extra obstacles leave being 1-3 mm wider than the robot (maze2d alone: 11 of 11 both)
+    margins: tuple[float, ...] = (0.002, 0.0)
     rounds: int = 2
     time_limit_s: float = 1.0
     # None: wait for every run of a round, so a seeded answer does not depend on which child
@@ -59,9 +62,9 @@ class FallbackSettings:
     path_horizon: int = 128
     path_control_points: int = 64
     # each path is polished once per clearance goal (ARCHITECTURE.md §5, step 1): the field's 2 cm
-    # keeps paths off the walls, 5 mm lets a path settle in a gap only just wider than the robot
+    # keeps paths off the walls, 5 mm and 1 mm let a path settle in a gap only just wider than the robot
     # (measured: 9 of the 12 maze2d + extra queries the default left unanswered, against 3)
-    polish_margins: tuple[float, ...] = (0.02, 0.005)
+    polish_margins: tuple[float, ...] = (0.02, 0.005, 0.001)
     # each path is also finished as the polyline itself, first: at rest at each vertex, fitted
     # tightly (256 phases, 128 control points: within 3 mrad), neither polished, smoothed nor
     # retimed; cheap to compute, a slow motion (the ranking prefers a polished one), but as free as the path (measured: a held-out cage +
@@ -89,7 +92,8 @@ class FallbackSettings:
         spheres per configuration costs 0.3-0.8 s)."""
         if robot.is_point:
             return FallbackSettings()
-        return FallbackSettings(margins=(0.0, 0.01), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0)
+        return FallbackSettings(margins=(0.0, 0.01), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0,
+                                polish_margins=(0.02, 0.005))
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
