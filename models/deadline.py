@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 class PlanInterrupted(Exception):
     """Raised by `Deadline.check` inside a stage: the deadline passed, or the caller cancelled
-    the plan. Nothing of the interrupted stage's work is kept; the planner answers with what
+    the plan. Nothing of the interrupted step's work is kept; the planner answers with what
     earlier stages verified (a cancelled plan, or one with nothing valid: TIMED_OUT)."""
 
     def __init__(self, cancelled: bool):

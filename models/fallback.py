@@ -19,6 +19,7 @@ seed, so a seeded request gives the same answer whatever ran before it in the pr
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -79,7 +80,7 @@ class FallbackSettings:
     # OMPL's shortcutting per path, until it converges (0): a wall-clock bound would make a seeded
     # path depend on the machine's load; the deadline still holds, children are killed at it
     simplify_time_s: float = 0.0
-    finish_reserve_s: float = 0.1  # kept for the finish of the paths (measured: 15-70 ms)
+    finish_reserve_s: float = 0.15  # kept for the finish of the paths (measured: 15-70 ms with two polishes; now three and the exact path)
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
     @staticmethod
@@ -199,8 +200,9 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         # pose goal's IK solutions at once stayed with the first (OMPL adds goal roots slowly) and
         # failed where a run to the third solution took 0.3 s (held-out cage queries)
         towards = [goals[j % len(goals)] for j in runs]
-        paired = len(goals) % len(settings.margins) == 0  # then each pass over the goals flips the order
-        margins = [settings.margins[(j + (j // len(goals) if paired else 0)) % len(settings.margins)] for j in runs]
+        # each pass over the goals shifts the margins by one where G would pair each goal with some only
+        shift = math.gcd(len(goals), len(settings.margins)) > 1
+        margins = [settings.margins[(j + (j // len(goals) if shift else 0)) % len(settings.margins)] for j in runs]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
                                                   seeds, margins=margins, settle_s=settings.settle_s, goals=towards,
                                                   deadline_monotonic=deadline,

@@ -45,19 +45,32 @@ CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked
 # or more (25 trajectories x 64 waypoints are ~23,000 with their sub-steps: 215 ms on one core of
 # the 2-core dev CPU, 105 ms on two); one in a forked child, where the parent's OpenMP threads are
 # gone (a parallel call there waits for them forever) and each worker is meant to hold one core.
+# A setting (the service's FLOWMP_COAL_THREADS, set_coal_threads) or OMP_NUM_THREADS replaces the
+# default: Pinocchio sets OpenMP's thread count itself, so the environment alone would not hold.
 MAX_COAL_THREADS = 4
 PARALLEL_FROM = 1024
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 _forked = [False]
+_setting: list[int | None] = [None]
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=lambda: _forked.__setitem__(0, True))
+
+
+def set_coal_threads(threads: int | None) -> None:
+    """Coal's threads for a large batched check in this process (None: the default)."""
+    if threads is not None and threads < 1:
+        raise ValueError(f"Coal threads must be >= 1, got {threads}")
+    _setting[0] = threads
 
 
 def coal_threads(configurations: int) -> int:
     """Coal's threads for a batched call over `configurations` configurations."""
     if _forked[0] or configurations < PARALLEL_FROM:
         return 1
-    return max(1, min(MAX_COAL_THREADS, _CORES))
+    if _setting[0] is not None:
+        return _setting[0]
+    omp = os.environ.get("OMP_NUM_THREADS", "")
+    return max(1, int(omp) if omp.isdigit() and int(omp) > 0 else min(MAX_COAL_THREADS, _CORES))
 IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 

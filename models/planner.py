@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from .budget import PlanInterrupted
-from .fallback import run_fallback
+from .fallback import FallbackSettings, run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
 from .polish import PolishConfig
@@ -100,11 +100,12 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
 def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:
     """`solutions` and, after them, the new ones IK_RETRY_SEEDS more random seeds find (at least
     0.05 rad from every one kept in some joint): the fallback's searches get more goals to try.
-    Only while the deadline leaves a second for the searches (~0.15-0.3 s of IK)."""
+    Only while the deadline leaves the fallback's finish reserve and a second of search beyond
+    this IK (~0.15-0.3 s)."""
     from .panda_ik import solve_ik
 
     remaining = request.deadline.remaining()
-    if remaining is not None and remaining < 1.0:
+    if remaining is not None and remaining < FallbackSettings.for_robot(request.robot).finish_reserve_s + 1.3:
         return solutions
     pose = request.goal_pose
     more = solve_ik(pose.position, pose.orientation, seeds=request.start[None],

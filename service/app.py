@@ -68,6 +68,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.resolved_torch_threads())
+        from flowmp.models.panda_collision import set_coal_threads  # Pinocchio and Coal: as the models import them
+
+        set_coal_threads(settings.coal_threads)
         state.loop = asyncio.get_running_loop()
         state.runner = PlanRunner(settings.max_concurrency, settings.max_batch, settings.batch_wait_ms, state.metrics)
         state.runner.start()

@@ -36,6 +36,8 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(1_000_000, ge=1, description="larger request bodies get 413")
     max_concurrency: int = Field(2, ge=1, le=64, description="planner worker threads")
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads; None: cores / max_concurrency")
+    coal_threads: int | None = Field(None, ge=1, description="Coal's threads for one plan's large collision check (the "
+                                                           "arm); None: OMP_NUM_THREADS, else the cores (at most 4)")
     warmup: bool = Field(True, description="run one tiny plan per model at start-up, before /plan opens")
     log_level: str = Field("info", pattern=r"^(critical|error|warning|info|debug|trace)$",
                            description="uvicorn's log level")

@@ -160,14 +160,16 @@ def test_past_the_deadline_the_fallback_keeps_what_it_verified(tiny, monkeypatch
     assert any(t.valid for t in outcome.verified[0].trajectories)
 
 
-def _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, deadline, passes):
+def _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, deadline, passes, after: int = 1):
     """Plan with the fallback forced (min_valid above the batch); `passes()` runs right after the
-    fallback's first finish (its exact polyline)."""
-    real_finish = fallback_module.finish
+    fallback's `after`-th finish (the first: its exact polyline)."""
+    real_finish, calls = fallback_module.finish, []
 
     def finish_then_pass(channels, finishing):
         out = real_finish(channels, finishing)
-        passes()
+        calls.append(1)
+        if len(calls) == after:
+            passes()
         return out
 
     monkeypatch.setattr(fallback_module, "finish", finish_then_pass)
@@ -183,11 +185,36 @@ def test_past_the_deadline_the_answer_holds_what_was_verified(tiny, monkeypatch)
     assert any(t.valid and t.source is Source.FALLBACK for t in result.trajectories)
 
 
-def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch):
+@pytest.mark.parametrize("after", [1, 1 + len(FallbackSettings().polish_margins)])
+def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch, after):
+    """Cancelled during the round's finishes, or after its last one (no finish left to see it:
+    the next round sees it, and the planner answers TIMED_OUT though trajectories were valid)."""
     cancel = threading.Event()
     result = _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, Deadline(None, cancel),
-                                                                     cancel.set)
+                                                                     cancel.set, after)
     assert cancel.is_set() and result.status is PlanStatus.TIMED_OUT and not result.trajectories
+
+
+@pytest.mark.parametrize("goals, arm", [(1, False), (2, False), (3, False), (2, True), (8, True)])
+def test_over_the_rounds_every_goal_is_searched_with_every_margin(tiny, monkeypatch, goals, arm):
+    """The runs' (seed, margin, goal), recorded without planning: a point robot's single goal keeps
+    the seeds request.seed + 7919 j and the margins in turn; several goals each see both margins."""
+    asked = []
+    monkeypatch.setattr(fallback_module, "plan_rrt_isolated_many",
+                        lambda robot, obstacles, start, goal, time_limit, seeds, margins, goals, **k:
+                        asked.extend(zip(seeds, margins, [tuple(g) for g in goals])) or [None] * len(seeds))
+    request = _request(tiny)
+    settings = replace(FallbackSettings.for_robot(get_robot("panda")) if arm else FallbackSettings(), rounds=8,
+                       time_limit_s=0.1)
+    targets = np.array([[0.1 * i, -0.5] for i in range(goals)])
+    run_fallback(request, finish_inputs(request, CollisionChecker(ROBOT, request.obstacles)), needed=1,
+                 settings=settings, goals=targets)
+    assert len(asked) == 2 * settings.rounds
+    if goals == 1:
+        assert [s for s, _, _ in asked] == [(request.seed + 7919 * j) % (2**31 - 1) for j in range(len(asked))]
+        assert [m for _, m, _ in asked] == [settings.margins[j % 2] for j in range(len(asked))]
+    for target in targets:
+        assert {m for _, m, g in asked if g == tuple(target)} == set(settings.margins)
 
 
 def test_paths_to_different_goals_are_finished_each_towards_its_own(tiny):

@@ -3,6 +3,7 @@ SRDF pairs, world objects through a broadphase manager, sub-steps from a sound m
 and world objects held to Coal's own distance (ARCHITECTURE.md §6)."""
 from __future__ import annotations
 
+import os
 import threading
 
 import coal
@@ -255,21 +256,57 @@ def test_check_agrees_with_every_pair_checked_at_every_dense_configuration():
                                   [pin.computeCollisions(panda.model, data, geometry, gdata, c, True) for c in configs])
 
 
-def test_a_forked_child_checks_a_batch_after_the_parent_checked_one_in_parallel():
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # Python 3.12+: a fork with OpenMP's threads alive
+def test_a_forked_child_checks_a_batch_after_the_parent_checked_one_in_parallel(monkeypatch):
     """OpenMP's threads do not survive a fork: a child's batched check runs on one thread
     (panda_collision.coal_threads), where a parallel one would wait for them forever."""
-    import os
     import signal
+    import time
 
-    from flowmp.models.panda_collision import PARALLEL_FROM, coal_threads
+    from flowmp.models import panda_collision
 
+    monkeypatch.setattr(panda_collision, "_CORES", 2)  # a parallel check in the parent, whatever the machine
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert panda_collision.coal_threads(panda_collision.PARALLEL_FROM) == 2
     checker = PandaCollisionChecker(())
-    batch = np.tile(np.asarray(READY), (PARALLEL_FROM, 1))
+    batch = np.tile(np.asarray(READY), (panda_collision.PARALLEL_FROM, 1))
     assert not checker.configurations_in_collision(batch).any()
     pid = os.fork()
-    if pid == 0:  # the child: done within 20 s, or the alarm ends it with a failing status
-        signal.alarm(20)
-        ok = coal_threads(PARALLEL_FROM) == 1 and not checker.configurations_in_collision(batch).any()
-        os._exit(0 if ok else 3)
-    _, status = os.waitpid(pid, 0)
-    assert os.waitstatus_to_exitcode(status) == 0
+    if pid == 0:  # the child never returns into pytest: it exits, or the alarm's default action ends it
+        code = 3
+        try:
+            signal.signal(signal.SIGALRM, signal.SIG_DFL)
+            signal.alarm(20)
+            ok = (panda_collision.coal_threads(panda_collision.PARALLEL_FROM) == 1
+                  and not checker.configurations_in_collision(batch).any())
+            code = 0 if ok else 3
+        finally:
+            os._exit(code)
+    waited_until = time.monotonic() + 30
+    while (reaped := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < waited_until:
+        time.sleep(0.05)
+    if reaped[0] == 0:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's batched check did not finish")
+    assert os.waitstatus_to_exitcode(reaped[1]) == 0
+
+
+def test_a_setting_or_omp_num_threads_sets_coals_threads(monkeypatch):
+    from flowmp.models import panda_collision
+
+    monkeypatch.setattr(panda_collision, "_CORES", 8)
+    big = panda_collision.PARALLEL_FROM
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert panda_collision.coal_threads(big) == panda_collision.MAX_COAL_THREADS
+    assert panda_collision.coal_threads(big - 1) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert panda_collision.coal_threads(big) == 3
+    try:
+        panda_collision.set_coal_threads(2)
+        assert panda_collision.coal_threads(big) == 2
+    finally:
+        panda_collision.set_coal_threads(None)
+    with pytest.raises(ValueError):
+        panda_collision.set_coal_threads(0)

@@ -21,6 +21,7 @@ SAMPLES = {
     "max_body_bytes": ("2048", 2048, None),
     "max_concurrency": ("3", 3, "5"),
     "torch_threads": ("4", 4, None),
+    "coal_threads": ("2", 2, None),
     "warmup": ("false", False, None),
     "log_level": ("warning", "warning", "debug"),
     "max_sampling_cost": ("1000", 1000, None),
