@@ -35,7 +35,7 @@ VARIANTS = {
     "paths, 64 waypoints / 32 control points, polish 2 cm":
         replace(DEFAULT, path_horizon=64, path_control_points=32, polish_margins=(0.02,)),
     "paths, 128 / 64, polish 2 cm": replace(DEFAULT, polish_margins=(0.02,)),
-    "paths, 128 / 64, polish 2 cm and 5 mm (default)": DEFAULT,
+    "paths, 128 / 64, polish 2 cm, 5 mm and 1 mm, and the exact polyline (default)": DEFAULT,
     "default + 3 field redraws per path (t0 0.6)": replace(DEFAULT, refine_copies=3),
 }
 
