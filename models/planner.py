@@ -137,18 +137,21 @@ def plan_resolved(request: ResolvedRequest, sampler: FlowSampler = sample_flow) 
     """Run the pipeline on a resolved request (models.resolve); nothing is validated again.
     The request's deadline (models.budget) stops the work between steps of every stage: past
     it, the answer holds the valid trajectories verified by then (TIMED_OUT, with what was
-    spent, when there is none); cancelled, it is TIMED_OUT. `sampler` is sample_flow, or
+    spent, when there is none); cancelled, it is TIMED_OUT. A TIMED_OUT answer's timings are those
+    of the stages completed before the interruption. `sampler` is sample_flow, or
     a service's batcher that merges concurrent requests' calls (the same samples)."""
     started = time.perf_counter()
     if _late(request):  # it waited in a queue past its deadline (or was cancelled there)
         return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
+    spent = [StageTimings()]  # what the stages cost so far: a TIMED_OUT answer reports it
     try:
-        return _pipeline(request, started, sampler)
+        return _pipeline(request, started, sampler, spent)
     except PlanInterrupted:
-        return _empty_result(PlanStatus.TIMED_OUT, request.model, started)
+        return _empty_result(PlanStatus.TIMED_OUT, request.model, started, spent[0])
 
 
-def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) -> PlanResult:
+def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler,
+              spent: list[StageTimings]) -> PlanResult:
     model, robot, start = request.model, request.robot, request.start
     checker = collision_checker(robot, request.obstacles)
     status = endpoint_status(robot, checker, start, request.goal)
@@ -161,7 +164,7 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
         t_ik = time.perf_counter()
         solutions = ik_goals(request, checker)
         goals = solutions[:IK_GOALS]
-        stages = StageTimings(ik=(time.perf_counter() - t_ik) * 1e3)
+        stages = spent[0] = StageTimings(ik=(time.perf_counter() - t_ik) * 1e3)
         if not len(goals):
             return _empty_result(PlanStatus.NO_IK_SOLUTION, model, started, stages)
         if _late(request):
@@ -181,7 +184,7 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
             channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
                                robot.collision_radius, request.guidance, request.steps, request.solver,
                                generator, deadline=request.deadline).channels
-            stages = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
+            stages = spent[0] = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
             inputs = finish_inputs(replace(request, goal=goal), checker) if inputs is None else replace(inputs, goal=goal)
             request.deadline.check()
             verified, finished = finish(channels, inputs)
@@ -190,7 +193,7 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
                 raise
             break
         batches.append(verified)
-        stages = _added(stages, replace(finished, total=0.0))
+        stages = spent[0] = _added(stages, replace(finished, total=0.0))
     verified = batches[0] if len(batches) == 1 else Verified.merged(batches)
     num_valid = sum(t.valid for t in verified.trajectories)
     if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid and not _late(request):
@@ -199,11 +202,15 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler) ->
         if request.goal_pose is not None and len(solutions) < FALLBACK_GOALS:
             t_ik = time.perf_counter()
             solutions = more_ik_goals(request, checker, solutions)
-            stages = replace(stages, ik=stages.ik + (time.perf_counter() - t_ik) * 1e3)
+            stages = spent[0] = replace(stages, ik=stages.ik + (time.perf_counter() - t_ik) * 1e3)
         t_fallback = time.perf_counter()
         first = replace(request, goal=goals[0])
-        outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid,
-                               goals=solutions[:FALLBACK_GOALS])
+        try:
+            outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid,
+                                   goals=solutions[:FALLBACK_GOALS])
+        except PlanInterrupted:  # cancelled: the answer is TIMED_OUT, with the fallback's time in it
+            spent[0] = replace(stages, fallback=(time.perf_counter() - t_fallback) * 1e3)
+            raise
         verified = Verified.merged((verified, *outcome.verified))
         num_valid = sum(t.valid for t in verified.trajectories)
         stages = replace(stages, fallback=(time.perf_counter() - t_fallback) * 1e3)

@@ -193,6 +193,9 @@ def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch,
     result = _plan_with_the_deadline_after_the_first_fallback_finish(tiny, monkeypatch, Deadline(None, cancel),
                                                                      cancel.set, after)
     assert cancel.is_set() and result.status is PlanStatus.TIMED_OUT and not result.trajectories
+    # the answer still says what was spent: the field's sampling and finish, and the fallback
+    timing = result.timing_ms
+    assert timing.sampling > 0 and timing.polish > 0 and timing.fallback > 0 and timing.total >= timing.fallback
 
 
 @pytest.mark.parametrize("goals, arm", [(1, False), (2, False), (3, False), (2, True), (8, True)])
