@@ -229,9 +229,13 @@ def test_one_checker_is_shared_by_threads():
         assert r.pairs == expected.pairs
 
 
-def test_check_agrees_with_every_pair_checked_at_every_dense_configuration():
-    """The broadphase and the batched call miss nothing: the reference is Pinocchio's plain loop
-    over every collision pair, narrow phase each, at every dense configuration."""
+@pytest.mark.parametrize("threads", [1, 2])
+def test_check_agrees_with_every_pair_checked_at_every_dense_configuration(monkeypatch, threads):
+    """The broadphase and the batched call miss nothing, on one Coal thread or two: the reference
+    is Pinocchio's plain loop over every collision pair, narrow phase each, at every dense configuration."""
+    from flowmp.models import panda_collision
+
+    monkeypatch.setattr(panda_collision, "coal_threads", lambda configurations: threads)
     panda = panda_model()
     rng = np.random.default_rng(2)
     objects = [WorldSphere(tuple(rng.uniform([-0.6, -0.6, 0.1], [0.6, 0.6, 0.9])), 0.08) for _ in range(3)]
