@@ -80,7 +80,7 @@ class FallbackSettings:
     # OMPL's shortcutting per path, until it converges (0): a wall-clock bound would make a seeded
     # path depend on the machine's load; the deadline still holds, children are killed at it
     simplify_time_s: float = 0.0
-    finish_reserve_s: float = 0.15  # kept for the finish of the paths (measured: 15-70 ms with two polishes; now three and the exact path)
+    finish_reserve_s: float = 0.15  # kept for the finish of the paths (15-70 ms measured with two polishes; an estimate for three and the exact path)
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
     @staticmethod

@@ -24,6 +24,7 @@ every point carried by joint i, in every configuration (`joint_reach`).
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -61,6 +62,19 @@ def set_coal_threads(threads: int | None) -> None:
     if threads is not None and threads < 1:
         raise ValueError(f"Coal threads must be >= 1, got {threads}")
     _setting[0] = threads
+
+
+@contextmanager
+def _torch_threads_kept():
+    """Pinocchio's parallel call sets OpenMP's thread count for the calling thread and leaves it
+    there, and torch's intra-op threads read the same count: put torch's back afterwards."""
+    import torch
+
+    previous = torch.get_num_threads()
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def coal_threads(configurations: int) -> int:
@@ -267,9 +281,9 @@ class PandaCollisionChecker:
         if not out.all():
             threads = coal_threads(int((~out).sum()))
             pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, threads)
-            out[~out] = np.asarray(pin.computeCollisionsInParallel(threads, pool, np.asfortranarray(q[~out].T),
-                                                                   True, False),
-                                   dtype=bool)
+            with _torch_threads_kept():
+                verdict = pin.computeCollisionsInParallel(threads, pool, np.asfortranarray(q[~out].T), True, False)
+            out[~out] = np.asarray(verdict, dtype=bool)
         return out
 
     def colliding_pair(self, q) -> tuple[str, str] | None:
@@ -337,7 +351,8 @@ class PandaCollisionChecker:
             threads = min(coal_threads(int(checked.sum())), len(todo))
             pool = pin.BroadPhaseManagerPool_DynamicAABBTreeCollisionManager(self.panda.model, self._geometry, threads)
             batches = [np.asfortranarray(configs[bounds[i]:ends[i]].T) for i in todo]
-            verdicts = pin.computeCollisionsInParallel(threads, pool, batches, True)
+            with _torch_threads_kept():
+                verdicts = pin.computeCollisionsInParallel(threads, pool, batches, True)
             scratch = None
             for i, verdict in zip(todo, verdicts):
                 hits = np.flatnonzero(np.asarray(verdict, dtype=bool))

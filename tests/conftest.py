@@ -149,7 +149,7 @@ def tiny_settings(directory: Path, **overrides) -> Settings:
     # one torch thread per planner worker: on a small shared machine more threads than free
     # cores slow the tiny network's convolutions down by an order of magnitude
     return Settings(**{"checkpoint_dir": directory, "device": "cpu", "max_concurrency": 2, "torch_threads": 1,
-                       **overrides})
+                       "coal_threads": None, **overrides})
 
 
 @pytest.fixture(scope="module")
@@ -171,5 +171,5 @@ def shipped_cards() -> list[Path]:
 def shipped_server() -> RunningServer:
     if not shipped_cards():
         pytest.skip(f"no checkpoint card shipped in {shipped_checkpoint_dir()}")
-    with run_server(Settings(checkpoint_dir=None, device="cpu", torch_threads=1)) as running:
+    with run_server(Settings(checkpoint_dir=None, device="cpu", torch_threads=1, coal_threads=None)) as running:
         yield running

@@ -271,6 +271,7 @@ def test_a_forked_child_checks_a_batch_after_the_parent_checked_one_in_parallel(
     from flowmp.models import panda_collision
 
     monkeypatch.setattr(panda_collision, "_CORES", 2)  # a parallel check in the parent, whatever the machine
+    monkeypatch.setattr(panda_collision, "_setting", [None])
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert panda_collision.coal_threads(panda_collision.PARALLEL_FROM) == 2
     checker = PandaCollisionChecker(())
@@ -297,9 +298,29 @@ def test_a_forked_child_checks_a_batch_after_the_parent_checked_one_in_parallel(
     assert os.waitstatus_to_exitcode(reaped[1]) == 0
 
 
+def test_a_parallel_check_leaves_torchs_threads_as_they_were(monkeypatch):
+    """Pinocchio sets OpenMP's thread count for its calling thread; torch reads the same count."""
+    import torch
+
+    from flowmp.models import panda_collision
+
+    monkeypatch.setattr(panda_collision, "_setting", [3])
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        checker = PandaCollisionChecker(())
+        batch = np.tile(np.asarray(READY), (panda_collision.PARALLEL_FROM, 1))
+        checker.configurations_in_collision(batch)
+        checker.check(batch.reshape(16, -1, 7))
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_setting_or_omp_num_threads_sets_coals_threads(monkeypatch):
     from flowmp.models import panda_collision
 
+    monkeypatch.setattr(panda_collision, "_setting", [None])  # whatever a served test set before
     monkeypatch.setattr(panda_collision, "_CORES", 8)
     big = panda_collision.PARALLEL_FROM
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
