@@ -38,9 +38,10 @@ from .panda_collision import PandaCollisionChecker, WorldObject, world_objects
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
-__all__ = ["IKResult", "solve_ik", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
+__all__ = ["IKResult", "solve_ik", "distinct", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
 
 HAND_FRAME = "panda_hand"
+DUPLICATE_WITHIN = 0.05  # rad: two solutions whose joints all differ by less are one
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,7 @@ def _checker(obstacles: Sequence[Obstacle | WorldObject], checker: PandaCollisio
     return PandaCollisionChecker(objects, panda=panda)
 
 
-def _dedup(candidates: np.ndarray, within: float) -> np.ndarray:
+def distinct(candidates: np.ndarray, within: float = DUPLICATE_WITHIN) -> np.ndarray:
     """Indices of candidates (in their order) kept when each one closer than `within` (max joint
     difference) to an earlier kept one is dropped."""
     kept: list[int] = []
@@ -134,7 +135,7 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
              obstacles: Sequence[Obstacle | WorldObject] = (), checker: PandaCollisionChecker | None = None,
              position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
              max_iterations: int = 100, damping: float = 0.05, max_step: float = 0.5,
-             duplicate_within: float = 0.05, reference=None, panda: PandaModel | None = None) -> IKResult:
+             duplicate_within: float = DUPLICATE_WITHIN, reference=None, panda: PandaModel | None = None) -> IKResult:
     """Collision-free configurations that put the hand at `position` (3,) with `orientation`
     [x, y, z, w], within `position_tolerance` (m) and `orientation_tolerance` (rad).
 
@@ -192,7 +193,7 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
         reference = given[0] if len(given) else np.array(READY)
     distances = np.linalg.norm(free - np.asarray(reference, dtype=np.float64).reshape(1, panda.dof), axis=1)
     order = np.argsort(distances, kind="stable")
-    keep = order[_dedup(free[order], duplicate_within)] if len(free) else np.zeros(0, dtype=np.int64)
+    keep = order[distinct(free[order], duplicate_within)] if len(free) else np.zeros(0, dtype=np.int64)
     solutions = free[keep]
     position_errors, orientation_errors = pose_errors(solutions, target_p, orientation, panda) if len(solutions) \
         else (np.zeros(0), np.zeros(0))

@@ -79,44 +79,39 @@ def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
                         deadline=request.deadline)
 
 
-def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
-    """A pose goal's configurations (K, 7), best first (nearest the start): models.panda_ik
-    seeded from the request's seed, the start a given seed (and the ranking's reference),
-    collision-free by the request's own checker; IK_RETRY_SEEDS more random seeds when the
-    first IK_SEEDS found none."""
+def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng) -> np.ndarray:
+    """models.panda_ik.solve_ik for the request's pose goal: the start a given seed (and the
+    ranking's reference), collision-free by the request's own checker; solutions best first."""
     from .panda_ik import solve_ik  # Pinocchio: only for a pose goal
 
     pose = request.goal_pose
-    solve = lambda count, rng: solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng,
-                                        random_seeds=count, checker=checker.exact,
-                                        position_tolerance=pose.position_tolerance,
-                                        orientation_tolerance=pose.orientation_tolerance).solutions
-    solutions = solve(IK_SEEDS, request.seed)
+    return solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng, random_seeds=random_seeds,
+                    checker=checker.exact, position_tolerance=pose.position_tolerance,
+                    orientation_tolerance=pose.orientation_tolerance).solutions
+
+
+def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
+    """A pose goal's configurations (K, 7), best first (nearest the start), IK seeded from the
+    request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none."""
+    solutions = _pose_ik(request, checker, IK_SEEDS, request.seed)
     if not len(solutions) and not _late(request):
-        solutions = solve(IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
+        solutions = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
     return solutions
 
 
 def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:
-    """`solutions` and, after them, the new ones IK_RETRY_SEEDS more random seeds find (at least
-    0.05 rad from every one kept in some joint): the fallback's searches get more goals to try.
-    Only while the deadline leaves the fallback's finish reserve and a second of search beyond
-    this IK (~0.15-0.3 s)."""
-    from .panda_ik import solve_ik
+    """`solutions` and, after them, the new ones IK_RETRY_SEEDS more random seeds find (the
+    distinct ones, panda_ik.distinct): the fallback's searches get more goals to try. Only while
+    the deadline leaves the fallback's finish reserve and a second of search beyond this IK
+    (~0.15-0.3 s)."""
+    from .panda_ik import distinct
 
     remaining = request.deadline.remaining()
     if remaining is not None and remaining < FallbackSettings.for_robot(request.robot).finish_reserve_s + 1.3:
         return solutions
-    pose = request.goal_pose
-    more = solve_ik(pose.position, pose.orientation, seeds=request.start[None],
-                    rng=np.random.default_rng((request.seed, 2)), random_seeds=IK_RETRY_SEEDS, checker=checker.exact,
-                    position_tolerance=pose.position_tolerance,
-                    orientation_tolerance=pose.orientation_tolerance).solutions
-    kept = list(solutions)
-    for candidate in more:
-        if not kept or np.abs(np.asarray(kept) - candidate).max(axis=1).min() >= 0.05:
-            kept.append(candidate)
-    return np.asarray(kept).reshape(-1, request.robot.dof)
+    more = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 2)))
+    candidates = np.concatenate([np.asarray(solutions).reshape(-1, request.robot.dof), more])
+    return candidates[distinct(candidates)] if len(candidates) else candidates
 
 
 def _shares(total: int, parts: int) -> list[int]:
