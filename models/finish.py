@@ -230,7 +230,7 @@ class FinishInputs:
     obstacles: ObstacleTensors | ClearanceField
     limits: DynamicLimits
     start: np.ndarray
-    goal: np.ndarray
+    goal: np.ndarray  # (d,), or (N, d): each trajectory's own (a pose goal's IK solutions)
     length: int
     polish: PolishConfig
     duration: float | None = None
@@ -291,7 +291,8 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
 
 def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.ndarray, slack: float = 1.0) -> torch.Tensor:
     """Replace control polygons that are non-finite or reach further than `slack` x the
-    workspace extent outside the limits by the straight start-goal line (same endpoints)."""
+    workspace extent outside the limits by the straight start-goal line (same endpoints;
+    goal (d,) or one per polygon (N, d))."""
     lower = torch.as_tensor(robot.lower, dtype=control.dtype)
     upper = torch.as_tensor(robot.upper, dtype=control.dtype)
     extent = upper - lower
@@ -299,11 +300,12 @@ def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.nd
                                                        (control > upper + slack * extent)).any(dim=(1, 2))
     if not bool(bad.any()):
         return control
-    n = control.shape[1]
-    s = torch.linspace(0.0, 1.0, n, dtype=control.dtype)[:, None]
-    line = torch.as_tensor(start, dtype=control.dtype) + s * torch.as_tensor(goal - start, dtype=control.dtype)
+    s = torch.linspace(0.0, 1.0, control.shape[1], dtype=control.dtype)[:, None]
+    begin = torch.as_tensor(start, dtype=control.dtype)
+    end = torch.as_tensor(goal, dtype=control.dtype).expand(control.shape[0], -1)  # a goal per row
+    line = begin + s * (end - begin)[:, None]                                     # (N, n, d)
     control = control.clone()
-    control[bad] = line
+    control[bad] = line[bad]
     return control
 
 

@@ -67,13 +67,14 @@ def model_info(model: LoadedModel) -> ModelInfo:
 ARM_DENSE = 48
 
 
-def finish_inputs(request: ResolvedRequest, checker) -> FinishInputs:
-    """The finish's inputs for a request: the same for the field's samples and the fallback's."""
+def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = None) -> FinishInputs:
+    """The finish's inputs for a request: the same for the field's samples and the fallback's.
+    `goal`: instead of the request's, (d,) or one per trajectory (N, d)."""
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
-                        request.start, request.goal, request.length,
+                        request.start, request.goal if goal is None else goal, request.length,
                         PolishConfig(iterations=request.polish_iterations, **dense), request.duration,
                         ranking=request.ranking, smooth=SmoothConfig(**dense), dt=request.dt,
                         deadline=request.deadline)
@@ -166,30 +167,20 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler,
             return _empty_result(PlanStatus.TIMED_OUT, model, started, stages)
 
     generator = torch.Generator().manual_seed(request.seed)
-    inputs, batches = None, []
-    # one share of the batch per goal; each goal is its share's endpoint (and the verifier's). Past
-    # the deadline the work stops, and what was verified by then is the answer (TIMED_OUT if nothing)
-    for goal, count in zip(goals, _shares(request.num_trajectories, len(goals))):
-        if batches and _late(request):
-            if request.deadline.cancelled:  # a cancelled plan answers TIMED_OUT, whatever it found
-                raise PlanInterrupted(True)
-            break
-        try:
-            t_sampling = time.perf_counter()
-            channels = sampler(model, start, goal, count, guidance_field(robot, request.obstacles, model.device),
-                               robot.collision_radius, request.guidance, request.steps, request.solver,
-                               generator, deadline=request.deadline).channels
-            stages = spent[0] = replace(stages, sampling=stages.sampling + (time.perf_counter() - t_sampling) * 1e3)
-            inputs = finish_inputs(replace(request, goal=goal), checker) if inputs is None else replace(inputs, goal=goal)
-            request.deadline.check()
-            verified, finished = finish(channels, inputs)
-        except PlanInterrupted as interrupted:
-            if interrupted.cancelled or not batches:
-                raise
-            break
-        batches.append(verified)
-        stages = spent[0] = _added(stages, replace(finished, total=0.0))
-    verified = batches[0] if len(batches) == 1 else Verified.merged(batches)
+    # the batch is shared between the goals (a pose goal's best IK solutions), each row ending at
+    # its own: one sampler call and one finish for all of them (a call per share cost the network
+    # evaluations and the finish's per-step overhead once per goal)
+    shares = _shares(request.num_trajectories, len(goals))
+    goal = goals[0] if len(shares) == 1 else np.repeat(goals[:len(shares)], shares, axis=0)
+    t_sampling = time.perf_counter()
+    channels = sampler(model, start, goal, request.num_trajectories,
+                       guidance_field(robot, request.obstacles, model.device), robot.collision_radius,
+                       request.guidance, request.steps, request.solver, generator, deadline=request.deadline).channels
+    stages = spent[0] = replace(stages, sampling=(time.perf_counter() - t_sampling) * 1e3)
+    inputs = finish_inputs(request, checker, goal)
+    request.deadline.check()
+    verified, finished = finish(channels, inputs)
+    stages = spent[0] = _added(stages, replace(finished, total=0.0))
     num_valid = sum(t.valid for t in verified.trajectories)
     if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid and not _late(request):
         # too few from the field: sampling-based paths through the same finish (models.fallback),

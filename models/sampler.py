@@ -90,7 +90,8 @@ def _checked(field: Field, deadline: Deadline) -> Field:
 
 @dataclass(frozen=True)
 class Condition:
-    """Normalised start and goal (d,) each, and the network's condition tensor (B, 2d)."""
+    """Normalised start (d,) and goal, (d,) or one per row (B, d), and the network's condition
+    tensor (B, 2d)."""
 
     start: torch.Tensor
     goal: torch.Tensor
@@ -98,7 +99,8 @@ class Condition:
 
     @property
     def tensor(self) -> torch.Tensor:
-        return torch.cat([self.start, self.goal]).expand(self.batch, -1)
+        goal = self.goal.expand(self.batch, -1)
+        return torch.cat([self.start.expand(self.batch, -1), goal], dim=1)
 
 
 def inpaint_endpoints(x0: torch.Tensor, condition: Condition, path: ProbabilityPath | None = None) -> Projection:
@@ -229,7 +231,7 @@ class FlowSampler(Protocol):
 @dataclass(frozen=True)
 class SamplingTask:
     """One caller's share of a (possibly merged) sampler call: `batch` trajectories from start
-    to goal (physical units), its own obstacles (on the model's device), guidance weights and
+    to goal (physical units; goal (d,), or (batch, d) for one per row), its own obstacles (on the model's device), guidance weights and
     noise generator. `refine`/`t_start`: see sample_flow. `deadline` is checked before every
     evaluation of the field; a merged call stops only once every task's deadline has passed
     (one task's does not stop the others; service.batching leaves out tasks already past theirs)."""
@@ -362,7 +364,8 @@ def sample_flow(model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: 
                 deadline: Deadline | None = None) -> FlowSample:
     """The one FlowMP sampling path (service, benchmark, paper tables, figures): `batch`
     trajectories from start to goal (physical units) through the posterior field, integrated
-    from noise with `solver` in `steps` steps. `obstacles` live on the model's device.
+    from noise with `solver` in `steps` steps. `obstacles` live on the model's device. `goal`
+    is (d,), or (batch, d): a goal per row (a pose goal's IK solutions share one call).
 
     `refine` (channels of `batch` trajectories, e.g. the fallback planner's paths) starts the
     flow at time `t_start` from the path's interpolant between fresh noise and those channels

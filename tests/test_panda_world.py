@@ -11,17 +11,21 @@ import torch
 from flowmp.models.baselines.ompl_rrt import StateChecker
 from flowmp.models.collision import CollisionChecker
 from flowmp.models.distance_grid import ClearanceField
-from flowmp.models.fallback import path_channels
+from flowmp.models.fallback import FallbackSettings, path_channels
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.finish import fit_for_horizon
 from flowmp.models.panda_collision import PandaCollisionChecker, world_objects
 from flowmp.models.panda_kinematics import panda_kinematics, sphere_centers, sphere_jacobian
-from flowmp.models.panda_world import PandaChecker, PandaClearance, PandaStateChecker
-from flowmp.models.planner import _shares, plan
+from flowmp.models.panda_world import POLISH_CAP, PandaChecker, PandaClearance, PandaStateChecker
+from flowmp.models.card import read_card
+from flowmp.models.registry import shipped_checkpoint_dir
+from flowmp.models.planner import IK_GOALS, _shares, plan, plan_resolved
 from flowmp.models.polish import PolishConfig, polish
-from flowmp.models.requests import GoalPose, PlanRequest, PlanStatus
+from flowmp.models.requests import GoalPose, GuidanceWeights, PlanRequest, PlanStatus
 from flowmp.models.resolve import PlanInputError, resolve_request
 from flowmp.models.robots import get_robot
+from flowmp.models.sampler import sample_flow
+from flowmp.models.smooth import SmoothConfig
 from flowmp.models.scenes import Box, ObstacleTensors, Sphere, signed_distance
 from flowmp.models.worlds import collision_checker, guidance_field, polish_field, state_checker
 
@@ -151,6 +155,37 @@ def test_polish_moves_the_arm_off_an_obstacle():
 
 def test_shares_split_the_batch_between_the_goals():
     assert _shares(25, 3) == [9, 8, 8] and _shares(2, 3) == [1, 1] and _shares(7, 1) == [7]
+
+
+def test_the_clearance_cap_is_above_every_margin_its_readers_use():
+    # beyond the cap every clearance reads as the cap: a reader whose margin reached it would
+    # see an obstacle's pull vanish before its hinge does
+    margins = [PolishConfig(iterations=1).margin, SmoothConfig().keep, GuidanceWeights(collision=0.0).margin,
+               *FallbackSettings.for_robot(PANDA).polish_margins,
+               *(read_card(p).recommended.guidance.margin for p in sorted(shipped_checkpoint_dir().glob("panda-*.json")))]
+    assert len(margins) >= 6 and max(margins) < POLISH_CAP
+
+
+def test_a_pose_goal_samples_and_finishes_its_goals_in_one_batch(models):
+    # the batch is shared between the best IK solutions: one sampler call with a goal per row,
+    # and every returned trajectory ends at one of them (the one its row was given)
+    calls = []
+
+    def counting(model, start, goal, batch, *args, **kwargs):
+        calls.append((np.asarray(goal).copy(), batch))
+        return sample_flow(model, start, goal, batch, *args, **kwargs)
+
+    request = resolve_request(PlanRequest(robot="panda", start=tuple(READY), goal_pose=GoalPose(
+        (0.45, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), 0.005, 0.02), obstacles=OBSTACLES, seed=3, num_trajectories=10,
+        fallback="never", return_mode="all"), models[1])
+    result = plan_resolved(request, sampler=counting)
+    assert len(calls) == 1
+    goal, batch = calls[0]
+    assert batch == 10 and goal.shape == (10, 7)
+    goals = np.unique(goal, axis=0)
+    assert 2 <= len(goals) <= IK_GOALS and result.num_sampled == 10
+    ends = np.array([t.q[-1] for t in result.trajectories])
+    assert np.abs(ends[:, None] - goals[None]).max(axis=2).min(axis=1).max() < 1e-6
 
 
 @pytest.fixture(scope="module")
