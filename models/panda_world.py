@@ -97,15 +97,13 @@ class PandaClearance:
             raise ValueError(f"expected configurations (..., {self.dof}), got {tuple(q.shape)}")
         return q.reshape(-1, self.dof).to(self.tensors.sphere_radii.dtype)
 
-    def _nearest(self, part: torch.Tensor, gradient: bool):
-        """For configurations (B, 7): clearance (B,) capped, the nearest sphere (B,) and the unit
-        direction away from its obstacle (B, 3), both meaningful where the clearance is below the cap;
-        and the joint poses."""
+    def _nearest(self, part: torch.Tensor):
+        """For configurations (B, 7): clearance (B,) capped and the nearest sphere (B,) (meaningful
+        where the clearance is below the cap); and the joint poses."""
         rotation, translation = joint_poses(part, self.kin)
         n = len(part)
         best = part.new_full((n,), self.cap)
         nearest = torch.zeros(n, dtype=torch.long)
-        direction = part.new_zeros((n, 3))
         for g in self.groups:
             r, t = rotation[:, g.joint], translation[:, g.joint]
             ball = (r @ g.centre) + t
@@ -113,43 +111,39 @@ class PandaClearance:
             if not len(rows):
                 continue
             centres = torch.einsum("nij,sj->nsi", r[rows], g.local) + t[rows, None]     # (n, S, 3)
-            if gradient:
-                sdf, normal = signed_distance_with_gradient(centres, self.tensors)
-            else:
-                sdf, normal = signed_distance(centres, self.tensors), None
-            clear, k = (sdf - g.radii).min(dim=1)
+            clear, k = (signed_distance(centres, self.tensors) - g.radii).min(dim=1)
             closer = clear < best[rows]
             rows, k = rows[closer], k[closer]
             best[rows] = clear[closer]
             nearest[rows] = g.index[k]
-            if normal is not None:
-                direction[rows] = normal[closer, k]
-        return best, nearest, direction, (rotation, translation)
+        return best, nearest, (rotation, translation)
 
     def distance(self, q: torch.Tensor) -> torch.Tensor:
         """Sphere clearance (...) of configurations (..., 7), in q's dtype, at most `cap`."""
         flat = self._flat(q)
         if not len(flat) or not self.count:
             return torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype)
-        out = torch.cat([self._nearest(part, gradient=False)[0] for part in flat.split(_chunk(len(self.kin.radii), self.count))])
+        out = torch.cat([self._nearest(part)[0] for part in flat.split(_chunk(len(self.kin.radii), self.count))])
         return out.reshape(q.shape[:-1]).to(q.dtype)
 
     def distance_with_gradient(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Sphere clearance (...) and its gradient in the joints (..., 7): the nearest sphere's
         centre moved along the obstacle's unit direction (zero at and beyond the cap, and where
-        there is no obstacle)."""
+        there is no obstacle). The direction is measured at the nearest sphere alone, once it is
+        known (measured with the distances of every sphere, it cost half of the polish)."""
         flat = self._flat(q)
         if not len(flat) or not self.count:
             return (torch.full(q.shape[:-1], math.inf if not self.count else self.cap, dtype=q.dtype),
                     torch.zeros_like(q))
         clear, grad = [], []
         for part in flat.split(_chunk(len(self.kin.radii), self.count)):
-            best, nearest, direction, poses = self._nearest(part, gradient=True)
+            best, nearest, poses = self._nearest(part)
             g = torch.zeros_like(part)
             near = torch.nonzero(best < self.cap).flatten()
             if len(near):
-                _, jacobian = sphere_jacobian_at(poses[0][near], poses[1][near], nearest[near], self.kin)
-                g[near] = (direction[near].unsqueeze(1) @ jacobian).squeeze(1)
+                centre, jacobian = sphere_jacobian_at(poses[0][near], poses[1][near], nearest[near], self.kin)
+                direction = signed_distance_with_gradient(centre, self.tensors)[1]          # (n, 3)
+                g[near] = (direction.unsqueeze(1) @ jacobian).squeeze(1)
             clear.append(best)
             grad.append(g)
         return (torch.cat(clear).reshape(q.shape[:-1]).to(q.dtype),

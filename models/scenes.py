@@ -286,6 +286,35 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
     coordinates: broadcasting over a trailing axis of size d, or reading a transposed view,
     made this 3-5x slower, and it sits in every guidance and polish step.
     """
+    if points.requires_grad and torch.is_grad_enabled():
+        return _differentiable_signed_distance(points, obstacles)
+    best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
+    axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
+    # in place on the (..., obstacles) intermediates, each written once: they are the cost (memory
+    # traffic), ~1.8x less at the arm's 90,000 sphere centres x 16 objects
+    if obstacles.sphere_radii.numel():
+        centers = obstacles.sphere_centers
+        sq = (axes[0] - centers[:, 0]).square_()
+        for i in range(1, len(axes)):
+            sq.add_((axes[i] - centers[:, i]).square_())
+        best = torch.minimum(best, sq.clamp_(min=1e-24).sqrt_().sub_(obstacles.sphere_radii).amin(dim=-1))
+    if obstacles.box_centers.numel():
+        centers, half = obstacles.box_centers, obstacles.box_half_sizes
+        q = [(a - centers[:, i]).abs_().sub_(half[:, i]) for i, a in enumerate(axes)]  # (..., B) each
+        inside = q[0].clone()
+        for qi in q[1:]:
+            torch.maximum(inside, qi, out=inside)
+        outside_sq = q[0].clamp_(min=0.0).square_()
+        for qi in q[1:]:
+            outside_sq.add_(qi.clamp_(min=0.0).square_())
+        best = torch.minimum(best, outside_sq.sqrt_().add_(inside.clamp_(max=0.0)).amin(dim=-1))
+    if obstacles.solids is not None:
+        best = torch.minimum(best, obstacles.solids.distance(points.reshape(-1, points.shape[-1])).reshape(best.shape))
+    return best
+
+
+def _differentiable_signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
+    """`signed_distance` out of place, for autograd (the tests' reference for the analytic gradients)."""
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
     axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
     if obstacles.sphere_radii.numel():

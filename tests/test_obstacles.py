@@ -21,8 +21,8 @@ from flowmp.models.panda_collision import WorldBox, WorldCylinder, WorldSphere, 
 from flowmp.models.planner import plan
 from flowmp.models.requests import PlanRequest, ReturnMode
 from flowmp.models.robots import get_robot
-from flowmp.models.scenes import (Box, ObstacleTensors, SceneFormatError, Sphere, obstacle_from_dict,
-                                  signed_distance, signed_distance_with_gradient)
+from flowmp.models.scenes import (Box, ObstacleTensors, SceneFormatError, Sphere, _differentiable_signed_distance,
+                                  obstacle_from_dict, signed_distance, signed_distance_with_gradient)
 
 from .conftest import tiny_card
 
@@ -117,6 +117,22 @@ def test_signed_distance_matches_coal(kind):
             beyond = points[inside] + (1e-4 - d[inside, None]) * g[inside]
             np.testing.assert_allclose(coal_distance(shape, beyond), 1e-4, atol=1e-9)
     assert inside_total > 100
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_in_place_distance_is_the_differentiable_one(dim):
+    # signed_distance works in place unless autograd needs the graph; both give the same numbers,
+    # inside the obstacles and out
+    rng = np.random.default_rng(5)
+    obstacles = tuple(Sphere(tuple(rng.uniform(-0.5, 0.5, dim)), float(rng.uniform(0.05, 0.2))) for _ in range(4)) + \
+        tuple(Box(tuple(rng.uniform(-0.5, 0.5, dim)), tuple(rng.uniform(0.1, 0.4, dim))) for _ in range(4))
+    tensors = ObstacleTensors.from_obstacles(obstacles, dim, dtype=torch.float64)
+    points = torch.as_tensor(rng.uniform(-0.7, 0.7, (40, 30, dim)))
+    fast, reference = signed_distance(points, tensors), _differentiable_signed_distance(points, tensors)
+    assert (fast < 0).sum() >= 20 and (fast > 0).sum() >= 20
+    torch.testing.assert_close(fast, reference, atol=1e-11, rtol=0)
+    traced = points.clone().requires_grad_(True)
+    torch.testing.assert_close(signed_distance(traced, tensors).detach(), reference, atol=0, rtol=0)
 
 
 def test_cylinder_depth_inside_is_the_nearer_of_side_and_caps():
