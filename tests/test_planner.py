@@ -156,6 +156,32 @@ def test_polish_analytic_gradient_matches_autograd(scene_name, robot_name):
     assert torch.allclose(ours, reference, atol=1e-9)
 
 
+def test_polish_leaves_clear_trajectories_as_they_are_and_polishes_the_rest():
+    # a trajectory clear of the margin leaves the polish at once (its points written back as they
+    # were); the others go on, and the early stop gives what the full loop gives them
+    from flowmp.models.polish import polish
+
+    robot = get_robot("point_mass_2d")
+    fit = QuinticFit.build(64)
+    obstacles = ObstacleTensors.from_obstacles((Sphere((0.0, 0.0), 0.2),), 2, dtype=torch.float64)
+    start, goal = np.array([-0.8, 0.0]), np.array([0.8, 0.0])
+    lines = [bent_lines(start, goal, 1, 64, 6, 0.0, np.random.default_rng(0)),                 # through the sphere
+             bent_lines(start + [0.0, 0.6], goal + [0.0, 0.6], 1, 64, 6, 0.0, np.random.default_rng(0))]  # clear
+    control = torch.cat([fit.fit(ch.q, ch.qd, ch.qdd) for ch in lines])
+    control[0, 10:20, 1] += 0.01  # off the symmetric diagonal, where the push has no side
+    lower = torch.as_tensor(robot.lower, dtype=torch.float64)
+    upper = torch.as_tensor(robot.upper, dtype=torch.float64)
+    config = PolishConfig(iterations=30)
+    out = polish(control, fit, obstacles, robot.collision_radius, lower, upper, config)
+    assert torch.equal(out[1], control[1])
+    assert not torch.allclose(out[0], control[0])
+    alone = polish(control[:1], fit, obstacles, robot.collision_radius, lower, upper, config)
+    torch.testing.assert_close(out[:1], alone, atol=1e-12, rtol=0)
+    before, after = (signed_distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, c), c), obstacles).amin(dim=1)
+                     for c in (control[:1], out[:1]))
+    assert float(after) > float(before)
+
+
 def test_guidance_collision_gradient_matches_autograd(tiny_model):
     """The posterior field's analytic hinge gradient (before clipping and smoothing) equals
     autograd through decode and the signed distance."""
