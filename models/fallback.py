@@ -137,7 +137,7 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
     repeat = lambda c: c.repeat_interleave(copies, dim=0)
     steps = max(1, round(request.steps * (1.0 - t0)))
     flow = sample_flow(model, request.start, request.goal, channels.q.shape[0] * copies,
-                       guidance_field(robot, request.obstacles, model.device),
+                       guidance_field(robot, request.obstacles, model.device, request.guidance.margin),
                        robot.collision_radius, request.guidance, steps, request.solver,
                        torch.Generator().manual_seed(seed), refine=Channels(*map(repeat, (channels.q, channels.qd,
                                                                                            channels.qdd))),

@@ -68,8 +68,9 @@ ARM_DENSE = 48
 
 
 def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = None) -> FinishInputs:
-    """The finish's inputs for a request: the same for the field's samples and the fallback's.
-    `goal`: instead of the request's, (d,) or one per trajectory (N, d)."""
+    """The finish's inputs for a request, for the field's samples and the fallback's alike.
+    `goal`: instead of the request's, (d,) or one per trajectory (N, d): a pose goal's batch
+    carries its IK solutions per row; the fallback's finish is given each goal in turn."""
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
@@ -173,8 +174,8 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler,
     shares = _shares(request.num_trajectories, len(goals))
     goal = goals[0] if len(shares) == 1 else np.repeat(goals[:len(shares)], shares, axis=0)
     t_sampling = time.perf_counter()
-    channels = sampler(model, start, goal, request.num_trajectories,
-                       guidance_field(robot, request.obstacles, model.device), robot.collision_radius,
+    guided = guidance_field(robot, request.obstacles, model.device, request.guidance.margin)
+    channels = sampler(model, start, goal, request.num_trajectories, guided, robot.collision_radius,
                        request.guidance, request.steps, request.solver, generator, deadline=request.deadline).channels
     stages = spent[0] = replace(stages, sampling=(time.perf_counter() - t_sampling) * 1e3)
     inputs = finish_inputs(request, checker, goal)

@@ -220,7 +220,8 @@ class FlowSample:
 
 class FlowSampler(Protocol):
     """What the planner calls to sample: `sample_flow`, or a service's batcher with the same
-    signature that merges concurrent calls (flowmp.service.batching)."""
+    signature that merges concurrent calls (flowmp.service.batching). `goal` is (d,), or
+    (batch, d) for a goal per row."""
 
     def __call__(self, model: LoadedModel, start: np.ndarray, goal: np.ndarray, batch: int,
                  obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights, steps: int,
@@ -231,8 +232,8 @@ class FlowSampler(Protocol):
 @dataclass(frozen=True)
 class SamplingTask:
     """One caller's share of a (possibly merged) sampler call: `batch` trajectories from start
-    to goal (physical units; goal (d,), or (batch, d) for one per row), its own obstacles (on the model's device), guidance weights and
-    noise generator. `refine`/`t_start`: see sample_flow. `deadline` is checked before every
+    to goal (physical units; goal (d,), or (batch, d) for one per row), its own obstacles (on
+    the model's device), guidance weights and noise generator. `refine`/`t_start`: see sample_flow. `deadline` is checked before every
     evaluation of the field; a merged call stops only once every task's deadline has passed
     (one task's does not stop the others; service.batching leaves out tasks already past theirs)."""
 

@@ -286,7 +286,8 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
     coordinates: broadcasting over a trailing axis of size d, or reading a transposed view,
     made this 3-5x slower, and it sits in every guidance and polish step.
     """
-    if points.requires_grad and torch.is_grad_enabled():
+    if torch.is_grad_enabled() and (points.requires_grad or obstacles.sphere_centers.requires_grad
+                                    or obstacles.box_centers.requires_grad):
         return _differentiable_signed_distance(points, obstacles)
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
     axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
@@ -314,7 +315,8 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
 
 
 def _differentiable_signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
-    """`signed_distance` out of place, for autograd (the tests' reference for the analytic gradients)."""
+    """`signed_distance` out of place, for autograd (the tests' reference for the analytic
+    gradients): a new obstacle type goes into both."""
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
     axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
     if obstacles.sphere_radii.numel():

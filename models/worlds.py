@@ -50,13 +50,16 @@ def polish_field(robot: Robot, scene_obstacles: Sequence[Obstacle], request_obst
     return PandaClearance(tuple(scene_obstacles) + tuple(request_obstacles), cap=POLISH_CAP)
 
 
-def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | torch.device = "cpu"):
-    """What the sampler's collision guidance measures, on the model's device."""
+def guidance_field(robot: Robot, obstacles: Sequence[Obstacle], device: str | torch.device = "cpu",
+                   margin: float = 0.0):
+    """What the sampler's collision guidance measures, on the model's device. `margin`: the
+    guidance's hinge (a card's): the arm's clearance is capped at twice it or POLISH_CAP, so
+    the hinge's pull never reaches the cap."""
     if robot.is_point:
         return ObstacleTensors.from_obstacles(obstacles, robot.dof, device)
     _arm(robot)
     from .panda_world import POLISH_CAP, PandaClearance
-    return PandaClearance(obstacles, device, cap=POLISH_CAP)
+    return PandaClearance(obstacles, device, cap=max(POLISH_CAP, 2.0 * margin))
 
 
 def state_checker(robot: Robot, obstacles: Sequence[Obstacle], margin: float):

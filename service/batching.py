@@ -131,7 +131,8 @@ class SamplerBatcher:
                  obstacles: ObstacleTensors, collision_radius: float, weights: GuidanceWeights, steps: int,
                  solver: Solver, generator: torch.Generator | None = None, *,
                  deadline: Deadline | None = None) -> FlowSample:
-        """Called by a plan worker that holds a compute slot (PlanRunner)."""
+        """Called by a plan worker that holds a compute slot (PlanRunner); `goal` (d,) or
+        (batch, d), as sample_flow's."""
         task = SamplingTask(start, goal, batch, obstacles, collision_radius, weights, generator, deadline=deadline)
         call = _Call(BatchKey(model.id, solver, steps), model, task, Future(), time.monotonic())
         with self._changed:

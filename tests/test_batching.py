@@ -62,7 +62,11 @@ def tasks(model, n: int) -> list[SamplingTask]:
         obstacles = ObstacleTensors.from_obstacles(tuple(scene) + extra, 2, model.device)
         weights = GuidanceWeights(collision=[0.05, 1.0, 0.0, 0.5][i % 4], start_fraction=0.25 if i % 3 else 0.0,
                                   smoothness=0.1 * (i % 2))
-        out.append(SamplingTask(np.array([-0.8 + 0.05 * i, -0.8]), np.array([0.8, 0.7 - 0.05 * i]), 3 + 5 * i,
+        batch = 3 + 5 * i
+        goal = np.array([0.8, 0.7 - 0.05 * i])
+        if i == 2:  # a goal per row, as a pose goal's IK solutions share a batch
+            goal = goal + np.linspace(0.0, -0.2, batch)[:, None]
+        out.append(SamplingTask(np.array([-0.8 + 0.05 * i, -0.8]), goal, batch,
                                 obstacles, ROBOT.collision_radius, weights, torch.Generator().manual_seed(100 + i)))
     return out
 
@@ -97,6 +101,26 @@ def test_merged_sampling_gives_each_task_its_own_samples_bit_for_bit(request, wh
     changed = SamplingTask(batch[1].start, batch[1].goal, batch[1].batch, batch[1].obstacles, ROBOT.collision_radius,
                            GuidanceWeights(collision=5.0, start_fraction=0.0), torch.Generator().manual_seed(101))
     assert not torch.equal(sample_flow_batch(model, [changed], steps, solver)[0].channels.q, other.channels.q)
+
+
+def test_a_goal_per_row_conditions_and_pins_each_row_to_its_own(tiny_model):
+    # the same goal given once or on every row samples the same bits; a row given its own goal is
+    # the row that goal gives the whole batch (same noise), and ends there
+    start, goal = np.array([-0.8, -0.7]), np.array([0.7, 0.6])
+    weights = GuidanceWeights(collision=0.0)
+    obstacles = ObstacleTensors.from_obstacles((), 2)
+
+    def sampled(g, seed=4):
+        return sample_flow(tiny_model, start, g, 6, obstacles, ROBOT.collision_radius, weights, 2, Solver.EULER,
+                           torch.Generator().manual_seed(seed))
+
+    assert_same_samples(sampled(goal), sampled(np.repeat(goal[None], 6, axis=0)))
+    goals = np.stack([goal, -goal, goal * 0.5] * 2)
+    per_row = sampled(goals)
+    np.testing.assert_allclose(per_row.channels.q[:, -1].numpy(), goals, atol=1e-5)
+    for k in range(3):
+        torch.testing.assert_close(per_row.channels.q[k], sampled(goals[k]).channels.q[k], atol=1e-6, rtol=0)
+    assert not torch.allclose(per_row.channels.q[1], sampled(goal).channels.q[1])
 
 
 def test_merged_tasks_must_share_the_start_time(tiny_model):

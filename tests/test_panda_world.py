@@ -4,6 +4,8 @@ report against the exact one, OMPL's state validity against Coal, the polish mov
 an obstacle, the point robots keeping their own world, and pose goals resolved and answered."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -164,6 +166,8 @@ def test_the_clearance_cap_is_above_every_margin_its_readers_use():
                *FallbackSettings.for_robot(PANDA).polish_margins,
                *(read_card(p).recommended.guidance.margin for p in sorted(shipped_checkpoint_dir().glob("panda-*.json")))]
     assert len(margins) >= 6 and max(margins) < POLISH_CAP
+    # a card's guidance margin beyond it widens the guidance's cap with it
+    assert guidance_field(PANDA, OBSTACLES, margin=0.05).cap == 0.1 and guidance_field(PANDA, OBSTACLES).cap == POLISH_CAP
 
 
 def test_a_pose_goal_samples_and_finishes_its_goals_in_one_batch(models):
@@ -186,6 +190,23 @@ def test_a_pose_goal_samples_and_finishes_its_goals_in_one_batch(models):
     assert 2 <= len(goals) <= IK_GOALS and result.num_sampled == 10
     ends = np.array([t.q[-1] for t in result.trajectories])
     assert np.abs(ends[:, None] - goals[None]).max(axis=2).min(axis=1).max() < 1e-6
+
+
+def test_a_pose_goal_whose_deadline_passes_after_sampling_answers_timed_out_with_its_stages(models):
+    # the batch is one stage for all its goals: past the deadline inside the finish there is no
+    # earlier share to answer with, and the answer reports the IK and the sampling it spent
+    def late(model, start, goal, batch, *args, deadline=None, **kwargs):
+        sampled = sample_flow(model, start, goal, batch, *args, deadline=deadline, **kwargs)
+        while not deadline.expired():
+            time.sleep(0.01)
+        return sampled
+
+    request = resolve_request(PlanRequest(robot="panda", start=tuple(READY), goal_pose=GoalPose(
+        (0.45, 0.0, 0.45), (1.0, 0.0, 0.0, 0.0), 0.005, 0.02), obstacles=OBSTACLES, seed=3, num_trajectories=10,
+        fallback="never", timeout_s=2.0), models[1])
+    result = plan_resolved(request, sampler=late)
+    assert result.status is PlanStatus.TIMED_OUT and result.trajectories == ()
+    assert result.timing_ms.ik > 0 and result.timing_ms.sampling > 0 and result.timing_ms.polish == 0
 
 
 @pytest.fixture(scope="module")
