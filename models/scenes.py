@@ -343,26 +343,34 @@ def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTenso
     point outside, along the axis of the nearest face inside; oriented ones in their frame). The polish and the guidance
     call this in every step; autograd through `signed_distance` cost twice the forward.
     Gradient 0 where there are no obstacles."""
+    if torch.is_grad_enabled() and points.requires_grad:
+        raise ValueError("signed_distance_with_gradient is analytic: differentiate signed_distance instead")
     shape, d = points.shape[:-1], points.shape[-1]
     flat = points.reshape(-1, d)
     n = flat.shape[0]
     best = torch.full((n,), float("inf"), dtype=points.dtype, device=points.device)
     grad = torch.zeros_like(flat)
     axes = [flat[:, i].contiguous().unsqueeze(-1) for i in range(d)]
+    # the (n, obstacles) intermediates in place, as in signed_distance (this one is never differentiated)
     if obstacles.sphere_radii.numel():
         centers = obstacles.sphere_centers
-        sq = sum((a - centers[:, i]).square() for i, a in enumerate(axes))  # (n, S)
-        d_sph, k = (sq.clamp(min=1e-24).sqrt() - obstacles.sphere_radii).min(dim=-1)
+        sq = (axes[0] - centers[:, 0]).square_()
+        for i in range(1, d):
+            sq.add_((axes[i] - centers[:, i]).square_())                       # (n, S)
+        d_sph, k = sq.clamp_(min=1e-24).sqrt_().sub_(obstacles.sphere_radii).min(dim=-1)
         diff = flat - centers[k]
         grad = diff / diff.norm(dim=-1, keepdim=True).clamp(min=1e-12)
         best = d_sph
     if obstacles.box_centers.numel():
         centers, half = obstacles.box_centers, obstacles.box_half_sizes
-        q = [(a - centers[:, i]).abs() - half[:, i] for i, a in enumerate(axes)]  # (n, B) each
-        outside_sq = sum(qi.clamp(min=0.0).square() for qi in q)
-        inside = torch.stack(q).amax(dim=0).clamp(max=0.0)
-        outside = torch.where(outside_sq > 0, outside_sq.clamp(min=1e-24).sqrt(), torch.zeros_like(outside_sq))
-        d_box, k = (outside + inside).min(dim=-1)
+        q = [(a - centers[:, i]).abs_().sub_(half[:, i]) for i, a in enumerate(axes)]  # (n, B) each
+        inside = q[0].clone()
+        for qi in q[1:]:
+            torch.maximum(inside, qi, out=inside)
+        outside_sq = q[0].clamp_(min=0.0).square_()
+        for qi in q[1:]:
+            outside_sq.add_(qi.clamp_(min=0.0).square_())
+        d_box, k = outside_sq.sqrt_().add_(inside.clamp_(max=0.0)).min(dim=-1)
         rel = flat - centers[k]  # (n, d) relative to the nearest box
         qk = rel.abs() - half[k]
         out_part = qk.clamp(min=0.0)
