@@ -20,11 +20,6 @@ __all__ = ["DistanceGrid", "ClearanceField", "clearance_field", "prepare_scene_f
 GRID_RESOLUTION = 512   # nodes per axis: ~4.9 mm cells over the padded 2.5 m
 GRID_MIN_OBSTACLES = 8  # fewer: the analytic distance is as fast as the grid
 GRID_PAD = 0.25         # the grid reaches this far beyond the workspace bounds
-# A request's own obstacles, when they are many, get a grid too, coarser (~9.8 mm cells): it is
-# built per request (14-22 ms for 7-14 obstacles; 512 nodes cost 56-89 ms), and the analytic
-# distance to 14 of them was ~2/3 of a polish step. Kept for requests that send the same obstacles.
-REQUEST_GRID_RESOLUTION = 256
-REQUEST_GRID_MIN_OBSTACLES = 4  # measured: dense2d's 7 unseen obstacles made its polish 3.7x slower
 
 
 @dataclass(frozen=True)
@@ -68,44 +63,30 @@ class DistanceGrid:
 @dataclass(frozen=True)
 class ClearanceField:
     """The obstacles as the polish and the smoothing see them: a scene's through its grid
-    (None: none, or too few to be worth one), the rest analytic, or through `rest_grid` (the
-    request's own when they are many: `analytic()` gives the field with them exact)."""
+    (None: none, or too few to be worth one), the rest analytic."""
 
     grid: DistanceGrid | None
     rest: ObstacleTensors
-    rest_grid: DistanceGrid | None = None
 
     @property
     def count(self) -> int:
         return self.rest.count + (1 if self.grid is not None else 0)
 
-    def analytic(self) -> "ClearanceField":
-        """The same obstacles, the request's measured exactly (the scene's grid kept)."""
-        return ClearanceField(self.grid, self.rest)
-
-    def _rest_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.rest_grid is not None:
-            return self.rest_grid.query(points)
-        return signed_distance_with_gradient(points, self.rest)
-
     def distance_with_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.grid is None:
-            return self._rest_with_gradient(points)
+            return signed_distance_with_gradient(points, self.rest)
         sdf, grad = self.grid.query(points)
         if self.rest.count:
-            other, other_grad = self._rest_with_gradient(points)
+            other, other_grad = signed_distance_with_gradient(points, self.rest)
             closer = other < sdf
             sdf, grad = torch.where(closer, other, sdf), torch.where(closer[..., None], other_grad, grad)
         return sdf, grad
 
-    def _rest(self, points: torch.Tensor) -> torch.Tensor:
-        return self.rest_grid.query(points)[0] if self.rest_grid is not None else signed_distance(points, self.rest)
-
     def distance(self, points: torch.Tensor) -> torch.Tensor:
         if self.grid is None:
-            return self._rest(points)
+            return signed_distance(points, self.rest)
         sdf = self.grid.query(points)[0]
-        return torch.minimum(sdf, self._rest(points)) if self.rest.count else sdf
+        return torch.minimum(sdf, signed_distance(points, self.rest)) if self.rest.count else sdf
 
 
 _BUILD_LOCK = threading.Lock()  # concurrent first requests of a scene build its grid once
@@ -121,11 +102,6 @@ def _scene_grid(obstacles: tuple[Obstacle, ...], lower: tuple[float, float], upp
         return _cached_grid(obstacles, lower, upper)
 
 
-@lru_cache(maxsize=16)  # ~0.8 MB each
-def _request_grid(obstacles: tuple[Obstacle, ...], lower: tuple[float, float], upper: tuple[float, float]) -> DistanceGrid:
-    return DistanceGrid.build(ObstacleTensors.from_obstacles(obstacles, 2), lower, upper, REQUEST_GRID_RESOLUTION)
-
-
 def prepare_scene_field(scene_obstacles: tuple[Obstacle, ...], dim: int, lower: tuple[float, ...],
                         upper: tuple[float, ...]) -> None:
     """Build (and keep) a scene's grid ahead of its first request: the service's warm-up calls
@@ -135,14 +111,10 @@ def prepare_scene_field(scene_obstacles: tuple[Obstacle, ...], dim: int, lower: 
 
 def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tuple[Obstacle, ...], dim: int,
                     lower: tuple[float, ...], upper: tuple[float, ...]) -> ClearanceField:
-    """A grid for a 2-D scene's many obstacles (built once per scene and kept), and the rest (the
-    request's own, or all of them when the scene has few) on a coarser grid of their own when
-    they are many, analytic otherwise; 3-D: all analytic."""
-    if dim != 2:
-        return ClearanceField(None, ObstacleTensors.from_obstacles(tuple(scene_obstacles) + tuple(request_obstacles), dim))
-    bounds = tuple(map(float, lower)), tuple(map(float, upper))
-    grid = _scene_grid(tuple(scene_obstacles), *bounds) if len(scene_obstacles) >= GRID_MIN_OBSTACLES else None
-    rest = tuple(request_obstacles) if grid is not None else tuple(scene_obstacles) + tuple(request_obstacles)
-    rest_grid = _request_grid(rest, *bounds) if len(rest) >= REQUEST_GRID_MIN_OBSTACLES else None
-    return ClearanceField(grid, ObstacleTensors.from_obstacles(rest, dim), rest_grid)
+    """A grid for a 2-D scene's many obstacles (built once per scene and kept), the request's
+    own obstacles analytic; otherwise all analytic."""
+    if dim == 2 and len(scene_obstacles) >= GRID_MIN_OBSTACLES:
+        return ClearanceField(_scene_grid(tuple(scene_obstacles), tuple(map(float, lower)), tuple(map(float, upper))),
+                              ObstacleTensors.from_obstacles(request_obstacles, dim))
+    return ClearanceField(None, ObstacleTensors.from_obstacles(tuple(scene_obstacles) + tuple(request_obstacles), dim))
 

@@ -14,7 +14,6 @@ import numpy as np
 import torch
 
 from .budget import PlanInterrupted
-from .distance_grid import ClearanceField
 from .fallback import FallbackSettings, run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
@@ -194,10 +193,8 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler,
         t_fallback = time.perf_counter()
         first = replace(request, goal=goals[0])
         try:
-            # its paths are polished to margins down to 1 mm: the request's own obstacles exact there
-            exact = inputs.obstacles.analytic() if isinstance(inputs.obstacles, ClearanceField) else inputs.obstacles
-            outcome = run_fallback(first, replace(inputs, goal=goals[0], obstacles=exact),
-                                   needed=request.min_valid - num_valid, goals=solutions[:FALLBACK_GOALS])
+            outcome = run_fallback(first, replace(inputs, goal=goals[0]), needed=request.min_valid - num_valid,
+                                   goals=solutions[:FALLBACK_GOALS])
         except PlanInterrupted:  # cancelled: the answer is TIMED_OUT, with the fallback's time in it
             spent[0] = replace(stages, fallback=(time.perf_counter() - t_fallback) * 1e3)
             raise

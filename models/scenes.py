@@ -343,7 +343,8 @@ def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTenso
     point outside, along the axis of the nearest face inside; oriented ones in their frame). The polish and the guidance
     call this in every step; autograd through `signed_distance` cost twice the forward.
     Gradient 0 where there are no obstacles."""
-    if torch.is_grad_enabled() and points.requires_grad:
+    if torch.is_grad_enabled() and (points.requires_grad or obstacles.sphere_centers.requires_grad
+                                    or obstacles.box_centers.requires_grad):
         raise ValueError("signed_distance_with_gradient is analytic: differentiate signed_distance instead")
     shape, d = points.shape[:-1], points.shape[-1]
     flat = points.reshape(-1, d)

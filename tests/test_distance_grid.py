@@ -1,9 +1,9 @@
-"""The distance grids read by the polish and the smoothing (models.distance_grid): close to the
-exact signed distance, the request's own obstacles exact on top when few and on a coarser grid of
-their own when many, and used only in 2-D."""
+"""The scene's distance grid read by the polish and the smoothing (models.distance_grid):
+close to the exact signed distance, the request's own obstacles exact on top, and used only
+where a 2-D scene has many obstacles."""
 import torch
 
-from flowmp.models.distance_grid import GRID_MIN_OBSTACLES, REQUEST_GRID_MIN_OBSTACLES, clearance_field
+from flowmp.models.distance_grid import GRID_MIN_OBSTACLES, clearance_field
 from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, signed_distance_with_gradient
 
 
@@ -36,36 +36,9 @@ def test_request_obstacles_stay_exact_on_top():
     assert torch.all(exact < 0) and torch.allclose(field.distance(points), exact, atol=1e-6)
 
 
-def test_many_request_obstacles_get_a_coarser_grid_of_their_own():
-    # dense2d's scene on its grid, its 7 unseen obstacles on theirs: close to the exact distance
-    # (~9.8 mm cells), and exact again through analytic() (what the fallback's fine polish reads)
-    scene = load_scene("dense2d")
-    extra = tuple(scene.extra_obstacles)
-    assert len(extra) >= REQUEST_GRID_MIN_OBSTACLES
-    field = clearance_field(tuple(scene.obstacles), extra, 2, (-1.0, -1.0), (1.0, 1.0))
-    assert field.grid is not None and field.rest_grid is not None and field.rest.count == len(extra)
-    points = torch.rand(4000, 2, generator=torch.Generator().manual_seed(2)) * 2.2 - 1.1
-    everything = ObstacleTensors.from_obstacles(tuple(scene.obstacles) + extra, 2)
-    exact, exact_grad = signed_distance_with_gradient(points, everything)
-    sdf, grad = field.distance_with_gradient(points)
-    assert (sdf - exact).abs().max() < 6e-3
-    near = exact.abs() < 0.05
-    cos = torch.nn.functional.cosine_similarity(grad[near], exact_grad[near])
-    assert near.sum() > 100 and cos.median() > 0.99
-    assert torch.allclose(field.distance(points), sdf)
-    own = signed_distance_with_gradient(points, ObstacleTensors.from_obstacles(extra, 2))[0]
-    exact_field = field.analytic()
-    assert exact_field.rest_grid is None and exact_field.grid is field.grid
-    torch.testing.assert_close(exact_field.distance(points), torch.minimum(field.grid.query(points)[0], own))
-    # no scene grid (a scene of few obstacles, or none): all of them on the request's grid
-    few_scene = clearance_field(tuple(scene.obstacles[:2]), extra, 2, (-1.0, -1.0), (1.0, 1.0))
-    assert few_scene.grid is None and few_scene.rest_grid is not None and few_scene.rest.count == len(extra) + 2
-
-
 def test_few_obstacles_or_3d_stay_analytic():
-    few = tuple(Sphere((0.1 * i, 0.0), 0.05) for i in range(REQUEST_GRID_MIN_OBSTACLES - 1))
-    field = clearance_field(few, (), 2, (-1.0, -1.0), (1.0, 1.0))
-    assert field.grid is None and field.rest_grid is None
+    few = tuple(Sphere((0.1 * i, 0.0), 0.05) for i in range(GRID_MIN_OBSTACLES - 1))
+    assert clearance_field(few, (), 2, (-1.0, -1.0), (1.0, 1.0)).grid is None
     many_3d = tuple(Sphere((0.1 * i, 0.0, 0.0), 0.05) for i in range(2 * GRID_MIN_OBSTACLES))
     field = clearance_field(many_3d, (), 3, (-1.0,) * 3, (1.0,) * 3)
-    assert field.grid is None and field.rest_grid is None and field.count == len(many_3d)
+    assert field.grid is None and field.count == len(many_3d)

@@ -13,7 +13,7 @@ from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan
 from flowmp.models.requests import FallbackMode, PlanRequest, ReturnMode, Source
 from flowmp.models.robots import get_robot
-from flowmp.models.scenes import Sphere, load_scene
+from flowmp.models.scenes import load_scene
 
 ROBOT = get_robot("point_mass_2d")
 START, GOAL = (-0.85, 0.85), (0.85, -0.85)  # across the maze
@@ -58,26 +58,6 @@ def test_the_fallback_answers_what_the_field_alone_does_not(tiny):
     assert best.valid and best.source is Source.FALLBACK and best.collision_free and best.within_limits
     assert np.allclose(best.q[0], START, atol=1e-9) and np.allclose(best.q[-1], GOAL, atol=1e-9)
     assert helped.num_sampled > alone.num_sampled  # the field's 8 and the fallback's
-
-
-def test_the_fallback_polishes_against_the_request_obstacles_exactly(tiny, monkeypatch):
-    # the field's finish reads many request obstacles from their coarse grid; the fallback's fine
-    # polish margins (down to 1 mm) get them exact, the scene's grid kept
-    import flowmp.models.planner as planner
-
-    seen = []
-    real = planner.run_fallback
-
-    def recording(request, inputs, **kwargs):
-        seen.append(inputs.obstacles)
-        return real(request, inputs, **kwargs)
-
-    monkeypatch.setattr(planner, "run_fallback", recording)
-    extra = tuple(load_scene("maze2d").extra_obstacles)[:1] + tuple(
-        Sphere((x, 0.95), 0.02) for x in (-0.6, -0.3, 0.3, 0.6))  # four out of the way, along the top
-    result = plan(tiny, maze_request(obstacles=extra))
-    assert result.timing_ms.fallback > 0 and len(seen) == 1
-    assert seen[0].grid is not None and seen[0].rest_grid is None and seen[0].rest.count == len(extra)
 
 
 def test_a_seeded_fallback_is_reproducible_and_min_valid_zero_never_runs_it(tiny):

@@ -133,6 +133,10 @@ def test_the_in_place_distance_is_the_differentiable_one(dim):
     torch.testing.assert_close(fast, reference, atol=1e-11, rtol=0)
     traced = points.clone().requires_grad_(True)
     torch.testing.assert_close(signed_distance(traced, tensors).detach(), reference, atol=0, rtol=0)
+    # the analytic gradient's own form works in place too: it refuses a graph instead of breaking it
+    with pytest.raises(ValueError, match="analytic"):
+        signed_distance_with_gradient(traced, tensors)
+    torch.testing.assert_close(signed_distance_with_gradient(points, tensors)[0], reference, atol=1e-11, rtol=0)
 
 
 def test_cylinder_depth_inside_is_the_nearer_of_side_and_caps():
