@@ -34,10 +34,10 @@ from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_
 __all__ = ["PandaClearance", "PandaChecker", "PandaStateChecker"]
 
 _CHUNK = 4096  # configurations per batch in the clearance, at most
-# m: the polish, the smoothing and the guidance read clearances below their margins (polish 2 cm,
-# smoothing 1 cm, guidance 3 cm; tests/test_panda_world.py holds the cap above them): beyond it
-# they are equal, and the spheres of a joint whose ball is this far from every object are not
-# measured (0.25 m measured ~1.6x the time at the polish's 25 x 48 configurations)
+# m: the polish, the smoothing and the guidance read clearances below their levels (polish margin
+# 2 cm, smoothing keep 1 cm and room 5 cm, guidance margin 3 cm; tests/test_panda_world.py holds
+# the cap above them): beyond it they are equal, and the spheres of a joint whose ball is this far
+# from every object are not measured (at 0.25 m the Panda plans' in-process p50 was 1.5-1.7x)
 POLISH_CAP = 0.06
 
 

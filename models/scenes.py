@@ -278,6 +278,17 @@ class ObstacleTensors:
         return signed_distance_with_gradient(points, self)
 
 
+def _needs_graph(points: torch.Tensor, obstacles: ObstacleTensors) -> bool:
+    """Autograd records this call: the points or any obstacle tensor need a gradient."""
+    if not torch.is_grad_enabled():
+        return False
+    tensors = [points, obstacles.sphere_centers, obstacles.sphere_radii, obstacles.box_centers,
+               obstacles.box_half_sizes]
+    if obstacles.solids is not None:
+        tensors += [v for v in vars(obstacles.solids).values() if isinstance(v, torch.Tensor)]
+    return any(t.requires_grad for t in tensors)
+
+
 def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
     """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).
 
@@ -286,8 +297,7 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
     coordinates: broadcasting over a trailing axis of size d, or reading a transposed view,
     made this 3-5x slower, and it sits in every guidance and polish step.
     """
-    if torch.is_grad_enabled() and (points.requires_grad or obstacles.sphere_centers.requires_grad
-                                    or obstacles.box_centers.requires_grad):
+    if _needs_graph(points, obstacles):
         return _differentiable_signed_distance(points, obstacles)
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
     axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
@@ -343,8 +353,7 @@ def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTenso
     point outside, along the axis of the nearest face inside; oriented ones in their frame). The polish and the guidance
     call this in every step; autograd through `signed_distance` cost twice the forward.
     Gradient 0 where there are no obstacles."""
-    if torch.is_grad_enabled() and (points.requires_grad or obstacles.sphere_centers.requires_grad
-                                    or obstacles.box_centers.requires_grad):
+    if _needs_graph(points, obstacles):
         raise ValueError("signed_distance_with_gradient is analytic: differentiate signed_distance instead")
     shape, d = points.shape[:-1], points.shape[-1]
     flat = points.reshape(-1, d)

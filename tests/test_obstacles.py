@@ -137,6 +137,13 @@ def test_the_in_place_distance_is_the_differentiable_one(dim):
     with pytest.raises(ValueError, match="analytic"):
         signed_distance_with_gradient(traced, tensors)
     torch.testing.assert_close(signed_distance_with_gradient(points, tensors)[0], reference, atol=1e-11, rtol=0)
+    # obstacles that need a gradient take the differentiable form too
+    moving = ObstacleTensors.from_obstacles(obstacles, dim, dtype=torch.float64)
+    moving.sphere_centers.requires_grad_(True)
+    signed_distance(points, moving).sum().backward()
+    assert moving.sphere_centers.grad is not None and moving.sphere_centers.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="analytic"):
+        signed_distance_with_gradient(points, moving)
 
 
 def test_cylinder_depth_inside_is_the_nearer_of_side_and_caps():

@@ -162,10 +162,10 @@ def test_shares_split_the_batch_between_the_goals():
 def test_the_clearance_cap_is_above_every_margin_its_readers_use():
     # beyond the cap every clearance reads as the cap: a reader whose margin reached it would
     # see an obstacle's pull vanish before its hinge does
-    margins = [PolishConfig(iterations=1).margin, SmoothConfig().keep, GuidanceWeights(collision=0.0).margin,
+    margins = [PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room, GuidanceWeights(collision=0.0).margin,
                *FallbackSettings.for_robot(PANDA).polish_margins,
                *(read_card(p).recommended.guidance.margin for p in sorted(shipped_checkpoint_dir().glob("panda-*.json")))]
-    assert len(margins) >= 6 and max(margins) < POLISH_CAP
+    assert len(margins) >= 7 and max(margins) < POLISH_CAP
     # a card's guidance margin beyond it widens the guidance's cap with it
     assert guidance_field(PANDA, OBSTACLES, margin=0.05).cap == 0.1 and guidance_field(PANDA, OBSTACLES).cap == POLISH_CAP
 
