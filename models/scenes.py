@@ -289,6 +289,30 @@ def _needs_graph(points: torch.Tensor, obstacles: ObstacleTensors) -> bool:
     return any(t.requires_grad for t in tensors)
 
 
+# The (points x obstacles) distance matrices of the two forms below (signed_distance and
+# signed_distance_with_gradient), in place on their intermediates, each written once: they are the
+# cost (memory traffic), ~1.8x less at the arm's 90,000 sphere centres x 16 objects. `axes`: the
+# points' coordinates, contiguous, (..., 1) each.
+def _sphere_distances(axes: list[torch.Tensor], obstacles: ObstacleTensors) -> torch.Tensor:
+    centers = obstacles.sphere_centers
+    sq = (axes[0] - centers[:, 0]).square_()
+    for i in range(1, len(axes)):
+        sq.add_((axes[i] - centers[:, i]).square_())
+    return sq.clamp_(min=1e-24).sqrt_().sub_(obstacles.sphere_radii)                  # (..., S)
+
+
+def _box_distances(axes: list[torch.Tensor], obstacles: ObstacleTensors) -> torch.Tensor:
+    centers, half = obstacles.box_centers, obstacles.box_half_sizes
+    q = [(a - centers[:, i]).abs_().sub_(half[:, i]) for i, a in enumerate(axes)]      # (..., B) each
+    inside = q[0].clone()
+    for qi in q[1:]:
+        torch.maximum(inside, qi, out=inside)
+    outside_sq = q[0].clamp_(min=0.0).square_()
+    for qi in q[1:]:
+        outside_sq.add_(qi.clamp_(min=0.0).square_())
+    return outside_sq.sqrt_().add_(inside.clamp_(max=0.0))                             # (..., B)
+
+
 def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.Tensor:
     """Smallest signed distance from `points` (..., d) to any obstacle, shape (...).
 
@@ -301,24 +325,10 @@ def signed_distance(points: torch.Tensor, obstacles: ObstacleTensors) -> torch.T
         return _differentiable_signed_distance(points, obstacles)
     best = torch.full(points.shape[:-1], float("inf"), dtype=points.dtype, device=points.device)
     axes = [points[..., i].contiguous().unsqueeze(-1) for i in range(points.shape[-1])]  # (..., 1) each
-    # in place on the (..., obstacles) intermediates, each written once: they are the cost (memory
-    # traffic), ~1.8x less at the arm's 90,000 sphere centres x 16 objects
     if obstacles.sphere_radii.numel():
-        centers = obstacles.sphere_centers
-        sq = (axes[0] - centers[:, 0]).square_()
-        for i in range(1, len(axes)):
-            sq.add_((axes[i] - centers[:, i]).square_())
-        best = torch.minimum(best, sq.clamp_(min=1e-24).sqrt_().sub_(obstacles.sphere_radii).amin(dim=-1))
+        best = torch.minimum(best, _sphere_distances(axes, obstacles).amin(dim=-1))
     if obstacles.box_centers.numel():
-        centers, half = obstacles.box_centers, obstacles.box_half_sizes
-        q = [(a - centers[:, i]).abs_().sub_(half[:, i]) for i, a in enumerate(axes)]  # (..., B) each
-        inside = q[0].clone()
-        for qi in q[1:]:
-            torch.maximum(inside, qi, out=inside)
-        outside_sq = q[0].clamp_(min=0.0).square_()
-        for qi in q[1:]:
-            outside_sq.add_(qi.clamp_(min=0.0).square_())
-        best = torch.minimum(best, outside_sq.sqrt_().add_(inside.clamp_(max=0.0)).amin(dim=-1))
+        best = torch.minimum(best, _box_distances(axes, obstacles).amin(dim=-1))
     if obstacles.solids is not None:
         best = torch.minimum(best, obstacles.solids.distance(points.reshape(-1, points.shape[-1])).reshape(best.shape))
     return best
@@ -361,26 +371,14 @@ def signed_distance_with_gradient(points: torch.Tensor, obstacles: ObstacleTenso
     best = torch.full((n,), float("inf"), dtype=points.dtype, device=points.device)
     grad = torch.zeros_like(flat)
     axes = [flat[:, i].contiguous().unsqueeze(-1) for i in range(d)]
-    # the (n, obstacles) intermediates in place, as in signed_distance (this one is never differentiated)
     if obstacles.sphere_radii.numel():
-        centers = obstacles.sphere_centers
-        sq = (axes[0] - centers[:, 0]).square_()
-        for i in range(1, d):
-            sq.add_((axes[i] - centers[:, i]).square_())                       # (n, S)
-        d_sph, k = sq.clamp_(min=1e-24).sqrt_().sub_(obstacles.sphere_radii).min(dim=-1)
-        diff = flat - centers[k]
+        d_sph, k = _sphere_distances(axes, obstacles).min(dim=-1)
+        diff = flat - obstacles.sphere_centers[k]
         grad = diff / diff.norm(dim=-1, keepdim=True).clamp(min=1e-12)
         best = d_sph
     if obstacles.box_centers.numel():
         centers, half = obstacles.box_centers, obstacles.box_half_sizes
-        q = [(a - centers[:, i]).abs_().sub_(half[:, i]) for i, a in enumerate(axes)]  # (n, B) each
-        inside = q[0].clone()
-        for qi in q[1:]:
-            torch.maximum(inside, qi, out=inside)
-        outside_sq = q[0].clamp_(min=0.0).square_()
-        for qi in q[1:]:
-            outside_sq.add_(qi.clamp_(min=0.0).square_())
-        d_box, k = outside_sq.sqrt_().add_(inside.clamp_(max=0.0)).min(dim=-1)
+        d_box, k = _box_distances(axes, obstacles).min(dim=-1)
         rel = flat - centers[k]  # (n, d) relative to the nearest box
         qk = rel.abs() - half[k]
         out_part = qk.clamp(min=0.0)
