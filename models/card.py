@@ -89,6 +89,24 @@ class TrainingRecord:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DistillationRecord:
+    """How a distilled student was made (models.distill): its teacher's card and weights, the
+    teacher's sampler that drew the (noise, trajectory) pairs, and how many."""
+
+    teacher: str
+    teacher_sha256: str
+    teacher_solver: str
+    teacher_steps: int
+    contexts: int
+    per_context: int
+    pairs: int
+    seed: int
+    time_s: float
+    teacher_training_command: str | None = None
+    teacher_dataset_command: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
 class Recommendation:
     """The sampler settings a request gets when it names none (ARCHITECTURE.md §4, §5), and the
     measurements behind them (models.calibration; one opaque dict per row, empty until
@@ -131,6 +149,7 @@ class ModelCard:
     training: TrainingRecord
     recommended: Recommendation
     diffusion: DDPMSchedule | None = None  # DDPM checkpoints only
+    distillation: DistillationRecord | None = None  # distilled students only (models.distill)
     note: str | None = None
     weights: str | None = None
     sha256: str | None = None
@@ -263,6 +282,7 @@ class _Reader:
             "network": lambda v, k: self.record(NetworkConfig, v, k, {"channel_mults": self.ints}),
             "dataset": lambda v, k: self.record(DatasetRecord, v, k),
             "training": self.training, "recommended": self.recommendation, "diffusion": self.schedule,
+            "distillation": lambda v, k: None if v is None else self.record(DistillationRecord, v, k),
         }, required_extra=_SAVED_KEYS)
 
 

@@ -30,6 +30,13 @@ Field = Callable[[torch.Tensor, float], torch.Tensor]
 Projection = Callable[[torch.Tensor, float], torch.Tensor]
 
 EVALUATIONS_PER_STEP = {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}
+_STAGE_TIMES = {Solver.EULER: (0.0,), Solver.MIDPOINT: (0.0, 0.5), Solver.RK4: (0.0, 0.5, 0.5, 1.0)}
+
+
+def evaluation_times(solver: Solver, steps: int, t_start: float = 0.0) -> tuple[float, ...]:
+    """The flow times at which `integrate` evaluates the field, in order."""
+    dt = (1.0 - t_start) / steps
+    return tuple(t_start + (i + s) * dt for i in range(steps) for s in _STAGE_TIMES[solver])
 
 
 @dataclass(frozen=True)
@@ -90,7 +97,7 @@ def _checked(field: Field, deadline: Deadline) -> Field:
 
 @dataclass(frozen=True)
 class Condition:
-    """Normalised start (d,) and goal, (d,) or one per row (B, d), and the network's condition
+    """Normalised start and goal, each (d,) or one per row (B, d), and the network's condition
     tensor (B, 2d)."""
 
     start: torch.Tensor
@@ -108,7 +115,7 @@ def inpaint_endpoints(x0: torch.Tensor, condition: Condition, path: ProbabilityP
     path at time t for the endpoint data (start | goal, Q' = Q'' = 0); `x0` is the noise
     (B, 3d, H). Linear path: positions (1 - t) e + t (start | goal), Q' and Q'' (1 - t) e."""
     path = path or LinearPath()
-    d = condition.start.shape[0]
+    d = condition.start.shape[-1]
     noise_ends = x0[:, :3 * d][:, :, [0, -1]]
     data_ends = torch.zeros_like(noise_ends)
     data_ends[:, :d, 0] = condition.start
@@ -306,7 +313,7 @@ def _prepare(model: LoadedModel, task: SamplingTask) -> tuple[PosteriorField, Pr
     as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
     condition = Condition(norm.normalise_positions(as_t(task.start)), norm.normalise_positions(as_t(task.goal)),
                           task.batch)
-    d = condition.start.shape[0]
+    d = condition.start.shape[-1]
     noise = torch.randn((task.batch, 3 * d, model.horizon), generator=task.generator,
                         dtype=torch.float32).to(model.device)
     field = PosteriorField(model, condition, task.obstacles, task.collision_radius, task.weights)

@@ -18,6 +18,9 @@ from .path import ProbabilityPath
 
 CHANNELS = ("position", "velocity", "acceleration")
 ENDPOINT_WEIGHT_FLOOR = 0.1
+# The flow times at which the few-step solvers evaluate the field (Euler 1 and 2 steps, the
+# midpoint's first stage): a distilled student draws a share of its training times here.
+FEW_STEP_TIMES = (0.0, 0.5)
 
 
 @dataclass(frozen=True)
@@ -35,17 +38,23 @@ class TrainConfig:
     base_channels: int = 24
     channel_mults: tuple[int, ...] = (1, 2, 4)
     output: str = "velocity"
+    # share of training times drawn from FEW_STEP_TIMES instead of uniformly (distillation)
+    anchor_fraction: float = 0.0
 
 
 @dataclass(frozen=True)
 class TrainingData:
-    """Normalised states X (N, 3d, H) and conditions c (N, 2d), split by context."""
+    """Normalised states X (N, 3d, H) and conditions c (N, 2d), split by context. With
+    `train_noise`/`val_noise` (the noise each state was drawn from, models.distill) the pairs
+    are coupled: the path joins each state to its own noise instead of a fresh draw."""
 
     train_x: torch.Tensor
     train_c: torch.Tensor
     val_x: torch.Tensor
     val_c: torch.Tensor
     normalisation: Normalisation
+    train_noise: torch.Tensor | None = None
+    val_noise: torch.Tensor | None = None
 
 
 def channel_scales(values: np.ndarray) -> np.ndarray:
@@ -120,23 +129,39 @@ class TrainingOutcome:
     metrics: dict
 
 
+def flow_times(count: int, config: TrainConfig, generator: torch.Generator) -> torch.Tensor:
+    """Training flow times (count,): uniform, a share `anchor_fraction` at FEW_STEP_TIMES."""
+    t = torch.rand(count, generator=generator)
+    if config.anchor_fraction > 0:
+        anchored = torch.rand(count, generator=generator) < config.anchor_fraction
+        pick = torch.randint(0, len(FEW_STEP_TIMES), (count,), generator=generator)
+        t = torch.where(anchored, torch.tensor(FEW_STEP_TIMES)[pick], t)
+    return t
+
+
 def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config: TrainConfig,
-                horizon: int, progress: bool = True) -> TrainingOutcome:
+                horizon: int, progress: bool = True, init: TemporalUNet | None = None) -> TrainingOutcome:
+    """Train a field from scratch, or fine-tune a copy of `init` (same architecture: a
+    distilled student starts from its teacher)."""
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
-    net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels,
-                               channel_mults=tuple(config.channel_mults), output=config.output,
-                               spline_ctrl=min(32, horizon // 2), extra_input_channels=path.extra_channels(robot.dof))
-    network = TemporalUNet(net_config)
-    network.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
+    if init is not None:
+        network = copy.deepcopy(init).requires_grad_(True)
+    else:
+        net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels,
+                                   channel_mults=tuple(config.channel_mults), output=config.output,
+                                   spline_ctrl=min(32, horizon // 2),
+                                   extra_input_channels=path.extra_channels(robot.dof))
+        network = TemporalUNet(net_config)
+        network.set_channel_scales(data.normalisation.velocity_scale, data.normalisation.acceleration_scale)
     ema = copy.deepcopy(network).requires_grad_(False)
     optimiser = torch.optim.AdamW(network.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=config.learning_rate,
                                                    total_steps=config.steps, pct_start=0.05)
     # Fixed validation noise and times so checkpoints are compared on the same draws.
     val_gen = torch.Generator().manual_seed(config.seed + 1)
-    val_noise = torch.randn(data.val_x.shape, generator=val_gen)
-    val_t = torch.rand(data.val_x.shape[0], generator=val_gen)
+    val_noise = data.val_noise if data.val_noise is not None else torch.randn(data.val_x.shape, generator=val_gen)
+    val_t = flow_times(data.val_x.shape[0], config, val_gen)
 
     def validate(model: TemporalUNet) -> list[float]:
         if not len(data.val_x):
@@ -159,7 +184,11 @@ def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config:
     for step in bar:
         network.train()
         idx = torch.randint(0, n, (config.batch_size,), generator=generator)
-        losses = flow_matching_loss(network, path, data.train_x[idx], data.train_c[idx], generator=generator)
+        noise = data.train_noise[idx] if data.train_noise is not None else None
+        # without anchors the times are drawn inside, after the noise: seeded runs as before
+        t = flow_times(config.batch_size, config, generator) if config.anchor_fraction > 0 else None
+        losses = flow_matching_loss(network, path, data.train_x[idx], data.train_c[idx], generator=generator,
+                                    noise=noise, t=t)
         loss = losses.sum()
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
