@@ -15,9 +15,9 @@ from .card import UNCALIBRATED, ModelCard, Recommendation, read_card, write_card
 from .field.checkpoint import load_weights
 from .planner import plan
 from .queries import sample_queries
-from .requests import FallbackMode, Guidance, PlanRequest, Solver
+from .requests import FallbackMode, Guidance, GuidanceWeights, PlanRequest, Solver
 from .robots import get_robot
-from .sampler import EVALUATIONS_PER_STEP
+from .sampler import EVALUATIONS_PER_STEP, evaluation_times
 from .scenes import load_scene, random_scene
 
 # equal numbers of network evaluations across solvers: 4, 8, 16; and the few-step end (1, 2)
@@ -34,6 +34,7 @@ ARM_GUIDANCE_GRID = (0.0, 0.5)
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish
 REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
 SWEEP_POLISH = UNCALIBRATED.polish_iterations
+GUIDANCE_START = GuidanceWeights(collision=0.0).start_fraction  # the default flow time guidance starts at
 
 
 EXTRA_EVERY = 2  # every second calibration query also has obstacles the model never saw
@@ -124,6 +125,15 @@ def rechoose_polish(card_path: Path) -> dict:
     return choice
 
 
+def guidance_start(start_fraction: float, solver: Solver, steps: int) -> float:
+    """The flow time from which guidance acts at (solver, steps): `start_fraction`, or 0 when no
+    evaluation of that setting reaches it (one Euler step evaluates at t = 0 only, where guidance
+    from t = 0.25 never acts; from t = 0 it corrects the one-step end-point estimate)."""
+    if max(evaluation_times(solver, steps)) < start_fraction - 1e-9:
+        return 0.0
+    return start_fraction
+
+
 def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progress: bool = True) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     card = read_card(card_path)
@@ -146,13 +156,17 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     eligible = [r for r in rows[1:] if r["success"] >= reference["success"] - 0.01] or rows[:1]
     chosen = min(eligible, key=lambda r: (r["evaluations"], -r["success"], -r["fraction_valid"]))
     solver, steps = Solver(chosen["solver"]), chosen["steps"]
+    # from the default start (0.25), not the card's: a card calibrated before keeps no trace
+    start_fraction = guidance_start(GUIDANCE_START, solver, steps)
+    guidance_note = ("" if start_fraction == GUIDANCE_START else
+                     f"; guidance from t = 0, as no evaluation of this setting reaches t = {GUIDANCE_START:g}")
     guidance_rows = []
     for weight in tqdm(guidance_grid, desc="guidance", disable=not progress):
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=SWEEP_POLISH,
-                    guidance=Guidance(collision=weight))
-        guidance_rows.append({"collision": weight, **r})
+                    guidance=Guidance(collision=weight, start_fraction=start_fraction))
+        guidance_rows.append({"collision": weight, "start_fraction": start_fraction, **r})
     best_guidance = max(guidance_rows, key=lambda r: (r["success"], r["fraction_valid"]))
-    guidance = Guidance(collision=best_guidance["collision"])
+    guidance = Guidance(collision=best_guidance["collision"], start_fraction=start_fraction)
     polish_rows = []
     for iterations in tqdm(polish_grid, desc="polish", disable=not progress):
         r = measure(model, requests, solver=solver, steps=steps, polish_iterations=iterations, guidance=guidance)
@@ -160,13 +174,15 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     polish_choice = choose_polish(polish_rows)
     recommended = Recommendation(
         solver=solver, steps=steps, polish_iterations=polish_choice["polish_iterations"],
-        guidance=replace(card.recommended.guidance, collision=best_guidance["collision"]),  # as measured
+        guidance=replace(card.recommended.guidance, collision=best_guidance["collision"],  # as measured
+                         start_fraction=start_fraction),
         chosen_by=(f"flowmp calibrate on {len(requests)} held-out queries (seed {seed}; in a named scene one in "
                    f"{EXTRA_EVERY} with 2-4 unseen obstacles added): fewest network "
                    f"evaluations within 1 point of the success of {reference_setting[1]} "
                    f"{reference_setting[0].value.upper()} steps "
                    f"(both unguided, polish {SWEEP_POLISH}), then the collision guidance "
-                   f"weight with the best success (ties: fraction valid), then fewest polish iterations within 1 "
+                   f"weight with the best success (ties: fraction valid{guidance_note}), then fewest polish "
+                   f"iterations within 1 "
                    f"point of the best success and 0.05 of the best fraction valid"),
         solver_table=tuple(rows), guidance_table=tuple(guidance_rows), polish_table=tuple(polish_rows))
     write_card(card_path, replace(card, recommended=recommended))

@@ -29,6 +29,12 @@ def test_calibration_writes_a_measured_recommendation(tmp_path):
     assert min(r["evaluations"] for r in eligible) == next(
         r["evaluations"] for r in table if (r["solver"], r["steps"]) == (rec["solver"], rec["steps"]))
     assert "unguided" in rec["chosen_by"]
+    # guidance is swept from the flow time at which it acts for the chosen setting
+    from flowmp.models.calibration import GUIDANCE_START, guidance_start
+    from flowmp.models.requests import Solver
+    start = guidance_start(GUIDANCE_START, Solver(rec["solver"]), rec["steps"])
+    assert rec["guidance"]["start_fraction"] == start
+    assert {r["start_fraction"] for r in rec["guidance_table"]} == {start}
 
 
 def test_calibration_measures_the_field_alone(tiny_checkpoints, monkeypatch):

@@ -153,3 +153,37 @@ def test_refining_a_given_path_from_a_late_flow_time_keeps_its_route(tiny_checkp
     early_error = (early.channels.q - path.q).norm(dim=-1).max()
     assert late_error < 0.15 < early_error
     assert torch.allclose(late.channels.q[:, 0], start.float().double(), atol=1e-6)
+
+
+@pytest.mark.parametrize("solver,steps", [(Solver.EULER, 1), (Solver.EULER, 3), (Solver.MIDPOINT, 2),
+                                          (Solver.RK4, 1), (Solver.RK4, 2)])
+def test_evaluation_times_are_the_times_integrate_evaluates(solver, steps):
+    from flowmp.models.sampler import evaluation_times
+
+    seen = []
+    integrate(lambda x, t: seen.append(t) or x, torch.zeros(1), steps, solver)
+    assert list(evaluation_times(solver, steps)) == pytest.approx(seen)
+    assert len(seen) == steps * EVALUATIONS_PER_STEP[solver]
+
+
+def test_one_euler_step_is_guided_only_when_guidance_starts_at_zero(tiny_checkpoints):
+    """Calibration (models.calibration.guidance_start) moves guidance to t = 0 for one Euler step:
+    from the default t = 0.25 it would never act there."""
+    from flowmp.models.calibration import GUIDANCE_START, guidance_start
+    from flowmp.models.field.checkpoint import load_checkpoint
+    from flowmp.models.sampler import GuidanceWeights, sample_flow
+    from flowmp.models.scenes import load_scene
+
+    assert guidance_start(GUIDANCE_START, Solver.EULER, 1) == 0.0
+    assert guidance_start(GUIDANCE_START, Solver.EULER, 2) == guidance_start(GUIDANCE_START, Solver.MIDPOINT, 1) \
+        == GUIDANCE_START == 0.25
+    model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
+    obstacles = load_scene("dense2d").tensors()
+    start, goal = torch.tensor([-0.8, -0.8]).numpy(), torch.tensor([0.8, 0.7]).numpy()
+
+    def q(weights):
+        return sample_flow(model, start, goal, 6, obstacles, 0.01, weights, 1, Solver.EULER,
+                           torch.Generator().manual_seed(0)).channels.q
+    unguided = q(GuidanceWeights(collision=0.0))
+    assert torch.equal(q(GuidanceWeights(collision=1.0, start_fraction=0.25)), unguided)
+    assert not torch.allclose(q(GuidanceWeights(collision=1.0, start_fraction=0.0)), unguided, atol=1e-3)
