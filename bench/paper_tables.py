@@ -232,7 +232,7 @@ def run_nfe(robot_name: str, scene_name: str, model: LoadedModel, n: int, seed: 
             steps = nfe // EVALUATIONS_PER_STEP[solver]
             if steps < 1:
                 continue
-            sampler = FlowMPSampler(model, solver, steps, recommended_weights(model))
+            sampler = FlowMPSampler(model, solver, steps, recommended_weights(model, None, solver, steps))
             acc = RowAccumulator()
             if not out:
                 warm_up(sampler, BaselineQuery(robot, queries[0].start, queries[0].goal, obstacles, BATCH, 64, 99), polish)

@@ -15,9 +15,9 @@ from .card import UNCALIBRATED, ModelCard, Recommendation, read_card, write_card
 from .field.checkpoint import load_weights
 from .planner import plan
 from .queries import sample_queries
-from .requests import FallbackMode, Guidance, GuidanceWeights, PlanRequest, Solver
+from .requests import FallbackMode, Guidance, PlanRequest, Solver
 from .robots import get_robot
-from .sampler import EVALUATIONS_PER_STEP, evaluation_times
+from .sampler import EVALUATIONS_PER_STEP, GUIDANCE_START, guidance_start
 from .scenes import load_scene, random_scene
 
 # equal numbers of network evaluations across solvers: 4, 8, 16; and the few-step end (1, 2)
@@ -34,7 +34,6 @@ ARM_GUIDANCE_GRID = (0.0, 0.5)
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish
 REFERENCE = (UNCALIBRATED.solver, UNCALIBRATED.steps)
 SWEEP_POLISH = UNCALIBRATED.polish_iterations
-GUIDANCE_START = GuidanceWeights(collision=0.0).start_fraction  # the default flow time guidance starts at
 
 
 EXTRA_EVERY = 2  # every second calibration query also has obstacles the model never saw
@@ -125,15 +124,6 @@ def rechoose_polish(card_path: Path) -> dict:
     return choice
 
 
-def guidance_start(start_fraction: float, solver: Solver, steps: int) -> float:
-    """The flow time from which guidance acts at (solver, steps): `start_fraction`, or 0 when no
-    evaluation of that setting reaches it (one Euler step evaluates at t = 0 only, where guidance
-    from t = 0.25 never acts; from t = 0 it corrects the one-step end-point estimate)."""
-    if max(evaluation_times(solver, steps)) < start_fraction - 1e-9:
-        return 0.0
-    return start_fraction
-
-
 def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progress: bool = True) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     card = read_card(card_path)
@@ -157,7 +147,7 @@ def calibrate_card(card_path: Path, queries: int = 30, seed: int = 12345, progre
     chosen = min(eligible, key=lambda r: (r["evaluations"], -r["success"], -r["fraction_valid"]))
     solver, steps = Solver(chosen["solver"]), chosen["steps"]
     # from the default start (0.25), not the card's: a card calibrated before keeps no trace
-    start_fraction = guidance_start(GUIDANCE_START, solver, steps)
+    start_fraction = guidance_start(solver, steps)
     guidance_note = ("" if start_fraction == GUIDANCE_START else
                      f"; guidance from t = 0, as no evaluation of this setting reaches t = {GUIDANCE_START:g}")
     guidance_rows = []

@@ -10,6 +10,7 @@ endpoint inpainting, as the service's sampler does before guidance.
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, replace
 
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .card import UNCALIBRATED, DistillationRecord, ModelCard, training_from_metrics
+from .card import FLOW_MATCHING, UNCALIBRATED, DistillationRecord, ModelCard, training_from_metrics
 from .field.checkpoint import LoadedModel
 from .field.path import LinearPath
 from .field.training import TrainConfig, TrainingData, TrainingOutcome, train_field
@@ -41,7 +42,8 @@ STUDENT_TRAINING = TrainConfig(steps=4000, learning_rate=1e-4, anchor_fraction=0
 class DistillConfig:
     """`contexts` start/goal queries, `per_context` noise draws each, from `seed`; the teacher
     samples with `teacher_solver` and `teacher_steps` (default: its card's recommendation); the
-    student trains with `training` (its network fields are the teacher's, whatever it says)."""
+    student trains with `training`, whose network fields and seed are replaced by the teacher's
+    network and this `seed`."""
 
     contexts: int = 4000
     per_context: int = 8
@@ -52,10 +54,14 @@ class DistillConfig:
 
     def __post_init__(self):
         t = self.training
-        if min(self.contexts, self.per_context, t.steps, t.batch_size) < 1:
-            raise ValueError("contexts, per_context, steps and batch_size must be at least 1")
+        if min(self.contexts, self.per_context, t.steps, t.batch_size, t.validate_every) < 1:
+            raise ValueError("contexts, per_context, steps, batch_size and validate_every must be at least 1")
+        if not t.learning_rate > 0:
+            raise ValueError(f"the learning rate must be positive, got {t.learning_rate}")
         if not 0.0 <= t.anchor_fraction <= 1.0 or not 0.0 <= t.validation_fraction < 1.0:
             raise ValueError("anchor_fraction must lie in [0, 1] and validation_fraction in [0, 1)")
+        if t.reverse_augment:
+            raise ValueError("a distilled student trains without reversal: a reversed pair is not the teacher's map")
         if self.teacher_steps is not None and self.teacher_steps < 1:
             raise ValueError("teacher_steps must be at least 1")
 
@@ -77,12 +83,23 @@ class DistillOutcome:
     record: DistillationRecord
 
 
+def check_teacher(model: LoadedModel) -> None:
+    """What distillation can take as a teacher: a point robot's flow-matching card on the linear
+    path (the queries are drawn in a point robot's scene; the pairs couple that path's noise and
+    data). ValueError otherwise."""
+    if model.card.objective != FLOW_MATCHING:
+        raise ValueError(f"{model.id!r} is a {model.card.objective!r} card; distillation needs a flow-matching teacher")
+    if model.path != "linear":
+        raise ValueError(f"distillation couples the linear path's noise and data; {model.id!r} uses {model.path!r}")
+    if not get_robot(model.robot).is_point:
+        raise ValueError(f"distillation draws point-robot queries; {model.robot!r} is not a point robot")
+
+
 def distillation_contexts(model: LoadedModel, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """`count` (start, goal) queries (physical, (count, d) each) in the card's scene, or in free
     space for a scene-agnostic prior."""
+    check_teacher(model)
     robot = get_robot(model.robot)
-    if not robot.is_point:
-        raise ValueError(f"distillation draws point-robot queries; {model.robot!r} is not a point robot")
     obstacles = () if model.scene in (None, RANDOM_SCENE) else tuple(load_scene(model.scene).obstacles)
     queries = sample_queries(robot, obstacles, count, seed)
     return np.stack([q.start for q in queries]), np.stack([q.goal for q in queries])
@@ -90,11 +107,12 @@ def distillation_contexts(model: LoadedModel, count: int, seed: int) -> tuple[np
 
 def teacher_pairs(model: LoadedModel, starts: np.ndarray, goals: np.ndarray, per_context: int, solver: Solver,
                   steps: int, seed: int, progress: bool = True) -> TeacherPairs:
-    """The teacher's unguided, inpainted samples: `per_context` per (start, goal)."""
-    if model.path != "linear":
-        raise ValueError(f"distillation couples the linear path's noise and data; {model.id!r} uses {model.path!r}")
-    norm, network, path = model.normalisation, model.network, LinearPath()
-    as_t = lambda v: norm.normalise_positions(torch.as_tensor(v, dtype=torch.float32))
+    """The teacher's unguided, inpainted samples: `per_context` per (start, goal), on the CPU.
+    The integration is `sample_flow`'s before guidance (the same solver, `Condition` and
+    inpainting), over a whole chunk of contexts at once, keeping the noise each sample came from."""
+    check_teacher(model)
+    norm, network, path, device = model.normalisation, model.network, LinearPath(), model.device
+    as_t = lambda v: norm.normalise_positions(torch.as_tensor(v, dtype=torch.float32, device=device))
     start_n, goal_n = as_t(starts).repeat_interleave(per_context, 0), as_t(goals).repeat_interleave(per_context, 0)
     context = np.repeat(np.arange(len(starts)), per_context)
     generator = torch.Generator().manual_seed(seed)
@@ -102,19 +120,19 @@ def teacher_pairs(model: LoadedModel, starts: np.ndarray, goals: np.ndarray, per
     noise_parts, data_parts = [], []
     for lo in tqdm(range(0, rows, TEACHER_CHUNK), desc="teacher", disable=not progress, dynamic_ncols=True):
         s, g = start_n[lo:lo + TEACHER_CHUNK], goal_n[lo:lo + TEACHER_CHUNK]
-        noise = torch.randn((len(s), 3 * d, model.horizon), generator=generator)
+        noise = torch.randn((len(s), 3 * d, model.horizon), generator=generator).to(device)
         condition = Condition(s, g, len(s))
         cond = condition.tensor
         project = inpaint_endpoints(noise, condition, path)
 
         def field(x: torch.Tensor, t: float) -> torch.Tensor:
             with torch.inference_mode():
-                return network(x, torch.full((x.shape[0],), t), cond)
+                return network(x, torch.full((x.shape[0],), t, device=device), cond)
 
         final = integrate(field, project(path.initial_state(noise), 0.0), steps, solver, project).final
-        noise_parts.append(noise)
-        data_parts.append(final.clone())
-    cond = torch.cat([start_n, goal_n], dim=1)
+        noise_parts.append(noise.cpu())
+        data_parts.append(final.cpu().clone())
+    cond = torch.cat([start_n, goal_n], dim=1).cpu()
     return TeacherPairs(torch.cat(noise_parts), torch.cat(data_parts), cond, context)
 
 
@@ -122,7 +140,9 @@ def split_pairs(pairs: TeacherPairs, model: LoadedModel, validation_fraction: fl
     """Train/validation split by context (validation contexts never trained on)."""
     rng = np.random.default_rng(seed)
     contexts = np.unique(pairs.context)
-    n_val = int(round(validation_fraction * len(contexts))) if len(contexts) > 1 else 0
+    # as models.field.training.prepare_data: at least one validation context when asked for any
+    n_val = (max(1, int(round(validation_fraction * len(contexts))))
+             if validation_fraction > 0 and len(contexts) > 1 else 0)
     is_val = torch.as_tensor(np.isin(pairs.context, rng.choice(contexts, size=n_val, replace=False)))
     pick = lambda mask: (pairs.data[mask].contiguous(), pairs.cond[mask].contiguous(), pairs.noise[mask].contiguous())
     (tx, tc, tn), (vx, vc, vn) = pick(~is_val), pick(is_val)
@@ -141,7 +161,7 @@ def distill(model: LoadedModel, config: DistillConfig = DistillConfig(), progres
     net = model.network.config
     train_config = replace(config.training, seed=config.seed, base_channels=net.base_channels,
                            channel_mults=net.channel_mults, output=net.output)
-    teacher = model.network.cpu()
+    teacher = copy.deepcopy(model.network).cpu()  # the caller's model stays where it is
     outcome = train_field(get_robot(model.robot), data, LinearPath(), train_config, model.horizon, progress,
                           init=teacher)
     card = model.card

@@ -16,11 +16,13 @@ import numpy as np
 import torch
 
 from .budget import NO_DEADLINE, Deadline, WorkCost, work_cost
+from .card import Recommendation
 from .field.checkpoint import LoadedModel
 from .oriented import unit_quaternion
 from .requests import (FallbackMode, GoalPose, Guidance, GuidanceWeights, Limits, PlanRequest, RankingWeights, ReturnMode,
                        Solver)
 from .robots import Robot, get_robot
+from .sampler import guidance_start
 from .scenes import Obstacle, load_scene
 from .splines import fixed_rate_steps
 
@@ -122,11 +124,18 @@ def resolve_limits(robot: Robot, limits: Limits) -> DynamicLimits:
     return resolved
 
 
-def guidance_weights(recommended: GuidanceWeights, guidance: Guidance) -> GuidanceWeights:
-    """The card's recommended weights with the request's overrides (None keeps the card's)."""
+def guidance_weights(recommendation: Recommendation, guidance: Guidance, solver: Solver | None = None,
+                     steps: int | None = None) -> GuidanceWeights:
+    """The card's recommended weights with the request's overrides (None keeps the card's). The
+    card's start fraction was chosen for its own solver and steps (models.calibration): at another
+    setting guidance starts where `sampler.guidance_start` puts it (0.25, or 0 for one Euler step)."""
+    weights = recommendation.guidance
+    solver, steps = solver or recommendation.solver, steps or recommendation.steps
+    if (solver, steps) != (recommendation.solver, recommendation.steps):
+        weights = replace(weights, start_fraction=guidance_start(solver, steps))
     overrides = {k: v for k, v in (("collision", guidance.collision), ("smoothness", guidance.smoothness),
                                    ("prior", guidance.prior), ("start_fraction", guidance.start_fraction)) if v is not None}
-    return replace(recommended, **overrides)
+    return replace(weights, **overrides)
 
 
 def _configuration(values, name: str, robot: Robot) -> np.ndarray:
@@ -245,14 +254,14 @@ def resolve_request(request: PlanRequest, model: LoadedModel, deadline: Deadline
     limits = resolve_limits(robot, request.limits)
     recommended = model.card.recommended
     seed = request.seed if request.seed is not None else int.from_bytes(os.urandom(4), "little")
+    solver = request.solver if request.solver is not None else recommended.solver
+    steps = request.steps if request.steps is not None else recommended.steps
     return ResolvedRequest(
         model=model, robot=robot, start=start, goal=goal, obstacles=obstacles,
-        num_trajectories=request.num_trajectories, length=request.length,
-        solver=request.solver if request.solver is not None else recommended.solver,
-        steps=request.steps if request.steps is not None else recommended.steps,
+        num_trajectories=request.num_trajectories, length=request.length, solver=solver, steps=steps,
         polish_iterations=(request.polish_iterations if request.polish_iterations is not None
                            else recommended.polish_iterations),
-        guidance=guidance_weights(recommended.guidance, request.guidance),
+        guidance=guidance_weights(recommended, request.guidance, solver, steps),
         limits=limits, duration=request.duration, seed=seed, return_mode=request.return_mode,
         # resolved when the request arrives, so time spent queued counts against it too
         deadline=deadline if deadline is not None else Deadline.after(request.timeout_s),

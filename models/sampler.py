@@ -33,10 +33,22 @@ EVALUATIONS_PER_STEP = {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}
 _STAGE_TIMES = {Solver.EULER: (0.0,), Solver.MIDPOINT: (0.0, 0.5), Solver.RK4: (0.0, 0.5, 0.5, 1.0)}
 
 
+GUIDANCE_START = GuidanceWeights(collision=0.0).start_fraction  # the default flow time guidance starts at
+
+
 def evaluation_times(solver: Solver, steps: int, t_start: float = 0.0) -> tuple[float, ...]:
     """The flow times at which `integrate` evaluates the field, in order."""
     dt = (1.0 - t_start) / steps
     return tuple(t_start + (i + s) * dt for i in range(steps) for s in _STAGE_TIMES[solver])
+
+
+def guidance_start(solver: Solver, steps: int, start_fraction: float = GUIDANCE_START) -> float:
+    """The flow time from which guidance acts at (solver, steps): `start_fraction`, or 0 when no
+    evaluation of that setting reaches it (one Euler step evaluates at t = 0 only, where guidance
+    from t = 0.25 never acts; from t = 0 it corrects the one-step end-point estimate)."""
+    if max(evaluation_times(solver, steps)) < start_fraction - 1e-9:
+        return 0.0
+    return start_fraction
 
 
 @dataclass(frozen=True)

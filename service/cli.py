@@ -65,7 +65,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     data = generate_dataset(robot, args.scene, contexts=args.contexts, per_context=args.per_context, seed=args.seed,
                             horizon=args.horizon, n_via=args.n_via, workers=args.workers, progress=not args.quiet,
                             ray=args.ray)
-    data.metadata["command"] = "flowmp " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    data.metadata["command"] = _command(args)
     data.metadata["generation_time_s"] = round(time.perf_counter() - started, 1)
     data.save(out)
     print(summary(data))
@@ -109,7 +109,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if scene == PANDA_RANDOM:  # every family in turn: the Panda's scene-agnostic prior
         scene = RANDOM_SCENE
     model_id = args.id or f"{robot.name}-{scene}"
-    command = "flowmp " + " ".join(shlex.quote(a) for a in args.argv)
+    command = _command(args)
     card = ModelCard(
         id=model_id, robot=robot.name, scene=scene, **objective_fields,
         normalisation=outcome.normalisation, network=outcome.network.config,
@@ -123,30 +123,39 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line a card or dataset records: what main() was given."""
+    return "flowmp " + " ".join(shlex.quote(a) for a in args.argv)
+
+
 def _cmd_distill(args: argparse.Namespace) -> int:
     import torch
 
     from dataclasses import replace
 
-    from flowmp.models.distill import STUDENT_TRAINING, DistillConfig, distill, student_card
+    from flowmp.models.distill import STUDENT_TRAINING, DistillConfig, check_teacher, distill, student_card
     from flowmp.models.field.checkpoint import load_checkpoint, save_checkpoint
     from flowmp.models.requests import Solver
 
     torch.set_num_threads(args.threads) if args.threads else None
     teacher = load_checkpoint(Path(args.card))
+    model_id = args.id or teacher.id
     try:
+        if (Path(args.out) / f"{model_id}.json").resolve() == Path(args.card).resolve():
+            raise ValueError(f"the student would overwrite its teacher {args.card}: give --id or --out")
+        check_teacher(teacher)
         given = {"steps": args.steps, "batch_size": args.batch_size, "learning_rate": args.lr,
                  "validate_every": args.validate_every, "anchor_fraction": args.anchor_fraction}
         training = replace(STUDENT_TRAINING, **{k: v for k, v in given.items() if v is not None})
-        config = DistillConfig(contexts=args.contexts, per_context=args.per_context, seed=args.seed,
-                               teacher_solver=Solver(args.teacher_solver) if args.teacher_solver else None,
-                               teacher_steps=args.teacher_steps, training=training)
+        sampling = {"contexts": args.contexts, "per_context": args.per_context, "seed": args.seed,
+                    "teacher_steps": args.teacher_steps,
+                    "teacher_solver": Solver(args.teacher_solver) if args.teacher_solver else None}
+        config = DistillConfig(training=training, **{k: v for k, v in sampling.items() if v is not None})
     except ValueError as exc:
         print(f"flowmp distill: {exc}", file=sys.stderr)
         return 2
     outcome = distill(teacher, config, progress=not args.quiet)
-    command = "flowmp " + " ".join(shlex.quote(a) for a in args.argv)
-    card = student_card(teacher.card, outcome, args.id or teacher.id, command)
+    card = student_card(teacher.card, outcome, model_id, _command(args))
     path = save_checkpoint(Path(args.out), outcome.training.network, card)
     metrics = outcome.training.metrics
     print(f"wrote {path}: {outcome.record.pairs} teacher pairs, best step {metrics['best_step']}, "
@@ -399,11 +408,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("distill", help="distil a trained field into a few-step student (reflow on the teacher's samples)")
-    p.add_argument("card", help="the teacher's card, e.g. models/checkpoints/teachers/point_mass_2d-maze2d.json")
+    p.add_argument("card", help="the teacher's card, e.g. models/checkpoints/teachers/point_mass_2d-dense2d.json")
     p.add_argument("--out", default="models/checkpoints")
     p.add_argument("--id", default=None, help="the student's model id (default: the teacher's)")
-    p.add_argument("--contexts", type=int, default=4000, help="start/goal queries drawn in the card's scene")
-    p.add_argument("--per-context", type=int, default=8, help="teacher samples per query")
+    p.add_argument("--contexts", type=int, default=None, help="start/goal queries drawn in the card's scene (4000)")
+    p.add_argument("--per-context", type=int, default=None, help="teacher samples per query (8)")
     p.add_argument("--teacher-solver", default=None, choices=("euler", "midpoint", "rk4"),
                    help="default: the teacher card's recommendation")
     p.add_argument("--teacher-steps", type=int, default=None)
@@ -413,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anchor-fraction", type=float, default=None,
                    help="share of training flow times at the few-step solvers' times 0 and 0.5 (default 0.5)")
     p.add_argument("--validate-every", type=int, default=None, help="default 500")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=None, help="the queries', the noise's and the training's (0)")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd_distill)

@@ -85,7 +85,8 @@ def assert_same_samples(a, b) -> None:
 @pytest.mark.parametrize("which, solver, steps", [("dense", Solver.RK4, 1), ("tiny", Solver.EULER, 3),
                                                   ("tiny", Solver.MIDPOINT, 2)])
 def test_merged_sampling_gives_each_task_its_own_samples_bit_for_bit(request, which, solver, steps):
-    """dense2d's shipped model at its recommended setting, the tiny network for the other solvers;
+    """dense2d's shipped model at the teacher's setting (RK4 x 1, the most stages), the tiny network for
+    the other solvers;
     the tasks' batch sizes (3 to 28) put them across and inside the network's 32-row chunks."""
     model = request.getfixturevalue(f"{which}_model")
     batch = tasks(model, 6)

@@ -30,9 +30,9 @@ def test_calibration_writes_a_measured_recommendation(tmp_path):
         r["evaluations"] for r in table if (r["solver"], r["steps"]) == (rec["solver"], rec["steps"]))
     assert "unguided" in rec["chosen_by"]
     # guidance is swept from the flow time at which it acts for the chosen setting
-    from flowmp.models.calibration import GUIDANCE_START, guidance_start
     from flowmp.models.requests import Solver
-    start = guidance_start(GUIDANCE_START, Solver(rec["solver"]), rec["steps"])
+    from flowmp.models.sampler import guidance_start
+    start = guidance_start(Solver(rec["solver"]), rec["steps"])
     assert rec["guidance"]["start_fraction"] == start
     assert {r["start_fraction"] for r in rec["guidance_table"]} == {start}
 

@@ -73,16 +73,17 @@ def one_step_error(network, pairs) -> float:
 
 
 def test_student_one_step_lands_nearer_the_teachers_answer(teacher, tmp_path):
-    training = replace(STUDENT_TRAINING, steps=150, batch_size=32, learning_rate=2e-3, validate_every=50,
+    training = replace(STUDENT_TRAINING, steps=200, batch_size=32, learning_rate=2e-3, validate_every=50,
                        validation_fraction=0.25)
-    config = DistillConfig(contexts=16, per_context=4, seed=0, training=training)
+    config = DistillConfig(contexts=48, per_context=4, seed=0, training=training)
     outcome = distill(teacher, config, progress=False)
-    starts, goals = distillation_contexts(teacher, config.contexts, config.seed)
-    pairs = teacher_pairs(teacher, starts, goals, config.per_context, Solver.EULER, 4, config.seed, progress=False)
+    # queries and noise the student never saw
+    starts, goals = distillation_contexts(teacher, 16, seed=99)
+    pairs = teacher_pairs(teacher, starts, goals, 4, Solver.EULER, 4, seed=99, progress=False)
     before, after = one_step_error(teacher.network, pairs), one_step_error(outcome.training.network, pairs)
-    assert after < 0.6 * before, (before, after)  # measured: 0.038 -> 0.018
+    assert after < 0.7 * before, (before, after)
     record = outcome.record
-    assert (record.teacher, record.teacher_solver, record.teacher_steps, record.pairs) == ("teacher", "euler", 4, 64)
+    assert (record.teacher, record.teacher_solver, record.teacher_steps, record.pairs) == ("teacher", "euler", 4, 192)
     assert record.teacher_sha256 == teacher.sha256
 
     card = student_card(teacher.card, outcome, "student", "flowmp distill teacher.json")
@@ -106,6 +107,11 @@ def test_the_cli_writes_a_student_card_and_refuses_bad_settings(tiny_checkpoints
     teacher_card = next(tiny_checkpoints.glob("*.json"))
     assert main(["distill", str(teacher_card), "--anchor-fraction", "2", "--out", str(tmp_path)]) == 2
     assert "anchor_fraction" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    assert main(["distill", str(teacher_card), "--validate-every", "0", "--out", str(tmp_path)]) == 2
+    assert "validate_every" in capsys.readouterr().err
+    # the defaults (the teacher's id, its folder) would overwrite it: refused
+    assert main(["distill", str(teacher_card), "--out", str(teacher_card.parent)]) == 2
+    assert "overwrite its teacher" in capsys.readouterr().err
     assert main(["distill", str(teacher_card), "--contexts", "4", "--per-context", "2", "--steps", "40",
                  "--validate-every", "20", "--id", "student", "--out", str(tmp_path), "--quiet"]) == 0
     card = read_card(tmp_path / "student.json")

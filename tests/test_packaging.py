@@ -48,9 +48,12 @@ def test_wheel_has_only_the_flowmp_namespace(wheel):
     second = {n.split("/")[1] for n in names if n.startswith("flowmp/")}
     assert {"models", "service", "bench"} <= second
     assert not any(n.startswith("flowmp/bench/checkpoints") for n in names), "study checkpoints must not ship"
-    shipped = {Path(n).name for n in names if n.startswith("flowmp/models/checkpoints/")}
+    prefix = "flowmp/models/checkpoints/"
+    shipped = {n[len(prefix):] for n in names if n.startswith(prefix)}
     assert any(n.endswith(".safetensors") for n in shipped) and any(n.endswith(".json") for n in shipped)
-    assert {p.name for p in (ROOT / "models" / "checkpoints").iterdir()} <= shipped
+    checkpoints = ROOT / "models" / "checkpoints"
+    files = {p.relative_to(checkpoints).as_posix() for p in checkpoints.rglob("*") if p.is_file()}
+    assert files <= shipped and any(f.startswith("teachers/") and f.endswith(".json") for f in files)
     scenes = {Path(n).name for n in names if n.startswith("flowmp/models/data/scenes/")}
     assert "maze2d.json" in scenes and "dense2d.json" in scenes
     assert not any(n.endswith((".pkl", ".pickle", ".pt")) for n in names)

@@ -169,14 +169,13 @@ def test_evaluation_times_are_the_times_integrate_evaluates(solver, steps):
 def test_one_euler_step_is_guided_only_when_guidance_starts_at_zero(tiny_checkpoints):
     """Calibration (models.calibration.guidance_start) moves guidance to t = 0 for one Euler step:
     from the default t = 0.25 it would never act there."""
-    from flowmp.models.calibration import GUIDANCE_START, guidance_start
     from flowmp.models.field.checkpoint import load_checkpoint
-    from flowmp.models.sampler import GuidanceWeights, sample_flow
+    from flowmp.models.sampler import GUIDANCE_START, GuidanceWeights, guidance_start, sample_flow
     from flowmp.models.scenes import load_scene
 
-    assert guidance_start(GUIDANCE_START, Solver.EULER, 1) == 0.0
-    assert guidance_start(GUIDANCE_START, Solver.EULER, 2) == guidance_start(GUIDANCE_START, Solver.MIDPOINT, 1) \
-        == GUIDANCE_START == 0.25
+    assert guidance_start(Solver.EULER, 1) == 0.0 and guidance_start(Solver.EULER, 1, 0.0) == 0.0
+    assert guidance_start(Solver.EULER, 2) == guidance_start(Solver.MIDPOINT, 1) == GUIDANCE_START == 0.25
+    assert guidance_start(Solver.EULER, 4, 0.6) == 0.6 and guidance_start(Solver.EULER, 2, 0.6) == 0.0
     model = load_checkpoint(next(tiny_checkpoints.glob("*.json")))
     obstacles = load_scene("dense2d").tensors()
     start, goal = torch.tensor([-0.8, -0.8]).numpy(), torch.tensor([0.8, 0.7]).numpy()

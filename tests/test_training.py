@@ -170,3 +170,15 @@ def test_cli_train_writes_a_card_for_each_objective_and_path(tmp_path, extra, ob
     assert model.card.dataset.file == "tiny.npz" and model.card.dataset.trajectories == 16
     assert model.card.training.command.startswith("flowmp ") and model.card.training.config.steps == 3
     assert (model.card.diffusion is not None) == (objective == "ddpm")
+
+
+def test_flow_times_draw_their_anchor_share_at_the_few_step_times():
+    from flowmp.models.field.training import FEW_STEP_TIMES, flow_times
+
+    uniform = flow_times(4000, TrainConfig(), torch.Generator().manual_seed(0))
+    assert torch.equal(uniform, torch.rand(4000, generator=torch.Generator().manual_seed(0)))  # as before anchors
+    t = flow_times(4000, TrainConfig(anchor_fraction=0.5), torch.Generator().manual_seed(0))
+    anchored = torch.isin(t, torch.tensor(FEW_STEP_TIMES))
+    assert 0.45 < anchored.float().mean() < 0.55
+    assert {float(v) for v in t[anchored].unique()} == set(FEW_STEP_TIMES)
+    assert ((t >= 0) & (t < 1)).all()

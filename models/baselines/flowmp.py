@@ -14,9 +14,11 @@ from ..scenes import ObstacleTensors
 from .interface import BaselineQuery, TrajectorySampler, UnsupportedQuery, rest_to_rest
 
 
-def recommended_weights(model: LoadedModel, collision: float | None = None) -> GuidanceWeights:
-    """The card's calibrated guidance, optionally with another collision weight (0: prior only)."""
-    return guidance_weights(model.card.recommended.guidance, Guidance(collision=collision))
+def recommended_weights(model: LoadedModel, collision: float | None = None, solver: Solver | None = None,
+                        steps: int | None = None) -> GuidanceWeights:
+    """The card's calibrated guidance, optionally with another collision weight (0: prior only),
+    for its own solver and steps or the given ones (models.resolve.guidance_weights)."""
+    return guidance_weights(model.card.recommended, Guidance(collision=collision), solver, steps)
 
 
 @dataclass(frozen=True)
@@ -31,9 +33,11 @@ class FlowMPSampler(TrajectorySampler):
 
     def __post_init__(self):
         rec = self.model.card.recommended
-        for name, default in (("solver", rec.solver), ("steps", rec.steps), ("weights", rec.guidance)):
+        for name, default in (("solver", rec.solver), ("steps", rec.steps)):
             if getattr(self, name) is None:
                 object.__setattr__(self, name, default)
+        if self.weights is None:
+            object.__setattr__(self, "weights", recommended_weights(self.model, None, self.solver, self.steps))
 
     @staticmethod
     def recommended(model: LoadedModel, guided: bool = True, label: str = "") -> "FlowMPSampler":

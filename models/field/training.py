@@ -18,8 +18,8 @@ from .path import ProbabilityPath
 
 CHANNELS = ("position", "velocity", "acceleration")
 ENDPOINT_WEIGHT_FLOOR = 0.1
-# The flow times at which the few-step solvers evaluate the field (Euler 1 and 2 steps, the
-# midpoint's first stage): a distilled student draws a share of its training times here.
+# The flow times at which the few-step solvers evaluate the field (one Euler step: 0; two Euler
+# steps or one midpoint step: 0 and 0.5): a distilled student draws a share of its training times here.
 FEW_STEP_TIMES = (0.0, 0.5)
 
 
@@ -206,7 +206,7 @@ def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config:
             val = validate(ema)
             total = float(np.nansum(val))
             history.append({"step": step, "train": running, "val": dict(zip(CHANNELS, val))})
-            if total < best["total"]:
+            if total < best["total"] or not len(data.val_x):  # no validation data: the latest weights
                 best = {"total": total, "step": step, "val": dict(zip(CHANNELS, val))}
                 best_state = copy.deepcopy(ema.state_dict())
             bar.set_postfix(train=f"{running:.4f}", val=f"{total:.4f}", best=best["step"])
