@@ -18,11 +18,15 @@ from flowmp.models.requests import GuidanceWeights, Solver
 from .conftest import ROOT, tiny_card
 
 SHIPPED = sorted(shipped_checkpoint_dir().glob("*.json"))
+TEACHERS = sorted((shipped_checkpoint_dir() / "teachers").glob("*.json"))  # shipped, not served
 STUDIES = sorted((ROOT / "bench" / "checkpoints").glob("*.json"))
 
 
 def test_the_cards_are_all_there():
     assert len(SHIPPED) == 9 and len(STUDIES) == 31   # 7 point-robot cards, the two Panda cards
+    assert [p.stem for p in TEACHERS] == ["point_mass_2d-dense2d"]  # the distilled dense2d card's teacher
+    assert read_card(shipped_checkpoint_dir() / "point_mass_2d-dense2d.json").distillation.teacher_sha256 == \
+        read_card(TEACHERS[0]).sha256
 
 
 def _contains(written, original, key=""):
@@ -36,7 +40,7 @@ def _contains(written, original, key=""):
         assert written == original or (original != original and written != written), key  # nan == nan here
 
 
-@pytest.mark.parametrize("path", SHIPPED + STUDIES, ids=lambda p: f"{p.parent.parent.name}/{p.stem}")
+@pytest.mark.parametrize("path", SHIPPED + TEACHERS + STUDIES, ids=lambda p: f"{p.parent.parent.name}/{p.stem}")
 def test_every_card_loads_unchanged_and_round_trips(path: Path):
     original = json.loads(path.read_text())
     card = read_card(path)
