@@ -77,7 +77,9 @@ def methods_for(robot_name: str, scene: str, default: LoadedModel, studies: list
     out: list[Method] = []
     flows = ([default] if default.horizon == horizon else []) + [m for m in mine if m.card.objective == FLOW_MATCHING]
     for model in flows:
-        tag = f"FlowMP {model.path}, {training_steps(model)} steps" + (f", H={model.horizon}" if horizon != 64 else "")
+        trained = (f"distilled from {model.card.distillation.teacher_solver} x {model.card.distillation.teacher_steps}"
+                   if model.card.distillation else f"{training_steps(model)} steps")
+        tag = f"FlowMP {model.path}, {trained}" + (f", H={model.horizon}" if horizon != 64 else "")
         guided = FlowMPSampler(model, solver, steps, recommended_weights(default, weight), f"{tag} guided")
         prior = FlowMPSampler(model, solver, steps, recommended_weights(default, 0.0), f"{tag} prior only")
         card_guided = recommended_weights(default).collision > 0

@@ -1,4 +1,4 @@
-"""Few-step sampling by distillation (reflow, ARCHITECTURE.md §4): a trained field (the
+"""Few-step sampling by distillation (reflow, ARCHITECTURE.md §3): a trained field (the
 teacher) and its sampler map noise to trajectories; a student, started from the teacher's
 weights, is trained by flow matching on those coupled (noise, trajectory) pairs. Along a
 coupled pair the path is a straight line, so the student's field points from the noise to the

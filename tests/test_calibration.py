@@ -35,6 +35,7 @@ def test_calibration_writes_a_measured_recommendation(tmp_path):
     start = guidance_start(Solver(rec["solver"]), rec["steps"])
     assert rec["guidance"]["start_fraction"] == start
     assert {r["start_fraction"] for r in rec["guidance_table"]} == {start}
+    assert ("guidance from t = 0" in rec["chosen_by"]) == (start == 0.0)
 
 
 def test_calibration_measures_the_field_alone(tiny_checkpoints, monkeypatch):

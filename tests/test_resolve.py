@@ -48,6 +48,28 @@ def test_open_options_come_from_the_card(tiny_model):
     assert isinstance(asked.seed, int) and asked.deadline.at is not None
 
 
+def test_a_cards_guidance_start_holds_at_its_own_setting_only(tiny_model):
+    """The card's start fraction was chosen for its solver and steps (calibration); another
+    setting gets sampler.guidance_start's: 0.25, or 0 where no evaluation reaches 0.25."""
+    from flowmp.models.resolve import guidance_weights
+
+    one_step = replace(tiny_model.card.recommended, solver=Solver.EULER, steps=1,
+                       guidance=replace(tiny_model.card.recommended.guidance, start_fraction=0.0))
+    two_midpoint = replace(one_step, solver=Solver.MIDPOINT, steps=2,
+                           guidance=replace(one_step.guidance, start_fraction=0.25))
+    none = Guidance()
+    assert guidance_weights(one_step, none, Solver.EULER, 1).start_fraction == 0.0
+    assert guidance_weights(one_step, none).start_fraction == 0.0  # no setting given: the card's own
+    assert guidance_weights(one_step, none, Solver.RK4, 30).start_fraction == 0.25
+    assert guidance_weights(two_midpoint, none, Solver.EULER, 1).start_fraction == 0.0
+    assert guidance_weights(two_midpoint, none, Solver.EULER, 2).start_fraction == 0.25
+    assert guidance_weights(one_step, Guidance(start_fraction=0.6), Solver.RK4, 30).start_fraction == 0.6
+    assert guidance_weights(two_midpoint, Guidance(start_fraction=0.6), Solver.EULER, 1).start_fraction == 0.6
+    # through resolve_request: the tiny card recommends Euler x 4 from 0.25
+    assert resolve_request(request(steps=1), tiny_model).guidance.start_fraction == 0.0
+    assert resolve_request(request(), tiny_model).guidance.start_fraction == 0.25
+
+
 def test_scene_and_request_obstacles_are_resolved_together(tiny_model):
     extra = Sphere((0.0, 0.0), 0.1)
     resolved = resolve_request(request(obstacles=(extra,)), tiny_model)

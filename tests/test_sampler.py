@@ -167,7 +167,7 @@ def test_evaluation_times_are_the_times_integrate_evaluates(solver, steps):
 
 
 def test_one_euler_step_is_guided_only_when_guidance_starts_at_zero(tiny_checkpoints):
-    """Calibration (models.calibration.guidance_start) moves guidance to t = 0 for one Euler step:
+    """sampler.guidance_start (calibration, resolve) moves guidance to t = 0 for one Euler step:
     from the default t = 0.25 it would never act there."""
     from flowmp.models.field.checkpoint import load_checkpoint
     from flowmp.models.sampler import GUIDANCE_START, GuidanceWeights, guidance_start, sample_flow
