@@ -52,7 +52,7 @@ def run_latency(out_dir: Path, queries: int, seed: int, scenes: list[str] | None
              "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r.scene} | {'yes' if r.extra else 'no'} | {r.method} | {100 * r.success:.0f}% | "
-                     f"{r.fraction_valid:.2f} | {r.p50_ms:.0f} | {r.p95_ms:.0f} |")
+                     f"{r.fraction_valid:.2f} | {r.p50_ms:.1f} | {r.p95_ms:.0f} |")  # .1f: 100.4 is over 100
     p50 = np.array([r.p50_ms for r in rows])
     lines += ["", f"p50 at most {P50_MS:.0f} ms in {int((p50 <= P50_MS).sum())} of {len(rows)} rows.", "",
               *stage_table_lines(stage_rows)]
