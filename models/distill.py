@@ -21,13 +21,13 @@ from tqdm import tqdm
 from .card import FLOW_MATCHING, UNCALIBRATED, DistillationRecord, ModelCard, training_from_metrics
 from .field.checkpoint import LoadedModel
 from .field.path import LinearPath
-from .field.training import TrainConfig, TrainingData, TrainingOutcome, train_field
+from .field.training import TrainConfig, TrainingData, TrainingOutcome, train_field, validation_mask
 from .queries import sample_queries
 from .registry import RANDOM_SCENE
-from .requests import Solver
+from .requests import GuidanceWeights, Solver
 from .robots import get_robot
-from .sampler import Condition, inpaint_endpoints, integrate
-from .scenes import load_scene
+from .sampler import SamplingTask, integrate, prepare_task
+from .scenes import ObstacleTensors, load_scene
 
 TEACHER_CHUNK = 512  # rows per teacher integration: the network's throughput flattens beyond this
 
@@ -108,42 +108,30 @@ def distillation_contexts(model: LoadedModel, count: int, seed: int) -> tuple[np
 def teacher_pairs(model: LoadedModel, starts: np.ndarray, goals: np.ndarray, per_context: int, solver: Solver,
                   steps: int, seed: int, progress: bool = True) -> TeacherPairs:
     """The teacher's unguided, inpainted samples: `per_context` per (start, goal), on the CPU.
-    The integration is `sample_flow`'s before guidance (the same solver, `Condition` and
-    inpainting), over a whole chunk of contexts at once, keeping the noise each sample came from."""
+    The sampler's own task (`sampler.prepare_task`: noise, `Condition`, inpainting) with a start
+    and goal per row and no guidance, over a chunk of contexts at a time, keeping each noise."""
     check_teacher(model)
-    norm, network, path, device = model.normalisation, model.network, LinearPath(), model.device
-    as_t = lambda v: norm.normalise_positions(torch.as_tensor(v, dtype=torch.float32, device=device))
-    start_n, goal_n = as_t(starts).repeat_interleave(per_context, 0), as_t(goals).repeat_interleave(per_context, 0)
-    context = np.repeat(np.arange(len(starts)), per_context)
+    no_obstacles = ObstacleTensors.from_obstacles((), len(starts[0]), model.device)
+    unguided = GuidanceWeights(collision=0.0)
+    starts, goals = np.repeat(starts, per_context, axis=0), np.repeat(goals, per_context, axis=0)
+    context = np.repeat(np.arange(len(starts) // per_context), per_context)
     generator = torch.Generator().manual_seed(seed)
-    d, rows = start_n.shape[1], len(start_n)
-    noise_parts, data_parts = [], []
-    for lo in tqdm(range(0, rows, TEACHER_CHUNK), desc="teacher", disable=not progress, dynamic_ncols=True):
-        s, g = start_n[lo:lo + TEACHER_CHUNK], goal_n[lo:lo + TEACHER_CHUNK]
-        noise = torch.randn((len(s), 3 * d, model.horizon), generator=generator).to(device)
-        condition = Condition(s, g, len(s))
-        cond = condition.tensor
-        project = inpaint_endpoints(noise, condition, path)
-
-        def field(x: torch.Tensor, t: float) -> torch.Tensor:
-            with torch.inference_mode():
-                return network(x, torch.full((x.shape[0],), t, device=device), cond)
-
-        final = integrate(field, project(path.initial_state(noise), 0.0), steps, solver, project).final
+    noise_parts, data_parts, cond_parts = [], [], []
+    for lo in tqdm(range(0, len(starts), TEACHER_CHUNK), desc="teacher", disable=not progress, dynamic_ncols=True):
+        rows = slice(lo, lo + TEACHER_CHUNK)
+        task = SamplingTask(starts[rows], goals[rows], len(starts[rows]), no_obstacles, 0.0, unguided, generator)
+        field, project, x0, noise = prepare_task(model, task)
+        final = integrate(field, x0, steps, solver, project).final
         noise_parts.append(noise.cpu())
         data_parts.append(final.cpu().clone())
-    cond = torch.cat([start_n, goal_n], dim=1).cpu()
-    return TeacherPairs(torch.cat(noise_parts), torch.cat(data_parts), cond, context)
+        cond_parts.append(field.cond.cpu())
+    return TeacherPairs(torch.cat(noise_parts), torch.cat(data_parts), torch.cat(cond_parts), context)
 
 
 def split_pairs(pairs: TeacherPairs, model: LoadedModel, validation_fraction: float, seed: int) -> TrainingData:
-    """Train/validation split by context (validation contexts never trained on)."""
-    rng = np.random.default_rng(seed)
-    contexts = np.unique(pairs.context)
-    # as models.field.training.prepare_data: at least one validation context when asked for any
-    n_val = (max(1, int(round(validation_fraction * len(contexts))))
-             if validation_fraction > 0 and len(contexts) > 1 else 0)
-    is_val = torch.as_tensor(np.isin(pairs.context, rng.choice(contexts, size=n_val, replace=False)))
+    """Train/validation split by context (validation contexts never trained on), as the
+    expert data's (models.field.training.validation_mask)."""
+    is_val = torch.as_tensor(validation_mask(pairs.context, validation_fraction, seed))
     pick = lambda mask: (pairs.data[mask].contiguous(), pairs.cond[mask].contiguous(), pairs.noise[mask].contiguous())
     (tx, tc, tn), (vx, vc, vn) = pick(~is_val), pick(is_val)
     return TrainingData(tx, tc, vx, vc, model.normalisation, train_noise=tn, val_noise=vn)

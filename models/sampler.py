@@ -29,8 +29,9 @@ if TYPE_CHECKING:  # models.budget imports this module
 Field = Callable[[torch.Tensor, float], torch.Tensor]
 Projection = Callable[[torch.Tensor, float], torch.Tensor]
 
-EVALUATIONS_PER_STEP = {Solver.EULER: 1, Solver.MIDPOINT: 2, Solver.RK4: 4}
+# the flow times, in steps, at which one step of each solver evaluates the field (`integrate`)
 _STAGE_TIMES = {Solver.EULER: (0.0,), Solver.MIDPOINT: (0.0, 0.5), Solver.RK4: (0.0, 0.5, 0.5, 1.0)}
+EVALUATIONS_PER_STEP = {solver: len(times) for solver, times in _STAGE_TIMES.items()}
 
 
 GUIDANCE_START = GuidanceWeights(collision=0.0).start_fraction  # the default flow time guidance starts at
@@ -319,8 +320,9 @@ class _EveryDeadline:
             self.deadlines[0].check()
 
 
-def _prepare(model: LoadedModel, task: SamplingTask) -> tuple[PosteriorField, Projection, torch.Tensor, torch.Tensor]:
-    """A task's field, inpainting projection, initial state (projected) and noise."""
+def prepare_task(model: LoadedModel, task: SamplingTask) -> tuple[PosteriorField, Projection, torch.Tensor, torch.Tensor]:
+    """A task's field, inpainting projection, initial state (projected) and noise (also what
+    models.distill integrates for its teacher's samples)."""
     norm = model.normalisation
     as_t = lambda v: torch.as_tensor(np.asarray(v, dtype=float), dtype=torch.float32, device=model.device)
     condition = Condition(norm.normalise_positions(as_t(task.start)), norm.normalise_positions(as_t(task.goal)),
@@ -351,7 +353,7 @@ def sample_flow_batch(model: LoadedModel, tasks: Sequence[SamplingTask], steps: 
     t_start = tasks[0].t_start
     if any(t.t_start != t_start for t in tasks):
         raise ValueError("merged sampling tasks must start at the same flow time")
-    prepared = [_prepare(model, task) for task in tasks]
+    prepared = [prepare_task(model, task) for task in tasks]
     sizes = [task.batch for task in tasks]
     fields, projects = [p[0] for p in prepared], [p[1] for p in prepared]
     merged = MergedField(model, fields, sizes)

@@ -62,15 +62,21 @@ def channel_scales(values: np.ndarray) -> np.ndarray:
     return np.maximum(np.sqrt((values.astype(np.float64) ** 2).mean(axis=(0, 1))), 1e-3)
 
 
+def validation_mask(context: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """Which rows (N,) belong to the validation contexts: `fraction` of the distinct contexts (at
+    least one when asked for any and there are two or more), drawn with `seed`."""
+    rng = np.random.default_rng(seed)
+    contexts = np.unique(context)
+    n_val = max(1, int(round(fraction * len(contexts)))) if fraction > 0 and len(contexts) > 1 else 0
+    val_contexts = rng.choice(contexts, size=n_val, replace=False) if n_val else np.array([], dtype=context.dtype)
+    return np.isin(context, val_contexts)
+
+
 def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, context: np.ndarray,
                  config: TrainConfig) -> TrainingData:
     """Split by context (validation contexts never seen in training), optionally add the
     reversed trajectories, measure channel scales on the training split, encode."""
-    rng = np.random.default_rng(config.seed)
-    contexts = np.unique(context)
-    n_val = max(1, int(round(config.validation_fraction * len(contexts)))) if config.validation_fraction > 0 and len(contexts) > 1 else 0
-    val_contexts = rng.choice(contexts, size=n_val, replace=False) if n_val else np.array([], dtype=context.dtype)
-    is_val = np.isin(context, val_contexts)
+    is_val = validation_mask(context, config.validation_fraction, config.seed)
 
     def split(mask: np.ndarray):
         parts = [q[mask], qd[mask], qdd[mask]]
