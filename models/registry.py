@@ -121,7 +121,7 @@ def _check_network(model: LoadedModel, path: Path) -> None:
     d, horizon = model.card.network.dof, model.horizon
     x = torch.zeros((1, 3 * d, horizon), device=model.device)
     with torch.inference_mode():
-        out = model.network(x, torch.full((1,), 0.5, device=model.device), torch.zeros((1, 2 * d), device=model.device))
+        out = model.inference_network()(x, torch.full((1,), 0.5, device=model.device), torch.zeros((1, 2 * d), device=model.device))
     if tuple(out.shape) != tuple(x.shape) or not bool(torch.isfinite(out).all()):
         raise CheckpointError(f"{path}: the network's field is not finite (or not of the state's shape {tuple(x.shape)}) "
                               "at the zero state")

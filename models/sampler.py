@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Callable, Protocol, Sequence
 import numpy as np
 import torch
 
-from .field.checkpoint import LoadedModel
+from .field.checkpoint import INFERENCE_ROWS, LoadedModel
 from .field.path import PATHS, LinearPath, ProbabilityPath, get_path
 from .requests import Channels, GuidanceWeights, Solver
 from .scenes import ObstacleTensors
@@ -172,7 +172,7 @@ class PosteriorField:
         self.evaluations += 1
         tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
         with torch.inference_mode():
-            return self.model.network(x, tt, self.cond)
+            return self.model.inference_network()(x, tt, self.cond)
 
     def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
         return self.posterior(x, self.prior(x, t), t)
@@ -273,8 +273,8 @@ class SamplingTask:
 # kernels pick their algorithm by shape: on the dev CPU a call of fewer than 16 rows rounds
 # differently (~2e-6) from a larger one. At one fixed shape a row's result depends on that row
 # alone, wherever it sits in the chunk, so a task gets the same bits alone or merged with others.
-# 32 rows cost about what 25 (the default request) do.
-NETWORK_ROWS = 32
+# 32 rows cost about what 25 (the default request) do. The traced network is traced at this shape.
+NETWORK_ROWS = INFERENCE_ROWS
 
 
 def evaluate_network(network: torch.nn.Module, x: torch.Tensor, t: float, cond: torch.Tensor) -> torch.Tensor:
@@ -300,7 +300,7 @@ class MergedField:
         self.cond = torch.cat([f.cond for f in self.fields])
 
     def __call__(self, x: torch.Tensor, t: float) -> torch.Tensor:
-        f = evaluate_network(self.model.network, x, t, self.cond)
+        f = evaluate_network(self.model.inference_network(), x, t, self.cond)
         parts = []
         for field, xi, fi in zip(self.fields, x.split(self.sizes), f.split(self.sizes)):
             field.evaluations += 1

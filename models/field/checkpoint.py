@@ -4,18 +4,25 @@ recommended sampler settings). Never pickle."""
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, replace
+import logging
+import threading
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from ..card import CheckpointError, ModelCard, read_card, write_card
-from .network import TemporalUNet
+from .network import TemporalUNet, inference_module
 from .normalisation import Normalisation
 
 __all__ = ["CheckpointError", "LoadedModel", "Normalisation", "file_sha256", "save_checkpoint", "load_checkpoint",
            "load_weights"]
+
+
+_log = logging.getLogger(__name__)
+_TRACE_LOCK = threading.Lock()  # concurrent first requests trace a model once
+INFERENCE_ROWS = 32  # the rows of every sampler call (models.sampler.NETWORK_ROWS)
 
 
 @dataclass(frozen=True)
@@ -26,6 +33,21 @@ class LoadedModel:
     card: ModelCard
     network: TemporalUNet
     device: torch.device
+    _inference: list = field(default_factory=list, init=False, compare=False, repr=False)
+
+    def inference_network(self) -> torch.nn.Module:
+        """The network for sampling: traced and frozen (network.inference_module, ~30% less
+        time a call, the same bits), built on the first call (~0.3 s; the registry's load check
+        makes it) and kept; the eager network where tracing fails (logged)."""
+        if not self._inference:
+            with _TRACE_LOCK:
+                if not self._inference:
+                    try:
+                        self._inference.append(inference_module(self.network, INFERENCE_ROWS))
+                    except (RuntimeError, AttributeError, torch.jit.Error) as exc:  # TorchScript cannot trace it (or is gone)
+                        _log.warning("model %s samples with the eager network: tracing failed (%s)", self.id, exc)
+                        self._inference.append(self.network)
+        return self._inference[0]
 
     @property
     def id(self) -> str:

@@ -3,6 +3,7 @@ for the position, velocity and acceleration channels at once (ARCHITECTURE.md §
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -55,9 +56,23 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([args.sin(), args.cos()], dim=-1)
 
 
+class Mish(nn.Module):
+    """Mish, x * tanh(softplus(x)), as x * n / (n + 2) with n = e^x (e^x + 2) (the same function:
+    tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)), in place without autograd. On
+    this CPU torch's Mish took ~330 us a call at a request's sizes, a quarter of the network's
+    time; this takes ~80 us and agrees to 1e-6. Where autograd records (training), torch's."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() and x.requires_grad:
+            return nn.functional.mish(x)
+        e = x.clamp(max=20.0).exp_()    # beyond 20, n / (n + 2) is 1 in float32 (and e^x would overflow)
+        n = (e + 2.0).mul_(e)
+        return n.div_(n + 2.0).mul_(x)
+
+
 class ConvBlock(nn.Sequential):
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
-        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), Mish())
 
 
 class ResidualBlock(nn.Module):
@@ -67,7 +82,7 @@ class ResidualBlock(nn.Module):
         super().__init__()
         self.first = ConvBlock(c_in, c_out, kernel, groups)
         self.second = ConvBlock(c_out, c_out, kernel, groups)
-        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, c_out))
+        self.embed = nn.Sequential(Mish(), nn.Linear(embed_dim, c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
@@ -82,8 +97,8 @@ class TemporalUNet(nn.Module):
         super().__init__()
         self.config = config
         e = config.embed_dim
-        self.time_embed = nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 2 * e), nn.Mish(), nn.Linear(2 * e, e))
-        self.cond_embed = nn.Sequential(nn.Linear(2 * config.dof, 2 * e), nn.Mish(), nn.Linear(2 * e, e))
+        self.time_embed = nn.Sequential(SinusoidalEmbedding(e), nn.Linear(e, 2 * e), Mish(), nn.Linear(2 * e, e))
+        self.cond_embed = nn.Sequential(nn.Linear(2 * config.dof, 2 * e), Mish(), nn.Linear(2 * e, e))
         widths = [config.base_channels * m for m in config.channel_mults]
         k, g = config.kernel_size, config.groups
         self.inp = nn.Conv1d(config.state_channels + config.extra_input_channels, widths[0], k, padding=k // 2)
@@ -166,3 +181,23 @@ class TemporalUNet(nn.Module):
 
 def parameter_count(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+def inference_module(network: TemporalUNet, rows: int) -> nn.Module:
+    """The network traced at (rows, C, H) and frozen (TorchScript) for inference: freezing folds
+    the weights in and pre-packs them for the CPU's convolution kernels, which eager mode
+    re-lays out at every call. On the dev CPU one call at a request's 32 rows takes ~12 ms
+    instead of ~17, with the same bits at every batch size (tests/test_network.py). The
+    network has no shape-dependent control flow, so the trace holds for any rows. TorchScript
+    is deprecated in favour of torch.compile, which measured slower here (~21 ms a call, after
+    ~25 s of compilation per model and shape), so its warnings are silenced, as is the tracer's
+    about group_norm's input-size check (a check, not data flow)."""
+    config = network.config
+    device = next(network.parameters()).device
+    x = torch.zeros((rows, config.state_channels + config.extra_input_channels, config.horizon), device=device)
+    t = torch.full((rows,), 0.5, device=device)
+    cond = torch.zeros((rows, 2 * config.dof), device=device)
+    with torch.inference_mode(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.freeze(torch.jit.trace(network.eval(), (x, t, cond), check_trace=False))
