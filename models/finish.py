@@ -264,18 +264,32 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     control = sanitise(control, robot, start, goal)
     deadline.check()  # between the stages of the finish (models.budget)
     t_smooth = time.perf_counter()
-    control = smooth_controls(control, fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth,
-                              deadline)
+    guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep,
+                           inputs.smooth.dense, deadline)
+    hopeful = slice(None)
+    if inputs.smooth.enabled or inputs.retime.enabled:
+        gap, inside = guard.measure(control)
+        # A curve still this deep inside an obstacle after the polish is one Coal rejects: it
+        # keeps its polished shape and uniform timing (and is verified like every other)
+        keep = gap.amin(dim=1) >= -hopeless_depth(robot)
+        if not bool(keep.all()):
+            hopeful = keep.nonzero().squeeze(1)
+            gap, inside = gap[hopeful], inside[hopeful]
+        control = control.clone()
+        if len(gap):
+            control[hopeful] = smooth_controls(control[hopeful], fit, inputs.obstacles, robot.collision_radius, lower,
+                                               upper, inputs.smooth, deadline, measured=(gap, inside))
     t_retime = time.perf_counter()
     deadline.check()
     # retimed along the path within the limits (models.retime); the original polygon is a
-    # candidate, so no motion gets longer
-    # a refit moves the path by millimetres: it must keep the clearance the smoothing kept
-    guard = ClearanceGuard(fit, inputs.obstacles, robot.collision_radius, lower, upper, inputs.smooth.keep,
-                           inputs.smooth.dense, deadline)
-    required = guard.requirement(control) if inputs.retime.enabled else None
-    control = retime_controls(fit, control, inputs.limits, lambda c: certified_duration(fit, c, inputs.limits),
-                              inputs.retime, acceptable=lambda c: guard.keeps(c, required), deadline=deadline)
+    # candidate, so no motion gets longer. A refit moves the path by millimetres: it must keep
+    # the clearance the smoothing kept
+    if inputs.retime.enabled and len(control[hopeful]):
+        polygons = control[hopeful]
+        required = guard.requirement(polygons)
+        control[hopeful] = retime_controls(fit, polygons, inputs.limits,
+                                           lambda c: certified_duration(fit, c, inputs.limits), inputs.retime,
+                                           acceptable=lambda c: guard.keeps(c, required), deadline=deadline)
     deadline.check()
     timed = time_trajectories(fit, control, inputs.length, inputs.limits, inputs.duration, inputs.dt)
     t1 = time.perf_counter()
@@ -287,6 +301,20 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     return verified, StageTimings(polish=polish_ms, smoothing=smoothing_ms, verification=verification_ms,
                                   timing=timing_ms, collision=verified.collision_ms, limits=verified.limits_ms,
                                   total=polish_ms + smoothing_ms + verification_ms)
+
+
+# How deep (m) the polish's own clearance may still put a curve inside an obstacle before the
+# finish stops smoothing and retiming it. Measured against Coal's verdicts (runs of 20 dense2d
+# and maze2d queries, 8 of shelf + extra and cage): for a point, at 5 mm (the distance grid's
+# cell) no flagged curve was valid, and 60-100% of the invalid ones were flagged; the arm's
+# covering spheres reach ~2 cm beyond its meshes (at 1 cm, a quarter of cage's flagged curves
+# were valid), at 3 cm none was and 63% of the invalid were flagged.
+HOPELESS_DEPTH_POINT = 0.005
+HOPELESS_DEPTH_ARM = 0.03
+
+
+def hopeless_depth(robot: Robot) -> float:
+    return HOPELESS_DEPTH_POINT if robot.is_point else HOPELESS_DEPTH_ARM
 
 
 def sanitise(control: torch.Tensor, robot: Robot, start: np.ndarray, goal: np.ndarray, slack: float = 1.0) -> torch.Tensor:

@@ -102,8 +102,10 @@ class ClearanceGuard:
         inside = ((points >= self.lower.double()) & (points <= self.upper.double())).all(dim=(1, 2))
         return gap, inside
 
-    def requirement(self, polygons: torch.Tensor) -> ClearanceRequirement:
-        gap, inside = self.measure(polygons)
+    def requirement(self, polygons: torch.Tensor,
+                    measured: tuple[torch.Tensor, torch.Tensor] | None = None) -> ClearanceRequirement:
+        """What a replacement of `polygons` must keep; `measured`: their `measure`, if at hand."""
+        gap, inside = measured if measured is not None else self.measure(polygons)
         return ClearanceRequirement(torch.clamp(gap.amin(dim=1), max=self.keep), inside)
 
     def keeps(self, candidates: torch.Tensor, required: ClearanceRequirement) -> torch.Tensor:
@@ -118,9 +120,11 @@ class ClearanceGuard:
 
 def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | ClearanceField, radius: float,
                     lower: torch.Tensor, upper: torch.Tensor, config: SmoothConfig = SmoothConfig(),
-                    deadline: Deadline = NO_DEADLINE) -> torch.Tensor:
+                    deadline: Deadline = NO_DEADLINE,
+                    measured: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """Smoothed control polygons (N, n_ctrl, d), same dtype; see the module docstring. The
-    deadline is checked per strength and per GUARD_CHUNK curves of each clearance call."""
+    deadline is checked per strength and per GUARD_CHUNK curves of each clearance call.
+    `measured`: the polygons' ClearanceGuard.measure, when the caller has it."""
     if not config.enabled or control.shape[1] <= 2 * FIXED + 1:
         return control
     dtype = control.dtype
@@ -129,8 +133,9 @@ def smooth_controls(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleT
     gram, coupling, unit = (torch.as_tensor(m, dtype=torch.float64) if isinstance(m, np.ndarray) else m
                             for m in _jerk_operators(fit.knots, fit.n_ctrl, config.dense))
     support = torch.as_tensor(_support(fit.knots, fit.n_ctrl, config.dense))
-    gap, _ = guard.measure(c)
-    required = guard.requirement(c)
+    measured = measured if measured is not None else guard.measure(c)
+    gap = measured[0]
+    required = guard.requirement(c, measured)
     # a control point whose curve section runs close to an obstacle is held near its polished
     # place; one with room is free to straighten the curve
     local = torch.where(support[None], gap[:, None, :], torch.full_like(gap[:, None, :], float("inf"))).amin(dim=2)

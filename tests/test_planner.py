@@ -101,6 +101,44 @@ def test_control_lines_go_through_the_same_stages_and_polish_helps():
     assert counts[1] > counts[0]
 
 
+def test_a_curve_deep_in_an_obstacle_is_neither_smoothed_nor_retimed_and_a_free_one_is(monkeypatch):
+    from flowmp.models import finish as finish_module
+    from flowmp.models.finish import HOPELESS_DEPTH_POINT
+    from flowmp.models.requests import Channels
+    from flowmp.models.retime import RetimeConfig
+    from flowmp.models.scenes import Box
+
+    robot = get_robot("point_mass_2d")
+    box = Box(center=(0.0, 0.0), size=(0.4, 0.4))
+    start, goal = np.array([-0.8, 0.0]), np.array([0.8, 0.0])
+    s = np.linspace(0.0, 1.0, 64)[:, None]
+    blend = 10 * s**3 - 15 * s**4 + 6 * s**5                                 # rest to rest
+    line, bump = start + blend * (goal - start), np.sin(np.pi * s) ** 2 * np.array([0.0, 1.0])
+    through, around = line + 0.15 * bump, line + 0.6 * bump                 # 5 cm deep in the box; over it
+    q = torch.as_tensor(np.stack([through, around]))
+    qd = torch.gradient(q, spacing=1.0 / 63, dim=1)[0]
+    channels = Channels(q, qd, torch.gradient(qd, spacing=1.0 / 63, dim=1)[0])
+    obstacles = ObstacleTensors.from_obstacles((box,), 2)
+    inputs = dict(robot=robot, checker=CollisionChecker(robot, (box,)), fit=QuinticFit.build(64), obstacles=obstacles,
+                  limits=resolve_limits(robot, Limits()), start=start, goal=goal, length=64,
+                  polish=PolishConfig(iterations=0))
+    rows = {}
+    smooth, retime = finish_module.smooth_controls, finish_module.retime_controls
+    monkeypatch.setattr(finish_module, "smooth_controls", lambda control, *a, **k:
+                        rows.setdefault("smooth_controls", len(control)) and smooth(control, *a, **k))
+    monkeypatch.setattr(finish_module, "retime_controls", lambda fit, control, *a, **k:
+                        rows.setdefault("retime_controls", len(control)) and retime(fit, control, *a, **k))
+    finished, _ = finish(channels, FinishInputs(**inputs))
+    assert rows == {"smooth_controls": 1, "retime_controls": 1}            # the free curve's work only
+    monkeypatch.undo()
+    uniform, _ = finish(channels, FinishInputs(**inputs, retime=RetimeConfig(enabled=False)))
+    deep, clear = finished.trajectories
+    assert float(signed_distance(torch.as_tensor(deep.q).float(), obstacles).min()) < -HOPELESS_DEPTH_POINT
+    assert not deep.valid and clear.valid and deep.rejected_by
+    assert deep.duration == uniform.trajectories[0].duration and np.array_equal(deep.q, uniform.trajectories[0].q)
+    assert clear.duration < 0.95 * uniform.trajectories[1].duration      # retimed
+
+
 def test_runaway_samples_are_replaced_by_the_straight_line():
     robot = get_robot("point_mass_2d")
     control = torch.zeros(3, 32, 2, dtype=torch.float64)
