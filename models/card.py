@@ -107,6 +107,24 @@ class DistillationRecord:
 
 
 @dataclass(frozen=True, kw_only=True)
+class AggregationRecord:
+    """How a field was fine-tuned on aggregated data (models.aggregate): the card it started from,
+    the queries of its scene it was asked (seed), those it failed alone, and how many of the
+    fallback's trajectories for them joined its expert data (each `repeats` times)."""
+
+    base: str
+    base_sha256: str
+    queries: int
+    seed: int
+    failed: int
+    solved: int
+    added: int
+    repeats: int
+    time_s: float
+    base_training_command: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
 class Recommendation:
     """The sampler settings a request gets when it names none (ARCHITECTURE.md §4, §5), and the
     measurements behind them (models.calibration; one opaque dict per row, empty until
@@ -150,6 +168,7 @@ class ModelCard:
     recommended: Recommendation
     diffusion: DDPMSchedule | None = None  # DDPM checkpoints only
     distillation: DistillationRecord | None = None  # distilled students only (models.distill)
+    aggregation: AggregationRecord | None = None  # fine-tuned on aggregated data only (models.aggregate)
     note: str | None = None
     weights: str | None = None
     sha256: str | None = None
@@ -283,6 +302,7 @@ class _Reader:
             "dataset": lambda v, k: self.record(DatasetRecord, v, k),
             "training": self.training, "recommended": self.recommendation, "diffusion": self.schedule,
             "distillation": lambda v, k: None if v is None else self.record(DistillationRecord, v, k),
+            "aggregation": lambda v, k: None if v is None else self.record(AggregationRecord, v, k),
         }, required_extra=_SAVED_KEYS)
 
 

@@ -73,9 +73,10 @@ def validation_mask(context: np.ndarray, fraction: float, seed: int) -> np.ndarr
 
 
 def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, context: np.ndarray,
-                 config: TrainConfig) -> TrainingData:
+                 config: TrainConfig, normalisation: Normalisation | None = None) -> TrainingData:
     """Split by context (validation contexts never seen in training), optionally add the
-    reversed trajectories, measure channel scales on the training split, encode."""
+    reversed trajectories, measure channel scales on the training split (or keep the given
+    `normalisation`: a fine-tune's, whose weights were trained in it), encode."""
     is_val = validation_mask(context, config.validation_fraction, config.seed)
 
     def split(mask: np.ndarray):
@@ -89,8 +90,8 @@ def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, c
 
     train, val = split(~is_val), split(is_val)
     half = 0.5 * (robot.upper - robot.lower)
-    norm = Normalisation(robot.lower.astype(float), robot.upper.astype(float),
-                         channel_scales(train[1] / half), channel_scales(train[2] / half))
+    norm = normalisation or Normalisation(robot.lower.astype(float), robot.upper.astype(float),
+                                          channel_scales(train[1] / half), channel_scales(train[2] / half))
 
     def encode(parts):
         tq, tqd, tqdd = (torch.as_tensor(np.ascontiguousarray(p), dtype=torch.float32) for p in parts)
