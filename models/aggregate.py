@@ -25,12 +25,13 @@ from .card import UNCALIBRATED, AggregationRecord, DatasetRecord, ModelCard, tra
 from .experts import ExpertSet
 from .field.checkpoint import LoadedModel
 from .field.path import get_path
-from .field.training import TrainConfig, TrainingOutcome, prepare_data, train_field
+from .field.training import TrainConfig, TrainingOutcome, prepare_data, train_field, validation_mask
 from .planner import plan
 from .requests import FallbackMode, PlanRequest, ReturnMode, Source
 from .robots import get_robot
 
-__all__ = ["AggregateConfig", "AggregateOutcome", "FINE_TUNING", "aggregate", "aggregated_card", "fallback_experts"]
+__all__ = ["AggregateConfig", "AggregateOutcome", "FINE_TUNING", "NothingToAggregate", "aggregate", "aggregated_card",
+           "check_dataset", "fallback_experts"]
 
 # A fine-tune of trained weights: a tenth of a training's steps at a third of its rate
 FINE_TUNING = TrainConfig(steps=4000, learning_rate=1e-4, validate_every=500)
@@ -52,19 +53,32 @@ class AggregateOutcome:
     record: AggregationRecord
 
 
+class NothingToAggregate(ValueError):
+    """The fallback solved none of the requests the field failed (or it failed none)."""
+
+
 def _requests(model: LoadedModel, config: AggregateConfig) -> list[PlanRequest]:
-    return [replace(r, seed=config.seed + i, num_trajectories=25, length=model.horizon)
+    return [replace(r, seed=config.seed + i, num_trajectories=25)
             for i, r in enumerate(calibration_requests(model.card, config.queries, config.seed))]
+
+
+def check_dataset(model: LoadedModel, expert: ExpertSet) -> None:
+    """The expert data must be of the field's robot, scene and horizon (ValueError otherwise)."""
+    meta = expert.metadata
+    if (meta.get("robot"), meta.get("scene"), expert.horizon) != (model.robot, model.scene, model.horizon):
+        raise ValueError(f"the dataset ({meta.get('robot')}, scene {meta.get('scene')}, horizon {expert.horizon}) "
+                         f"is not the field's ({model.robot}, scene {model.scene}, horizon {model.horizon})")
 
 
 def fallback_experts(model: LoadedModel, requests: list[PlanRequest], per_query: int,
                      progress: bool = True) -> tuple[list[int], list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]]:
     """The requests the field alone answers with no valid trajectory (their indices), and for
     each of them the fallback's valid trajectories, best first, as (request index, q, dQ/ds,
-    d2Q/ds2) at the field's horizon: the answer's waypoints are evenly spaced in time, so the
-    phase derivatives are qd T and qdd T^2."""
+    d2Q/ds2) at the field's horizon: the answers are asked for at that many waypoints and no
+    fixed rate, so they are evenly spaced in time and the phase derivatives are qd T and qdd T^2."""
     from tqdm import tqdm
 
+    requests = [replace(r, length=model.horizon, dt=None) for r in requests]
     failed, solutions = [], []
     for i, request in enumerate(tqdm(requests, desc="field alone", disable=not progress)):
         if plan(model, replace(request, fallback=FallbackMode.NEVER, return_mode=ReturnMode.BEST)).num_valid == 0:
@@ -81,15 +95,13 @@ def aggregate(model: LoadedModel, expert: ExpertSet, config: AggregateConfig = A
               progress: bool = True) -> AggregateOutcome:
     """Fallback solutions for the field's failures, added to `expert` (its training data), and the
     field's weights fine-tuned on the union."""
-    if expert.horizon != model.horizon or expert.metadata.get("robot") != model.robot:
-        raise ValueError(f"the dataset ({expert.metadata.get('robot')}, horizon {expert.horizon}) is not the "
-                         f"field's ({model.robot}, horizon {model.horizon})")
+    check_dataset(model, expert)
     started = time.perf_counter()
     requests = _requests(model, config)
     failed, solutions = fallback_experts(model, requests, config.per_query, progress)
     if not solutions:
-        raise ValueError(f"the field failed {len(failed)} of {len(requests)} requests and the fallback solved none: "
-                         "nothing to aggregate")
+        raise NothingToAggregate(f"the field failed {len(failed)} of {len(requests)} requests and the fallback "
+                                 "solved none: nothing to aggregate")
     first = int(expert.context.max()) + 1  # new contexts after the expert data's
     rows = [s for s in solutions for _ in range(config.repeats)]
     q = np.stack([r[1] for r in rows]).astype(np.float32)
@@ -98,27 +110,50 @@ def aggregate(model: LoadedModel, expert: ExpertSet, config: AggregateConfig = A
         qdd=np.concatenate([expert.qdd, np.stack([r[3] for r in rows])]),
         start=np.concatenate([expert.start, q[:, 0]]), goal=np.concatenate([expert.goal, q[:, -1]]),
         context=np.concatenate([expert.context, first + np.array([r[0] for r in rows], dtype=np.int64)]),
-        metadata=dict(expert.metadata, aggregated={"base": model.id, "queries": len(requests), "seed": config.seed,
-                                                   "failed": len(failed), "added": len(solutions),
-                                                   "repeats": config.repeats}))
+        metadata=_metadata(expert.metadata, len(expert) + len(rows), model.id, len(requests), config, failed,
+                           solutions))
     robot = get_robot(model.robot)
     net = model.network.config
+    card = model.card
     training = replace(config.training, base_channels=net.base_channels, channel_mults=net.channel_mults,
                        output=net.output)
-    prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, training, model.normalisation)
-    outcome = train_field(robot, prepared, get_path(model.card.path), training, model.horizon, progress,
+    # the expert data keeps the base training's split (its validation contexts stay unseen); the
+    # new contexts all train
+    base_split = validation_mask(expert.context, card.training.config.validation_fraction, card.training.config.seed)
+    validation = np.concatenate([base_split, np.zeros(len(rows), dtype=bool)])
+    prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, training, model.normalisation, validation)
+    outcome = train_field(robot, prepared, get_path(card.path), training, model.horizon, progress,
                           init=copy.deepcopy(model.network).cpu())
-    card = model.card
+    if outcome.normalisation.to_dict() != card.normalisation.to_dict():
+        raise RuntimeError("the fine-tune changed the field's normalisation")  # its weights would not fit it
     record = AggregationRecord(base=card.id, base_sha256=card.sha256 or "", queries=len(requests), seed=config.seed,
                                failed=len(failed), solved=len({s[0] for s in solutions}), added=len(solutions),
                                repeats=config.repeats, time_s=round(time.perf_counter() - started, 1),
-                               base_training_command=card.training.command)
+                               base_training_command=card.training.command,
+                               base_dataset_command=card.dataset.command)
     return AggregateOutcome(outcome, data, record)
+
+
+def _metadata(base: dict, trajectories: int, model_id: str, queries: int, config: AggregateConfig,
+              failed: list[int], solutions: list) -> dict:
+    """The aggregated set's metadata: the expert data's, with its counts brought up to date and
+    what was added (the expert data's own command under aggregated.base_command)."""
+    solved = len({s[0] for s in solutions})
+    meta = dict(base, trajectories=trajectories,
+                aggregated={"base": model_id, "queries": queries, "seed": config.seed, "failed": len(failed),
+                            "solved": solved, "added": len(solutions), "repeats": config.repeats,
+                            "base_command": base.get("command")})
+    meta["counts"] = dict(base.get("counts", {}), trajectories=trajectories)
+    for key, extra in (("contexts", len(failed)), ("contexts_solved", solved)):
+        if isinstance(base.get(key), int):
+            meta[key] = base[key] + extra
+    return meta
 
 
 def aggregated_card(base: ModelCard, outcome: AggregateOutcome, model_id: str, command: str,
                     dataset: DatasetRecord) -> ModelCard:
     """The fine-tuned field's card: the base's robot, scene, path, normalisation and network, the
     aggregated dataset's record, its own training and aggregation records, uncalibrated."""
-    return replace(base, id=model_id, dataset=dataset, training=training_from_metrics(outcome.training.metrics, command),
+    return replace(base, id=model_id, dataset=dataset, normalisation=outcome.training.normalisation,
+                   training=training_from_metrics(outcome.training.metrics, command),
                    recommended=UNCALIBRATED, aggregation=outcome.record, weights=None, sha256=None)

@@ -122,6 +122,7 @@ class AggregationRecord:
     repeats: int
     time_s: float
     base_training_command: str | None = None
+    base_dataset_command: str | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -286,7 +286,7 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
     # the clearance the smoothing kept
     if inputs.retime.enabled and len(control[hopeful]):
         polygons = control[hopeful]
-        required = guard.requirement(polygons)
+        required = guard.requirement(polygons, None if inputs.smooth.enabled else (gap, inside))
         control[hopeful] = retime_controls(fit, polygons, inputs.limits,
                                            lambda c: certified_duration(fit, c, inputs.limits), inputs.retime,
                                            acceptable=lambda c: guard.keeps(c, required), deadline=deadline)

@@ -118,10 +118,12 @@ def _check_servable(card: ModelCard, path: Path) -> None:
 def _check_network(model: LoadedModel, path: Path) -> None:
     """One evaluation of the field at mid flow time on the zero state: weights that load but
     cannot be evaluated at the card's horizon, or give NaN, are caught here and not in a request."""
-    d, horizon = model.card.network.dof, model.horizon
-    x = torch.zeros((1, 3 * d, horizon), device=model.device)
+    net = model.card.network
+    x = torch.zeros((1, net.state_channels + net.extra_input_channels, model.horizon), device=model.device)
+    field_shape = (1, net.state_channels, model.horizon)  # a higher-order path's extra channels are inputs only
     with torch.inference_mode():
-        out = model.inference_network()(x, torch.full((1,), 0.5, device=model.device), torch.zeros((1, 2 * d), device=model.device))
-    if tuple(out.shape) != tuple(x.shape) or not bool(torch.isfinite(out).all()):
-        raise CheckpointError(f"{path}: the network's field is not finite (or not of the state's shape {tuple(x.shape)}) "
+        out = model.inference_network()(x, torch.full((1,), 0.5, device=model.device),
+                                        torch.zeros((1, 2 * net.dof), device=model.device))
+    if tuple(out.shape) != field_shape or not bool(torch.isfinite(out).all()):
+        raise CheckpointError(f"{path}: the network's field is not finite (or not of the field's shape {field_shape}) "
                               "at the zero state")

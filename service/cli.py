@@ -14,7 +14,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from .cli_fields import add_field_commands, command_line as _command
+from .cli_fields import add_field_commands, command_line
 
 
 # `flowmp serve` flag -> Settings field; a flag left out leaves its FLOWMP_* variable (or the default) in charge
@@ -67,7 +67,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     data = generate_dataset(robot, args.scene, contexts=args.contexts, per_context=args.per_context, seed=args.seed,
                             horizon=args.horizon, n_via=args.n_via, workers=args.workers, progress=not args.quiet,
                             ray=args.ray)
-    data.metadata["command"] = _command(args)
+    data.metadata["command"] = command_line(args)
     data.metadata["generation_time_s"] = round(time.perf_counter() - started, 1)
     data.save(out)
     print(summary(data))

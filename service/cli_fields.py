@@ -104,35 +104,43 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
 
     from dataclasses import replace
 
-    from flowmp.models.aggregate import FINE_TUNING, AggregateConfig, aggregate, aggregated_card
+    from flowmp.models.aggregate import (FINE_TUNING, AggregateConfig, NothingToAggregate, aggregate,
+                                         aggregated_card, check_dataset)
     from flowmp.models.card import DatasetRecord
     from flowmp.models.experts import ExpertSet
-    from flowmp.models.field.checkpoint import file_sha256, load_checkpoint, save_checkpoint
+    from flowmp.models.field.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint
 
     torch.set_num_threads(args.threads) if args.threads else None
-    base = load_checkpoint(Path(args.card))
-    model_id = args.id or base.id
     out = Path(args.out)
-    try:
+    try:  # every setting and input is checked before the requests' minutes of planning
+        base = load_checkpoint(Path(args.card))
+        model_id = args.id or base.id
         if (out / f"{model_id}.json").resolve() == Path(args.card).resolve():
             raise ValueError(f"the fine-tuned field would overwrite {args.card}: give --id or --out")
         if base.card.objective != "flow_matching":
             raise ValueError(f"{args.card} is a {base.card.objective} card: only a motion field is fine-tuned")
+        data_path = Path(args.data_out or Path(args.dataset).with_name(f"{model_id}-aggregated.npz"))
+        if data_path.resolve() == Path(args.dataset).resolve():
+            raise ValueError("--data-out would overwrite the expert data (--dataset)")
         expert = ExpertSet.load(args.dataset)
+        check_dataset(base, expert)
         given = {"steps": args.steps, "learning_rate": args.lr, "validate_every": args.validate_every}
         training = replace(FINE_TUNING, **{k: v for k, v in given.items() if v is not None})
         options = {"queries": args.queries, "seed": args.seed, "per_query": args.per_query, "repeats": args.repeats}
         config = AggregateConfig(training=training, **{k: v for k, v in options.items() if v is not None})
-        if min(config.queries, config.per_query, config.repeats, config.training.steps) < 1:
-            raise ValueError("--queries, --per-query, --repeats and --steps must be >= 1")
-        outcome = aggregate(base, expert, config, progress=not args.quiet)
-    except (ValueError, OSError) as exc:
+        if min(config.queries, config.per_query, config.repeats, config.training.steps,
+               config.training.validate_every) < 1:
+            raise ValueError("--queries, --per-query, --repeats, --steps and --validate-every must be >= 1")
+    except (ValueError, OSError, KeyError, CheckpointError) as exc:
         print(f"flowmp aggregate: {exc}", file=sys.stderr)
         return 2
+    try:
+        outcome = aggregate(base, expert, config, progress=not args.quiet)
+    except NothingToAggregate as exc:
+        print(f"flowmp aggregate: {exc}", file=sys.stderr)
+        return 1
     command = command_line(args)
-    data_path = Path(args.data_out or Path(args.dataset).with_name(f"{model_id}-aggregated.npz"))
-    outcome.data.metadata.update(command=command, counts=dict(outcome.data.metadata.get("counts", {}),
-                                                              trajectories=len(outcome.data)))
+    outcome.data.metadata["command"] = command
     outcome.data.save(data_path)
     dataset = DatasetRecord.from_metadata(data_path.name, file_sha256(data_path), outcome.data.metadata)
     card = aggregated_card(base.card, outcome, model_id, command, dataset)

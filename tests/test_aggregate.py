@@ -54,6 +54,11 @@ def test_the_fallbacks_solutions_are_rest_to_rest_free_and_end_where_asked(maze_
         assert float(signed_distance(torch.as_tensor(q), scene).min()) > 0.0
         # the phase derivative is the path's: the chord between waypoints ~ dQ/ds / 31
         assert np.allclose(np.diff(q, axis=0), 0.5 * (dq[1:] + dq[:-1]) / 31, atol=0.02)
+        # and d2Q/ds2 integrates to dQ/ds: the best scale between them is 1 (a factor T off, not
+        # T^2, would make it ~T, several seconds across the maze)
+        integral = np.concatenate([np.zeros((1, 2)), np.cumsum(0.5 * (ddq[1:] + ddq[:-1]) / 31, axis=0)])
+        scale = float((integral * dq).sum() / (integral * integral).sum())
+        assert 0.75 < scale < 1.33, scale
 
 
 def test_the_cli_fine_tunes_on_the_aggregated_data_and_refuses_to_overwrite(maze_field, tmp_path, capsys):
@@ -62,7 +67,12 @@ def test_the_cli_fine_tunes_on_the_aggregated_data_and_refuses_to_overwrite(maze
     card_path, data_path = maze_field
     assert main(["aggregate", str(card_path), "--dataset", str(data_path), "--out", str(card_path.parent)]) == 2
     assert "overwrite" in capsys.readouterr().err
-    assert main(["aggregate", str(card_path), "--dataset", str(data_path), "--queries", "0"]) == 2
+    assert main(["aggregate", str(card_path), "--dataset", str(data_path), "--queries", "0",
+                 "--out", str(tmp_path)]) == 2
+    assert "--queries" in capsys.readouterr().err and not list(tmp_path.iterdir())
+    assert main(["aggregate", str(card_path), "--dataset", str(data_path), "--data-out", str(data_path),
+                 "--out", str(tmp_path)]) == 2
+    assert "overwrite the expert data" in capsys.readouterr().err
     out = tmp_path / "tuned"
     assert main(["aggregate", str(card_path), "--dataset", str(data_path), "--out", str(out), "--queries", "2",
                  "--per-query", "1", "--repeats", "3", "--steps", "40", "--validate-every", "20",
@@ -76,6 +86,7 @@ def test_the_cli_fine_tunes_on_the_aggregated_data_and_refuses_to_overwrite(maze
     assert len(data) == len(original) + 3 * record.added and tuned.dataset.file == "aggregated.npz"
     assert np.array_equal(data.q[:len(original)], original.q)
     assert data.context[len(original):].min() > original.context.max()        # new contexts
-    assert data.metadata["aggregated"]["base"] == base.id
+    assert data.metadata["aggregated"]["base"] == base.id and tuned.dataset.trajectories == len(data)
+    assert tuned.dataset.contexts == 6 + record.failed
     assert not torch.equal(load_checkpoint(out / "maze_field.json").network.inp.weight,
                            load_checkpoint(card_path).network.inp.weight)

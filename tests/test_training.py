@@ -120,6 +120,8 @@ def test_higher_order_path_trains_saves_and_plans(tmp_path, path_name):
                                           path=path_name))
     model = load_checkpoint(card_path)
     assert model.path == path_name
+    from flowmp.models.registry import ModelRegistry
+    assert "tiny" in ModelRegistry.from_directory(tmp_path, device="cpu").models  # its load check feeds the extra channels
     result = plan(model, PlanRequest(robot=robot.name, start=(-0.5, -0.5), goal=(0.5, 0.4), num_trajectories=4,
                                      length=40, steps=4, solver=Solver.RK4, polish_iterations=0, seed=0,
                                      return_mode=ReturnMode.ALL))
@@ -182,3 +184,20 @@ def test_flow_times_draw_their_anchor_share_at_the_few_step_times():
     assert 0.45 < anchored.float().mean() < 0.55
     assert {float(v) for v in t[anchored].unique()} == set(FEW_STEP_TIMES)
     assert ((t >= 0) & (t < 1)).all()
+
+
+def test_prepare_data_keeps_a_given_normalisation_and_split():
+    from flowmp.models.field.normalisation import Normalisation
+
+    robot = get_robot("point_mass_2d")
+    q, qd, qdd, ctx = tiny_expert_arrays(n_contexts=6, per_context=2)
+    ones = np.ones(2)
+    given = Normalisation(-ones, ones.copy(), ones * 3, ones * 7)
+    validation = np.zeros(len(q), dtype=bool)
+    validation[:2] = True                                   # context 0's two rows
+    config = TrainConfig(validation_fraction=0.5, reverse_augment=False)
+    data = prepare_data(robot, q, qd, qdd, ctx, config, normalisation=given, validation=validation)
+    assert data.normalisation is given and len(data.val_x) == 2 and len(data.train_x) == len(q) - 2
+    assert torch.allclose(data.val_x, given.encode(*(torch.as_tensor(a[:2]) for a in (q, qd, qdd))))
+    measured = prepare_data(robot, q, qd, qdd, ctx, config)
+    assert measured.normalisation.to_dict() != given.to_dict() and len(measured.val_x) == 3 * 2

@@ -207,7 +207,7 @@ class DiffusionSampler(TrajectorySampler):
         for i, k in enumerate(levels):
             t = torch.full((batch,), k / K, device=device)
             with torch.inference_mode():
-                eps = self.model.network(x, t, cond)
+                eps = self.model.inference_network()(x, t, cond)
             x0 = c["sqrt_recip_abar"][k] * x - c["sqrt_recipm1_abar"][k] * eps
             clip = self.derivative_clip
             x0 = torch.cat([x0[:, :d].clamp(-1.0, 1.0), x0[:, d:].clamp(-clip, clip)], dim=1)

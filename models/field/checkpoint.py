@@ -36,11 +36,15 @@ class LoadedModel:
     _inference: list = field(default_factory=list, init=False, compare=False, repr=False)
 
     def inference_network(self) -> torch.nn.Module:
-        """The network for sampling: traced and frozen (network.inference_module, ~30% less
-        time a call, the same bits), built on the first call (~0.3 s; the registry's load check
-        makes it) and kept; the eager network where tracing fails (logged)."""
+        """The network for sampling: on the CPU traced and frozen (network.inference_module, ~30%
+        less time a call, the eager network's bits, tests/test_network.py), built on the first
+        call (~0.3 s; the service's registry makes it when it loads the card) and kept; the eager
+        network on other devices (where TorchScript's fusers could round differently) and where
+        tracing fails (logged)."""
         if not self._inference:
             with _TRACE_LOCK:
+                if not self._inference and self.device.type != "cpu":
+                    self._inference.append(self.network)
                 if not self._inference:
                     try:
                         self._inference.append(inference_module(self.network, INFERENCE_ROWS))

@@ -60,7 +60,8 @@ class Mish(nn.Module):
     """Mish, x * tanh(softplus(x)), as x * n / (n + 2) with n = e^x (e^x + 2) (the same function:
     tanh(log(1 + e^x)) = ((1 + e^x)^2 - 1) / ((1 + e^x)^2 + 1)), in place without autograd. On
     this CPU torch's Mish took ~330 us a call at a request's sizes, a quarter of the network's
-    time; this takes ~80 us and agrees to 1e-6. Where autograd records (training), torch's."""
+    time; this takes ~80 us and agrees within float32 rounding (1e-6 for |x| < 10, 2e-5 at
+    |x| ~ 100). Where autograd records (training), torch's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if torch.is_grad_enabled() and x.requires_grad:
@@ -185,9 +186,9 @@ def parameter_count(module: nn.Module) -> int:
 
 def inference_module(network: TemporalUNet, rows: int) -> nn.Module:
     """The network traced at (rows, C, H) and frozen (TorchScript) for inference: freezing folds
-    the weights in and pre-packs them for the CPU's convolution kernels, which eager mode
-    re-lays out at every call. On the dev CPU one call at a request's 32 rows takes ~12 ms
-    instead of ~17, with the same bits at every batch size (tests/test_network.py). The
+    the weights into the graph as constants and applies TorchScript's inference passes. On the
+    dev CPU one call at a request's 32 rows took ~12 ms instead of ~17 (measured, eager with
+    this Mish), with the same bits at every batch size (tests/test_network.py). The
     network has no shape-dependent control flow, so the trace holds for any rows. TorchScript
     is deprecated in favour of torch.compile, which measured slower here (~21 ms a call, after
     ~25 s of compilation per model and shape), so its warnings are silenced, as is the tracer's

@@ -73,11 +73,13 @@ def validation_mask(context: np.ndarray, fraction: float, seed: int) -> np.ndarr
 
 
 def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, context: np.ndarray,
-                 config: TrainConfig, normalisation: Normalisation | None = None) -> TrainingData:
-    """Split by context (validation contexts never seen in training), optionally add the
-    reversed trajectories, measure channel scales on the training split (or keep the given
-    `normalisation`: a fine-tune's, whose weights were trained in it), encode."""
-    is_val = validation_mask(context, config.validation_fraction, config.seed)
+                 config: TrainConfig, normalisation: Normalisation | None = None,
+                 validation: np.ndarray | None = None) -> TrainingData:
+    """Split by context (validation contexts never seen in training; `validation` (N,) bool
+    gives the split, else `validation_mask`), optionally add the reversed trajectories, measure
+    channel scales on the training split (or keep the given `normalisation`: a fine-tune's,
+    whose weights were trained in it), encode."""
+    is_val = validation if validation is not None else validation_mask(context, config.validation_fraction, config.seed)
 
     def split(mask: np.ndarray):
         parts = [q[mask], qd[mask], qdd[mask]]
@@ -90,7 +92,7 @@ def prepare_data(robot: Robot, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, c
 
     train, val = split(~is_val), split(is_val)
     half = 0.5 * (robot.upper - robot.lower)
-    norm = normalisation or Normalisation(robot.lower.astype(float), robot.upper.astype(float),
+    norm = normalisation if normalisation is not None else Normalisation(robot.lower.astype(float), robot.upper.astype(float),
                                           channel_scales(train[1] / half), channel_scales(train[2] / half))
 
     def encode(parts):
