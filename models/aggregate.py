@@ -42,6 +42,7 @@ class AggregateConfig:
     queries: int = 2000
     seed: int = 4242     # the requests' (not the calibration's 12345 nor the benchmark's)
     per_query: int = 4   # fallback trajectories kept per failed request
+    unseen_every: int = 2  # every n-th request in a named scene has 2-4 unseen obstacles (0: none)
     repeats: int = 2     # copies of each in the training data (they are few beside the expert data)
     training: TrainConfig = FINE_TUNING
 
@@ -59,7 +60,7 @@ class NothingToAggregate(ValueError):
 
 def _requests(model: LoadedModel, config: AggregateConfig) -> list[PlanRequest]:
     return [replace(r, seed=config.seed + i, num_trajectories=25)
-            for i, r in enumerate(calibration_requests(model.card, config.queries, config.seed))]
+            for i, r in enumerate(calibration_requests(model.card, config.queries, config.seed, config.unseen_every))]
 
 
 def check_dataset(model: LoadedModel, expert: ExpertSet) -> None:

@@ -46,10 +46,10 @@ def unseen_obstacles(dim: int, rng: np.random.Generator) -> tuple:
     return random_scene(dim, rng, n_min=2, n_max=4).obstacles
 
 
-def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanRequest]:
-    """Held-out queries in the card's scene, every EXTRA_EVERY-th with unseen obstacles added;
-    for the scene-agnostic prior, each query in its own random obstacle field (passed as
-    request obstacles)."""
+def calibration_requests(card: ModelCard, queries: int, seed: int, extra_every: int = EXTRA_EVERY) -> list[PlanRequest]:
+    """Held-out queries in the card's scene, every `extra_every`-th with unseen obstacles added
+    (0: none); for the scene-agnostic prior, each query in its own random obstacle field (passed
+    as request obstacles)."""
     robot = get_robot(card.robot)
     if not robot.is_point:
         return _arm_requests(card, queries, seed)
@@ -64,7 +64,7 @@ def calibration_requests(card: ModelCard, queries: int, seed: int) -> list[PlanR
     else:
         scene = load_scene(card.scene)
         for i in range(queries):
-            extra = unseen_obstacles(robot.dof, rng) if i % EXTRA_EVERY == EXTRA_EVERY - 1 else ()
+            extra = unseen_obstacles(robot.dof, rng) if extra_every and i % extra_every == extra_every - 1 else ()
             (query,) = sample_queries(robot, tuple(scene.obstacles) + tuple(extra), 1, seed=seed + i)
             requests.append(PlanRequest(robot=robot.name, start=tuple(query.start), goal=tuple(query.goal),
                                         scene=scene.name, obstacles=tuple(extra)))

@@ -126,11 +126,13 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
         check_dataset(base, expert)
         given = {"steps": args.steps, "learning_rate": args.lr, "validate_every": args.validate_every}
         training = replace(FINE_TUNING, **{k: v for k, v in given.items() if v is not None})
-        options = {"queries": args.queries, "seed": args.seed, "per_query": args.per_query, "repeats": args.repeats}
+        options = {"queries": args.queries, "seed": args.seed, "per_query": args.per_query, "repeats": args.repeats,
+                   "unseen_every": args.unseen_every}
         config = AggregateConfig(training=training, **{k: v for k, v in options.items() if v is not None})
         if min(config.queries, config.per_query, config.repeats, config.training.steps,
-               config.training.validate_every) < 1:
-            raise ValueError("--queries, --per-query, --repeats, --steps and --validate-every must be >= 1")
+               config.training.validate_every) < 1 or config.unseen_every < 0:
+            raise ValueError("--queries, --per-query, --repeats, --steps and --validate-every must be >= 1, "
+                             "--unseen-every >= 0")
     except (ValueError, OSError, KeyError, CheckpointError) as exc:
         print(f"flowmp aggregate: {exc}", file=sys.stderr)
         return 2
@@ -207,6 +209,8 @@ def add_field_commands(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="the requests' seed (4242)")
     p.add_argument("--per-query", type=int, default=None, help="fallback trajectories kept per failed request (4)")
     p.add_argument("--repeats", type=int, default=None, help="copies of each in the training data (2)")
+    p.add_argument("--unseen-every", type=int, default=None,
+                   help="every n-th request has 2-4 obstacles the field never saw (2; 0: the scene's alone)")
     p.add_argument("--steps", type=int, default=None, help="fine-tuning steps (4000)")
     p.add_argument("--lr", type=float, default=None, help="default 1e-4")
     p.add_argument("--validate-every", type=int, default=None, help="default 500")

@@ -63,3 +63,7 @@ def test_calibration_queries_include_unseen_obstacles():
         points = torch.tensor([r.start, r.goal], dtype=torch.float64)
         tensors = ObstacleTensors.from_obstacles(tuple(scene.obstacles) + r.obstacles, 2, dtype=torch.float64)
         assert torch.all(signed_distance(points, tensors) > 0)
+    # every third, or none (the aggregation's scene-only requests); the same queries where none is added
+    assert [bool(r.obstacles) for r in calibration_requests(card, 6, seed=7, extra_every=3)] == [False, False, True] * 2
+    alone = calibration_requests(card, 6, seed=7, extra_every=0)
+    assert not any(r.obstacles for r in alone) and alone[0].start == requests[0].start
