@@ -14,7 +14,6 @@ on the union (DAgger's idea: train where the learner's own mistakes take it).
 """
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass, replace
 
@@ -103,6 +102,7 @@ def aggregate(model: LoadedModel, expert: ExpertSet, config: AggregateConfig = A
     if not solutions:
         raise NothingToAggregate(f"the field failed {len(failed)} of {len(requests)} requests and the fallback "
                                  "solved none: nothing to aggregate")
+    solved = len({s[0] for s in solutions})
     first = int(expert.context.max()) + 1  # new contexts after the expert data's
     rows = [s for s in solutions for _ in range(config.repeats)]
     q = np.stack([r[1] for r in rows]).astype(np.float32)
@@ -112,23 +112,20 @@ def aggregate(model: LoadedModel, expert: ExpertSet, config: AggregateConfig = A
         start=np.concatenate([expert.start, q[:, 0]]), goal=np.concatenate([expert.goal, q[:, -1]]),
         context=np.concatenate([expert.context, first + np.array([r[0] for r in rows], dtype=np.int64)]),
         metadata=_metadata(expert.metadata, len(expert) + len(rows), model.id, len(requests), config, failed,
-                           solutions))
+                           solved, len(solutions)))
     robot = get_robot(model.robot)
-    net = model.network.config
     card = model.card
-    training = replace(config.training, base_channels=net.base_channels, channel_mults=net.channel_mults,
-                       output=net.output)
+    training = config.training
     # the expert data keeps the base training's split (its validation contexts stay unseen); the
     # new contexts all train
     base_split = validation_mask(expert.context, card.training.config.validation_fraction, card.training.config.seed)
     validation = np.concatenate([base_split, np.zeros(len(rows), dtype=bool)])
     prepared = prepare_data(robot, data.q, data.qd, data.qdd, data.context, training, model.normalisation, validation)
-    outcome = train_field(robot, prepared, get_path(card.path), training, model.horizon, progress,
-                          init=copy.deepcopy(model.network).cpu())
+    outcome = train_field(robot, prepared, get_path(card.path), training, model.horizon, progress, init=model.network)
     if outcome.normalisation.to_dict() != card.normalisation.to_dict():
         raise RuntimeError("the fine-tune changed the field's normalisation")  # its weights would not fit it
     record = AggregationRecord(base=card.id, base_sha256=card.sha256 or "", queries=len(requests), seed=config.seed,
-                               failed=len(failed), solved=len({s[0] for s in solutions}), added=len(solutions),
+                               failed=len(failed), solved=solved, added=len(solutions),
                                repeats=config.repeats, time_s=round(time.perf_counter() - started, 1),
                                base_training_command=card.training.command,
                                base_dataset_command=card.dataset.command)
@@ -136,13 +133,12 @@ def aggregate(model: LoadedModel, expert: ExpertSet, config: AggregateConfig = A
 
 
 def _metadata(base: dict, trajectories: int, model_id: str, queries: int, config: AggregateConfig,
-              failed: list[int], solutions: list) -> dict:
+              failed: list[int], solved: int, added: int) -> dict:
     """The aggregated set's metadata: the expert data's, with its counts brought up to date and
     what was added (the expert data's own command under aggregated.base_command)."""
-    solved = len({s[0] for s in solutions})
     meta = dict(base, trajectories=trajectories,
                 aggregated={"base": model_id, "queries": queries, "seed": config.seed, "failed": len(failed),
-                            "solved": solved, "added": len(solutions), "repeats": config.repeats,
+                            "solved": solved, "added": added, "repeats": config.repeats,
                             "base_command": base.get("command")})
     meta["counts"] = dict(base.get("counts", {}), trajectories=trajectories)
     for key, extra in (("contexts", len(failed)), ("contexts_solved", solved)):

@@ -10,7 +10,6 @@ endpoint inpainting, as the service's sampler does before guidance.
 """
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass, replace
 
@@ -146,12 +145,8 @@ def distill(model: LoadedModel, config: DistillConfig = DistillConfig(), progres
     starts, goals = distillation_contexts(model, config.contexts, config.seed)
     pairs = teacher_pairs(model, starts, goals, config.per_context, solver, steps, config.seed, progress)
     data = split_pairs(pairs, model, config.training.validation_fraction, config.seed)
-    net = model.network.config
-    train_config = replace(config.training, seed=config.seed, base_channels=net.base_channels,
-                           channel_mults=net.channel_mults, output=net.output)
-    teacher = copy.deepcopy(model.network).cpu()  # the caller's model stays where it is
-    outcome = train_field(get_robot(model.robot), data, LinearPath(), train_config, model.horizon, progress,
-                          init=teacher)
+    outcome = train_field(get_robot(model.robot), data, LinearPath(), replace(config.training, seed=config.seed),
+                          model.horizon, progress, init=model.network)
     card = model.card
     record = DistillationRecord(
         teacher=card.id, teacher_sha256=card.sha256 or "", teacher_solver=solver.value, teacher_steps=steps,

@@ -275,7 +275,6 @@ def finish(channels: Channels, inputs: FinishInputs) -> tuple[Verified, StageTim
         if not bool(keep.all()):
             hopeful = keep.nonzero().squeeze(1)
             gap, inside = gap[hopeful], inside[hopeful]
-        control = control.clone()
         if len(gap):
             control[hopeful] = smooth_controls(control[hopeful], fit, inputs.obstacles, robot.collision_radius, lower,
                                                upper, inputs.smooth, deadline, measured=(gap, inside))

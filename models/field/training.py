@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -150,12 +150,17 @@ def flow_times(count: int, config: TrainConfig, generator: torch.Generator) -> t
 
 def train_field(robot: Robot, data: TrainingData, path: ProbabilityPath, config: TrainConfig,
                 horizon: int, progress: bool = True, init: TemporalUNet | None = None) -> TrainingOutcome:
-    """Train a field from scratch, or fine-tune a copy of `init` (same architecture: a
-    distilled student starts from its teacher)."""
+    """Train a field from scratch, or fine-tune a copy of `init` on the CPU (its architecture,
+    which the recorded config then states: a distilled student starts from its teacher, an
+    aggregated field from itself; the caller's network stays where it is)."""
+    if init is not None:
+        net = init.config
+        config = replace(config, base_channels=net.base_channels, channel_mults=tuple(net.channel_mults),
+                         output=net.output)
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     if init is not None:
-        network = copy.deepcopy(init).requires_grad_(True)
+        network = copy.deepcopy(init).cpu().requires_grad_(True)
     else:
         net_config = NetworkConfig(dof=robot.dof, horizon=horizon, base_channels=config.base_channels,
                                    channel_mults=tuple(config.channel_mults), output=config.output,
