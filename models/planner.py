@@ -17,7 +17,7 @@ from .budget import PlanInterrupted
 from .fallback import FallbackSettings, run_fallback
 from .field.checkpoint import LoadedModel
 from .finish import FinishInputs, Verified, finish, fit_for_horizon, select_returned
-from .polish import POINT_DONE_MARGIN, PolishConfig
+from .polish import PolishConfig
 from .smooth import SmoothConfig
 from .requests import FallbackMode, ModelInfo, PlanRequest, PlanResult, PlanStatus, StageTimings
 from .resolve import ResolvedRequest, resolve_request
@@ -74,10 +74,9 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
-    done = {"done_margin": POINT_DONE_MARGIN} if request.robot.is_point else {}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal if goal is None else goal, request.length,
-                        PolishConfig(iterations=request.polish_iterations, **dense, **done), request.duration,
+                        PolishConfig(iterations=request.polish_iterations, **dense), request.duration,
                         ranking=request.ranking, smooth=SmoothConfig(**dense), dt=request.dt,
                         deadline=request.deadline)
 

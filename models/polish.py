@@ -18,10 +18,6 @@ if TYPE_CHECKING:  # models.budget imports this module
     from .budget import Deadline
 
 FIXED = 3  # control points at each end that pin position, velocity and acceleration
-# A point robot's row leaves once 5 mm clear, not 2 cm: the hinge and the jerk term held a third to
-# half of the rows just inside the margin until the last iteration. The arm keeps the margin: at
-# 5 mm of sphere clearance its cage lost fraction valid (ARCHITECTURE.md §5, step 1).
-POINT_DONE_MARGIN = 0.005
 
 
 @dataclass(frozen=True)
@@ -32,7 +28,6 @@ class PolishConfig:
     margin: float = 0.02
     jerk_weight: float = 0.05
     early_stop: bool = True
-    done_margin: float | None = None  # a row leaves once every point is this clear (None: the margin)
 
 
 def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors | ClearanceField, radius: float,
@@ -47,7 +42,7 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
            lower: torch.Tensor, upper: torch.Tensor, config: PolishConfig,
            deadline: Deadline | None = None) -> torch.Tensor:
     """Return polished control points (N, n_ctrl, d). A trajectory stops being polished once
-    none of its points is inside the done margin and all are inside the limits (the jerk term
+    none of its points is inside the margin and all are inside the limits (the jerk term
     alone is not worth the time: the smoothing pass after the polish, models.smooth, is
     cheaper), so each step costs only what is still in collision.
 
@@ -81,7 +76,6 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     # active one has taken as many steps as the loop: the bias corrections are the loop's. The
     # active rows' state is kept compacted, and a leaving row's points written back once.
     beta1, beta2, eps = 0.9, 0.999, 1e-8
-    done_margin = config.margin if config.done_margin is None else min(config.done_margin, config.margin)
     active = torch.arange(free.shape[0])
     x = free.clone()
     m, v = torch.zeros_like(x), torch.zeros_like(x)
@@ -95,10 +89,9 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
         outside = (points - points.clamp(lower, upper)).sign_()
         if obstacles.count:
             sdf, direction = obstacles.distance_with_gradient(points)
-            clearance = sdf - radius
-            hinge = clearance < config.margin                               # (n, L): clearance inside the margin
+            hinge = (sdf - radius) < config.margin                          # (n, L): clearance inside the margin
             d_points = direction.mul_(-hinge[..., None].to(points.dtype))
-            busy = (clearance < done_margin).any(dim=1)
+            busy = hinge.any(dim=1)
         else:
             d_points = torch.zeros_like(points)
             busy = torch.zeros(len(active), dtype=torch.bool)

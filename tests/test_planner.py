@@ -220,30 +220,6 @@ def test_polish_leaves_clear_trajectories_as_they_are_and_polishes_the_rest():
     assert float(after) > float(before)
 
 
-def test_a_trajectory_leaves_the_polish_once_clear_of_its_done_margin():
-    # a line 12 mm clear of a sphere: inside the hinge's 2 cm margin, beyond a point's 5 mm done
-    # margin, so it leaves at once; with the done margin at the margin (the default) it is pushed out
-    from flowmp.models.polish import POINT_DONE_MARGIN, polish
-
-    robot = get_robot("point_mass_2d")
-    fit = QuinticFit.build(64)
-    obstacles = ObstacleTensors.from_obstacles((Sphere((0.0, 0.0), 0.2),), 2, dtype=torch.float64)
-    offset = np.array([0.0, 0.2 + robot.collision_radius + 0.012])
-    line = bent_lines(np.array([-0.8, 0.0]) + offset, np.array([0.8, 0.0]) + offset, 1, 64, 6, 0.0,
-                      np.random.default_rng(0))
-    control = fit.fit(line.q, line.qd, line.qdd)
-    lower = torch.as_tensor(robot.lower, dtype=torch.float64)
-    upper = torch.as_tensor(robot.upper, dtype=torch.float64)
-    clearance = lambda c: float((signed_distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, c), c), obstacles)
-                                 - robot.collision_radius).amin())
-    config = PolishConfig(iterations=30, done_margin=POINT_DONE_MARGIN)
-    assert config.done_margin < clearance(control) < config.margin
-    assert torch.equal(polish(control, fit, obstacles, robot.collision_radius, lower, upper, config), control)
-    strict = PolishConfig(iterations=30)
-    pushed = polish(control, fit, obstacles, robot.collision_radius, lower, upper, strict)
-    assert clearance(pushed) > clearance(control) + 1e-3
-
-
 def test_guidance_collision_gradient_matches_autograd(tiny_model):
     """The posterior field's analytic hinge gradient (before clipping and smoothing) equals
     autograd through decode and the signed distance."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..collision import CollisionChecker
 from ..finish import FinishInputs, Verified, finish, fit_for_horizon
-from ..polish import POINT_DONE_MARGIN, PolishConfig
+from ..polish import PolishConfig
 from ..requests import Channels, Limits, StageTimings
 from ..resolve import resolve_limits
 from ..robots import Robot
@@ -99,9 +99,7 @@ def finish_channels(channels: Channels, query: BaselineQuery, polish_iterations:
                           obstacles=ObstacleTensors.from_obstacles(query.obstacles, robot.dof),
                           limits=resolve_limits(robot, Limits()),
                           start=np.asarray(query.start, dtype=float), goal=np.asarray(query.goal, dtype=float),
-                          length=length, duration=duration,
-                          polish=PolishConfig(iterations=polish_iterations,
-                                              done_margin=POINT_DONE_MARGIN if robot.is_point else None))
+                          length=length, polish=PolishConfig(iterations=polish_iterations), duration=duration)
     return finish(channels, inputs)
 
 
