@@ -148,7 +148,8 @@ def _refined(request: ResolvedRequest, channels: Channels, copies: int, t0: floa
 @dataclass(frozen=True)
 class FallbackOutcome:
     """The fallback's finished trajectories (source "fallback"), in one Verified batch per
-    finish (per round, goal reached and variant), and per batch which of its trajectories (in sample order) are field redraws rather
+    finish (per round: the exact polylines, then the polished paths, then any field redraws per
+    goal), and per batch which of its trajectories (in sample order) are field redraws rather
     than the paths themselves; the RRT paths it found, and its wall time."""
 
     verified: tuple[Verified, ...]
@@ -231,33 +232,41 @@ def _finish_round(request: ResolvedRequest, finish_inputs: FinishInputs, setting
     """Finish a round's paths, each towards the goal it reached, into `verified` (and which
     trajectories are redraws into `redrawn`) as each batch is done, so that a deadline met
     between them keeps the earlier ones; returns how many paths became valid. The exact
-    polyline goes first: it costs least (no polish) and fails least."""
-    found = 0
-    fit = fit_for_horizon(settings.path_horizon, settings.path_control_points)
-    # at least the fallback's own polish, unless the request turned polish off (0)
-    iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
-    for goal, reaching in _by_goal(new, goals):
-        ours = replace(finish_inputs, source=Source.FALLBACK, goal=goal)
-        answered = set()  # a path counts once towards min_valid, however many finishes made it valid
+    polylines go first: they cost least (no polish) and fail least. Then every path once per
+    clearance goal, all in one batch (a goal per row): a polish step's cost is mostly per call,
+    not per row, for the arm (measured: 0.4-0.65 s per one-path finish in novel Panda scenes)."""
+    reached = [int(np.argmin(np.abs(goals - p[-1]).max(axis=1))) for p in new]
+    path_goals = goals[reached]                                                 # (P, d)
+    ours = replace(finish_inputs, source=Source.FALLBACK, goal=path_goals)
+    answered = set()  # a path counts once towards min_valid, however many finishes made it valid
 
-        def keep(batch: Verified, per_path: int = 1, is_redraw: bool = False) -> None:
-            verified.append(batch)
-            redrawn.append(np.full(len(batch.trajectories), is_redraw))
-            answered.update(i // per_path for i, t in enumerate(batch.trajectories) if t.valid)
+    def keep(batch: Verified, path_of, is_redraw: bool = False) -> None:
+        verified.append(batch)
+        redrawn.append(np.full(len(batch.trajectories), is_redraw))
+        answered.update(path_of(i) for i, t in enumerate(batch.trajectories) if t.valid)
 
-        if settings.exact_path:
-            exact = replace(ours, fit=fit_for_horizon(settings.exact_horizon, settings.exact_control_points),
-                            polish=replace(ours.polish, iterations=0), smooth=replace(ours.smooth, enabled=False),
-                            retime=replace(ours.retime, enabled=False))
-            keep(finish(path_channels(reaching, settings.exact_horizon, stop_at_vertices=True), exact)[0])
-        channels = path_channels(reaching, settings.path_horizon)
-        for margin in settings.polish_margins:
-            keep(finish(channels, replace(ours, fit=fit, polish=replace(ours.polish, iterations=iterations,
-                                                                         margin=margin)))[0])
-        if settings.refine_copies > 0:  # the field's redraws live at the model's horizon
+    if settings.exact_path:
+        exact = replace(ours, fit=fit_for_horizon(settings.exact_horizon, settings.exact_control_points),
+                        polish=replace(ours.polish, iterations=0), smooth=replace(ours.smooth, enabled=False),
+                        retime=replace(ours.retime, enabled=False))
+        keep(finish(path_channels(new, settings.exact_horizon, stop_at_vertices=True), exact)[0], lambda i: i)
+    if settings.polish_margins:
+        # at least the fallback's own polish, unless the request turned polish off (0)
+        iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
+        copies, paths = len(settings.polish_margins), len(new)
+        channels = path_channels(new, settings.path_horizon)
+        rows = Channels(*(c.repeat(copies, 1, 1) for c in (channels.q, channels.qd, channels.qdd)))  # margin-major
+        margins = tuple(float(m) for m in np.repeat(settings.polish_margins, paths))
+        polished = replace(ours, goal=np.tile(path_goals, (copies, 1)),
+                           fit=fit_for_horizon(settings.path_horizon, settings.path_control_points),
+                           polish=replace(ours.polish, iterations=iterations, row_margins=margins))
+        keep(finish(rows, polished)[0], lambda i: i % paths)
+    if settings.refine_copies > 0:  # the field's redraws live at the model's horizon, one goal at a time
+        for goal, reaching in _by_goal(new, goals):
             redraws = _refined(replace(request, goal=goal), path_channels(reaching, request.model.horizon),
                                settings.refine_copies, settings.refine_t0,
                                seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
-            keep(finish(redraws, ours)[0], settings.refine_copies, True)  # copies-per-path in a row
-        found += len(answered)
-    return found
+            index = [i for i, p in enumerate(new) if any(p is r for r in reaching)]
+            keep(finish(redraws, replace(ours, goal=goal))[0],
+                 lambda i, index=index: index[i // settings.refine_copies], True)  # copies-per-path in a row
+    return len(answered)

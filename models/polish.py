@@ -28,6 +28,9 @@ class PolishConfig:
     margin: float = 0.02
     jerk_weight: float = 0.05
     early_stop: bool = True
+    # one margin per trajectory instead of `margin` (the fallback polishes each path towards
+    # several clearance goals in one batch: a step costs the arm about as much for 2 rows as for 1)
+    row_margins: tuple[float, ...] | None = None
 
 
 def collision_hinge(points: torch.Tensor, obstacles: ObstacleTensors | ClearanceField, radius: float,
@@ -76,6 +79,10 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     # active one has taken as many steps as the loop: the bias corrections are the loop's. The
     # active rows' state is kept compacted, and a leaving row's points written back once.
     beta1, beta2, eps = 0.9, 0.999, 1e-8
+    if config.row_margins is not None and len(config.row_margins) != control.shape[0]:
+        raise ValueError(f"{len(config.row_margins)} row margins for {control.shape[0]} trajectories")
+    margin = (torch.as_tensor(config.row_margins, dtype=control.dtype)[:, None] if config.row_margins is not None
+              else torch.full((control.shape[0], 1), config.margin, dtype=control.dtype))
     active = torch.arange(free.shape[0])
     x = free.clone()
     m, v = torch.zeros_like(x), torch.zeros_like(x)
@@ -89,7 +96,7 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
         outside = (points - points.clamp(lower, upper)).sign_()
         if obstacles.count:
             sdf, direction = obstacles.distance_with_gradient(points)
-            hinge = (sdf - radius) < config.margin                          # (n, L): clearance inside the margin
+            hinge = (sdf - radius) < margin                                 # (n, L): clearance inside the margin
             d_points = direction.mul_(-hinge[..., None].to(points.dtype))
             busy = hinge.any(dim=1)
         else:
@@ -103,7 +110,7 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
             free[active] = x                                               # the leaving rows' final points
             active, x, m, v = active[keep], x[keep], m[keep], v[keep]
             d_points, outside = d_points[keep], outside[keep]
-            fixed_points, fixed_jerk, scale = fixed_points[keep], fixed_jerk[keep], scale[keep]
+            fixed_points, fixed_jerk, scale, margin = fixed_points[keep], fixed_jerk[keep], scale[keep], margin[keep]
         d_points.add_(outside, alpha=10.0)
         grad = torch.einsum("lc,nld->ncd", b0_free, d_points)
         grad += torch.einsum("fc,ncd->nfd", jerk_free, x).mul_(scale).add_(fixed_jerk)

@@ -123,8 +123,9 @@ def test_each_run_searches_towards_its_own_goal_and_finishes_towards_the_one_rea
     assert trajectories and all(t.source is Source.FALLBACK for t in trajectories)
     valid = [t for t in trajectories if t.valid]
     assert valid and all(np.allclose(t.q[-1], OUTSIDE, atol=1e-9) for t in valid)
-    # the exact polyline came first, and at least one polish as well
-    assert len(outcome.verified) == 1 + len(settings.polish_margins)
+    # the exact polyline came first, then the path polished towards each clearance goal, in one batch
+    assert len(outcome.verified) == 2
+    assert len(outcome.verified[1].trajectories) == len(settings.polish_margins)
 
 
 class _ExpiresOnDemand(Deadline):
@@ -185,7 +186,7 @@ def test_past_the_deadline_the_answer_holds_what_was_verified(tiny, monkeypatch)
     assert any(t.valid and t.source is Source.FALLBACK for t in result.trajectories)
 
 
-@pytest.mark.parametrize("after", [1, 1 + len(FallbackSettings().polish_margins)])
+@pytest.mark.parametrize("after", [1, 2])
 def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch, after):
     """Cancelled during the round's finishes, or after its last one (no finish left to see it:
     the next round sees it, and the planner answers TIMED_OUT though trajectories were valid)."""
@@ -228,8 +229,10 @@ def test_paths_to_different_goals_are_finished_each_towards_its_own(tiny):
     outcome = run_fallback(closed, inputs, needed=2, settings=settings, goals=np.stack([OUTSIDE, other]))
     ends = sorted(tuple(p[-1]) for p in outcome.paths)
     assert ends == sorted([tuple(OUTSIDE), tuple(other)])
-    assert len(outcome.verified) == 2 * (1 + len(settings.polish_margins))  # per goal: exact + polishes
-    for batch in outcome.verified:
-        (end,) = {tuple(np.round(t.q[-1], 9)) for t in batch.trajectories}  # one goal per batch
-        assert end in {tuple(OUTSIDE), tuple(other)}
+    assert len(outcome.verified) == 2  # the exact polylines, then the polishes: a goal per row
+    rows = [len(outcome.paths), len(outcome.paths) * len(settings.polish_margins)]
+    assert [len(batch.trajectories) for batch in outcome.verified] == rows
+    for batch in outcome.verified:  # row i is path i mod P, and ends where that path does
+        ends = [tuple(np.round(t.q[-1], 9)) for t in batch.trajectories]
+        assert ends == [tuple(np.round(outcome.paths[i % len(outcome.paths)][-1], 9)) for i in range(len(ends))]
     assert sum(t.valid for batch in outcome.verified for t in batch.trajectories) >= 2

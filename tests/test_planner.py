@@ -220,6 +220,31 @@ def test_polish_leaves_clear_trajectories_as_they_are_and_polishes_the_rest():
     assert float(after) > float(before)
 
 
+def test_a_batch_of_row_margins_polishes_each_row_as_its_own_margin_would():
+    # the fallback polishes one path towards several clearance goals in one call
+    from dataclasses import replace as with_
+    from flowmp.models.polish import polish
+
+    robot = get_robot("point_mass_2d")
+    fit = QuinticFit.build(64)
+    obstacles = ObstacleTensors.from_obstacles((Sphere((0.0, 0.0), 0.2),), 2, dtype=torch.float64)
+    line = bent_lines(np.array([-0.8, 0.0]), np.array([0.8, 0.0]), 1, 64, 6, 0.0, np.random.default_rng(0))
+    control = fit.fit(line.q, line.qd, line.qdd)
+    control[0, 10:20, 1] += 0.01  # off the symmetric diagonal, where the push has no side
+    lower = torch.as_tensor(robot.lower, dtype=torch.float64)
+    upper = torch.as_tensor(robot.upper, dtype=torch.float64)
+    config = PolishConfig(iterations=30)
+    margins = (0.02, 0.08, 0.005)
+    batch = polish(control.repeat(3, 1, 1), fit, obstacles, robot.collision_radius, lower, upper,
+                   with_(config, row_margins=margins))
+    alone = [polish(control, fit, obstacles, robot.collision_radius, lower, upper, with_(config, margin=m)) for m in margins]
+    for row, expected in zip(batch, alone):
+        torch.testing.assert_close(row[None], expected, atol=1e-12, rtol=0)
+    assert not torch.allclose(batch[0], batch[1])  # the wider margin pushed further
+    with pytest.raises(ValueError, match="row margins"):
+        polish(control, fit, obstacles, robot.collision_radius, lower, upper, with_(config, row_margins=margins))
+
+
 def test_guidance_collision_gradient_matches_autograd(tiny_model):
     """The posterior field's analytic hinge gradient (before clipping and smoothing) equals
     autograd through decode and the signed distance."""
