@@ -19,6 +19,7 @@ seed, so a seeded request gives the same answer whatever ran before it in the pr
 """
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, replace
@@ -31,11 +32,13 @@ from .baselines.ompl_rrt import resample_path
 from .deadline import PlanInterrupted
 from .finish import FinishInputs, Verified, finish, fit_for_horizon
 from .requests import Channels, Source, StageTimings
-from .resolve import ResolvedRequest
+from .resolve import PlanInputError, ResolvedRequest
 from .sampler import sample_flow
 from .worlds import guidance_field
 
 __all__ = ["FallbackSettings", "path_channels", "run_fallback"]
+
+log = logging.getLogger("flowmp.fallback")
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,9 @@ class FallbackSettings:
     # OMPL's shortcutting per path, until it converges (0): a wall-clock bound would make a seeded
     # path depend on the machine's load; the deadline still holds, children are killed at it
     simplify_time_s: float = 0.0
-    finish_reserve_s: float = 0.15  # kept for the finish of the paths (15-70 ms measured with two polishes; an estimate for three and the exact path)
+    # kept for the finish of the paths: the exact polylines, then one batch of their polishes (15-70 ms
+    # measured for a point robot's two polishes before they were batched; an estimate)
+    finish_reserve_s: float = 0.15
     min_time_s: float = 0.02  # an RRT run shorter than this would only fail: skip the round
 
     @staticmethod
@@ -172,10 +177,9 @@ def _round_budget(request: ResolvedRequest, settings: FallbackSettings) -> tuple
     return budget, time.monotonic() + left
 
 
-def _by_goal(paths: list[np.ndarray], goals: np.ndarray) -> list[tuple[np.ndarray, list[np.ndarray]]]:
-    """Paths grouped by the goal each ends at (plan_rrt_connect ends a path exactly on one)."""
-    reached = [int(np.argmin(np.abs(goals - p[-1]).max(axis=1))) for p in paths]
-    return [(goals[g], [p for p, r in zip(paths, reached) if r == g]) for g in sorted(set(reached))]
+def _reached(paths: list[np.ndarray], goals: np.ndarray) -> np.ndarray:
+    """The index of the goal each path ends at (plan_rrt_connect ends a path exactly on one)."""
+    return np.array([int(np.argmin(np.abs(goals - p[-1]).max(axis=1))) for p in paths], dtype=np.int64)
 
 
 def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: int,
@@ -227,46 +231,70 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
     return FallbackOutcome(tuple(verified), tuple(redrawn), tuple(paths), StageTimings(fallback=elapsed))
 
 
+def _finish_batch(channels: Channels, inputs: FinishInputs) -> list[tuple[Verified, np.ndarray]]:
+    """(batch, its rows) finished: all rows at once, or at a fixed rate (`dt`) one row at a time,
+    for a batch's rows x points are bounded like the request's own (models.resolve.
+    check_fixed_rate_size): a row the bound refuses is left out (logged), not the request's error."""
+    if inputs.dt is None:
+        return [(finish(channels, inputs)[0], np.arange(channels.q.shape[0]))]
+    out = []
+    for i in range(channels.q.shape[0]):
+        row = Channels(*(c[i:i + 1] for c in (channels.q, channels.qd, channels.qdd)))
+        margins = inputs.polish.row_margins
+        alone = replace(inputs, goal=inputs.goal[i] if np.ndim(inputs.goal) == 2 else inputs.goal,
+                        polish=inputs.polish if margins is None else replace(inputs.polish, row_margins=(margins[i],)))
+        try:
+            out.append((finish(row, alone)[0], np.array([i])))
+        except PlanInputError as refused:
+            log.info("fallback: a path left out at dt %g s: %s", inputs.dt, refused.reason)
+    return out
+
+
 def _finish_round(request: ResolvedRequest, finish_inputs: FinishInputs, settings: FallbackSettings,
                   new: list[np.ndarray], goals: np.ndarray, seeds: list[int], verified: list, redrawn: list) -> int:
     """Finish a round's paths, each towards the goal it reached, into `verified` (and which
     trajectories are redraws into `redrawn`) as each batch is done, so that a deadline met
     between them keeps the earlier ones; returns how many paths became valid. The exact
-    polylines go first: they cost least (no polish) and fail least. Then every path once per
-    clearance goal, all in one batch (a goal per row): a polish step's cost is mostly per call,
-    not per row, for the arm (measured: 0.4-0.65 s per one-path finish in novel Panda scenes)."""
-    reached = [int(np.argmin(np.abs(goals - p[-1]).max(axis=1))) for p in new]
-    path_goals = goals[reached]                                                 # (P, d)
-    ours = replace(finish_inputs, source=Source.FALLBACK, goal=path_goals)
+    polylines go first, as one batch: they cost least (no polish) and fail least. Then every
+    path once per clearance goal, all in one batch (a goal and a margin per row): a polish step
+    costs about as much for a few rows as for one, the arm's most (0.4-0.65 s per one-path finish
+    in novel Panda scenes); a deadline met during it loses all of its rows."""
+    reached = _reached(new, goals)
+    ours = replace(finish_inputs, source=Source.FALLBACK, goal=goals[reached])     # a goal per path
     answered = set()  # a path counts once towards min_valid, however many finishes made it valid
 
-    def keep(batch: Verified, path_of, is_redraw: bool = False) -> None:
-        verified.append(batch)
-        redrawn.append(np.full(len(batch.trajectories), is_redraw))
-        answered.update(path_of(i) for i, t in enumerate(batch.trajectories) if t.valid)
+    def finish_and_keep(channels: Channels, inputs: FinishInputs, path_of_row: np.ndarray, is_redraw: bool = False):
+        for batch, rows in _finish_batch(channels, inputs):
+            verified.append(batch)
+            redrawn.append(np.full(len(batch.trajectories), is_redraw))
+            answered.update(int(path_of_row[r]) for r, t in zip(rows, batch.trajectories) if t.valid)
 
+    paths = np.arange(len(new))
     if settings.exact_path:
         exact = replace(ours, fit=fit_for_horizon(settings.exact_horizon, settings.exact_control_points),
                         polish=replace(ours.polish, iterations=0), smooth=replace(ours.smooth, enabled=False),
                         retime=replace(ours.retime, enabled=False))
-        keep(finish(path_channels(new, settings.exact_horizon, stop_at_vertices=True), exact)[0], lambda i: i)
+        finish_and_keep(path_channels(new, settings.exact_horizon, stop_at_vertices=True), exact, paths)
     if settings.polish_margins:
         # at least the fallback's own polish, unless the request turned polish off (0)
-        iterations = finish_inputs.polish.iterations and max(settings.polish_iterations, finish_inputs.polish.iterations)
-        copies, paths = len(settings.polish_margins), len(new)
+        iterations = finish_inputs.polish.iterations and max(settings.polish_iterations,
+                                                             finish_inputs.polish.iterations)
+        copies = len(settings.polish_margins)
         channels = path_channels(new, settings.path_horizon)
         rows = Channels(*(c.repeat(copies, 1, 1) for c in (channels.q, channels.qd, channels.qdd)))  # margin-major
-        margins = tuple(float(m) for m in np.repeat(settings.polish_margins, paths))
-        polished = replace(ours, goal=np.tile(path_goals, (copies, 1)),
+        polished = replace(ours, goal=np.tile(ours.goal, (copies, 1)),
                            fit=fit_for_horizon(settings.path_horizon, settings.path_control_points),
-                           polish=replace(ours.polish, iterations=iterations, row_margins=margins))
-        keep(finish(rows, polished)[0], lambda i: i % paths)
+                           polish=replace(ours.polish, iterations=iterations,
+                                          row_margins=tuple(float(m) for m in np.repeat(settings.polish_margins,
+                                                                                       len(new)))))
+        finish_and_keep(rows, polished, np.tile(paths, copies))
     if settings.refine_copies > 0:  # the field's redraws live at the model's horizon, one goal at a time
-        for goal, reaching in _by_goal(new, goals):
-            redraws = _refined(replace(request, goal=goal), path_channels(reaching, request.model.horizon),
+        for g in sorted(set(reached.tolist())):
+            index = paths[reached == g]
+            redraws = _refined(replace(request, goal=goals[g]), path_channels([new[i] for i in index],
+                                                                              request.model.horizon),
                                settings.refine_copies, settings.refine_t0,
                                seeds[0] ^ 0x5BD1E995)  # not the field's own noise again
-            index = [i for i, p in enumerate(new) if any(p is r for r in reaching)]
-            keep(finish(redraws, replace(ours, goal=goal))[0],
-                 lambda i, index=index: index[i // settings.refine_copies], True)  # copies-per-path in a row
+            finish_and_keep(redraws, replace(ours, goal=goals[g]), np.repeat(index, settings.refine_copies),
+                            True)  # copies-per-path in a row
     return len(answered)

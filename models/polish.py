@@ -58,6 +58,8 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     the jerk gradient computed once: 1.2-1.8x faster than indexing the whole batch's state at
     every step, for small tensors' per-operation cost is most of a step. `deadline` is checked
     before every step (models.budget)."""
+    if config.row_margins is not None and len(config.row_margins) != control.shape[0]:
+        raise ValueError(f"{len(config.row_margins)} row margins for {control.shape[0]} trajectories")
     if config.iterations <= 0 or control.shape[1] <= 2 * FIXED:
         return control
     free = control[:, FIXED:-FIXED].detach().clone()
@@ -79,8 +81,6 @@ def polish(control: torch.Tensor, fit: QuinticFit, obstacles: ObstacleTensors | 
     # active one has taken as many steps as the loop: the bias corrections are the loop's. The
     # active rows' state is kept compacted, and a leaving row's points written back once.
     beta1, beta2, eps = 0.9, 0.999, 1e-8
-    if config.row_margins is not None and len(config.row_margins) != control.shape[0]:
-        raise ValueError(f"{len(config.row_margins)} row margins for {control.shape[0]} trajectories")
     margin = (torch.as_tensor(config.row_margins, dtype=control.dtype)[:, None] if config.row_margins is not None
               else torch.full((control.shape[0], 1), config.margin, dtype=control.dtype))
     active = torch.arange(free.shape[0])

@@ -156,7 +156,7 @@ def test_past_the_deadline_the_fallback_keeps_what_it_verified(tiny, monkeypatch
 
     monkeypatch.setattr(fallback_module, "finish", finish_then_expire)
     outcome = run_fallback(request, inputs, needed=1, settings=FallbackSettings(rounds=2, time_limit_s=1.0))
-    assert len(calls) == 2  # the exact path; the first polish saw the deadline and stopped
+    assert len(calls) == 2  # the exact path; the batch of polishes saw the deadline and stopped
     assert len(outcome.verified) == 1 and len(outcome.paths) == 2
     assert any(t.valid for t in outcome.verified[0].trajectories)
 
@@ -186,7 +186,7 @@ def test_past_the_deadline_the_answer_holds_what_was_verified(tiny, monkeypatch)
     assert any(t.valid and t.source is Source.FALLBACK for t in result.trajectories)
 
 
-@pytest.mark.parametrize("after", [1, 2])
+@pytest.mark.parametrize("after", [1, 2])  # a round's finishes: the exact polylines, then the polishes
 def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch, after):
     """Cancelled during the round's finishes, or after its last one (no finish left to see it:
     the next round sees it, and the planner answers TIMED_OUT though trajectories were valid)."""
@@ -235,4 +235,50 @@ def test_paths_to_different_goals_are_finished_each_towards_its_own(tiny):
     for batch in outcome.verified:  # row i is path i mod P, and ends where that path does
         ends = [tuple(np.round(t.q[-1], 9)) for t in batch.trajectories]
         assert ends == [tuple(np.round(outcome.paths[i % len(outcome.paths)][-1], 9)) for i in range(len(ends))]
+    assert sum(t.valid for batch in outcome.verified for t in batch.trajectories) >= 2
+
+
+def test_the_polishes_of_a_round_are_one_batch_margin_major(tiny, monkeypatch):
+    # rows [every path at margin 0, every path at margin 1, ...], each with its path's goal
+    real_finish, seen = fallback_module.finish, []
+
+    def recording(channels, finishing):
+        seen.append((channels.q.shape[0], np.array(finishing.goal), finishing.polish.row_margins))
+        return real_finish(channels, finishing)
+
+    monkeypatch.setattr(fallback_module, "finish", recording)
+    other = np.array([0.7, -0.6])
+    closed = replace(_request(tiny), obstacles=POCKET)
+    settings = FallbackSettings(rounds=1, time_limit_s=1.0)
+    outcome = run_fallback(closed, finish_inputs(closed, CollisionChecker(ROBOT, POCKET)), needed=2,
+                           settings=settings, goals=np.stack([OUTSIDE, other]))
+    paths, copies = len(outcome.paths), len(settings.polish_margins)
+    assert paths == 2 and len(seen) == 2
+    ends = np.stack([p[-1] for p in outcome.paths])
+    (exact_rows, exact_goals, exact_margins), (rows, goals, margins) = seen
+    assert exact_rows == paths and np.array_equal(exact_goals, ends) and exact_margins is None
+    assert rows == paths * copies and np.array_equal(goals, np.tile(ends, (copies, 1)))
+    assert margins == tuple(m for m in settings.polish_margins for _ in range(paths))
+
+
+def test_at_a_fixed_rate_each_path_is_finished_alone_and_one_too_fine_is_left_out(tiny, monkeypatch):
+    # a batch's rows x points are bounded like the request's own: at dt the rows go one by one,
+    # and a rate no trajectory fits leaves them out instead of failing the request
+    real_finish, rows = fallback_module.finish, []
+
+    def recording(channels, finishing):
+        rows.append(channels.q.shape[0])
+        return real_finish(channels, finishing)
+
+    monkeypatch.setattr(fallback_module, "finish", recording)
+    request = _request(tiny)
+    settings = FallbackSettings(rounds=1, time_limit_s=1.0)
+    inputs = finish_inputs(request, CollisionChecker(ROBOT, request.obstacles))
+    outcome = run_fallback(request, replace(inputs, dt=0.01), needed=1, settings=settings)
+    assert len(outcome.paths) == 2 and rows == [1] * (2 * (1 + len(settings.polish_margins)))
+    trajectories = [t for batch in outcome.verified for t in batch.trajectories]
+    assert len(trajectories) == len(rows) and any(t.valid for t in trajectories)
+    assert all(np.allclose(np.diff(t.t)[:-1], 0.01) for t in trajectories)
+    refused = run_fallback(request, replace(inputs, dt=1e-6), needed=1, settings=settings)
+    assert len(refused.paths) == 2 and not refused.verified
     assert sum(t.valid for batch in outcome.verified for t in batch.trajectories) >= 2

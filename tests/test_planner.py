@@ -221,28 +221,35 @@ def test_polish_leaves_clear_trajectories_as_they_are_and_polishes_the_rest():
 
 
 def test_a_batch_of_row_margins_polishes_each_row_as_its_own_margin_would():
-    # the fallback polishes one path towards several clearance goals in one call
+    # the fallback polishes each path towards several clearance goals in one call; a clear row
+    # leaves at once, so the per-row margins are compacted with the active rows
     from dataclasses import replace as with_
     from flowmp.models.polish import polish
 
     robot = get_robot("point_mass_2d")
     fit = QuinticFit.build(64)
     obstacles = ObstacleTensors.from_obstacles((Sphere((0.0, 0.0), 0.2),), 2, dtype=torch.float64)
-    line = bent_lines(np.array([-0.8, 0.0]), np.array([0.8, 0.0]), 1, 64, 6, 0.0, np.random.default_rng(0))
-    control = fit.fit(line.q, line.qd, line.qdd)
-    control[0, 10:20, 1] += 0.01  # off the symmetric diagonal, where the push has no side
+    start, goal = np.array([-0.8, 0.0]), np.array([0.8, 0.0])
+    lines = [bent_lines(start + [0.0, 0.6], goal + [0.0, 0.6], 1, 64, 6, 0.0, np.random.default_rng(0)),  # clear
+             bent_lines(start, goal, 1, 64, 6, 0.0, np.random.default_rng(0))]                   # through it
+    control = torch.cat([fit.fit(ch.q, ch.qd, ch.qdd) for ch in lines])
+    control[1, 10:20, 1] += 0.01  # off the symmetric diagonal, where the push has no side
+    control = control[[0, 1, 1, 1]]
     lower = torch.as_tensor(robot.lower, dtype=torch.float64)
     upper = torch.as_tensor(robot.upper, dtype=torch.float64)
-    config = PolishConfig(iterations=30)
-    margins = (0.02, 0.08, 0.005)
-    batch = polish(control.repeat(3, 1, 1), fit, obstacles, robot.collision_radius, lower, upper,
-                   with_(config, row_margins=margins))
-    alone = [polish(control, fit, obstacles, robot.collision_radius, lower, upper, with_(config, margin=m)) for m in margins]
-    for row, expected in zip(batch, alone):
-        torch.testing.assert_close(row[None], expected, atol=1e-12, rtol=0)
-    assert not torch.allclose(batch[0], batch[1])  # the wider margin pushed further
+    config = PolishConfig(iterations=40)
+    margins = (0.02, 0.02, 0.08, 0.005)
+    batch = polish(control, fit, obstacles, robot.collision_radius, lower, upper, with_(config, row_margins=margins))
+    for row, margin in enumerate(margins):
+        alone = polish(control[row:row + 1], fit, obstacles, robot.collision_radius, lower, upper,
+                       with_(config, margin=margin))
+        torch.testing.assert_close(batch[row:row + 1], alone, atol=1e-12, rtol=0)
+    assert torch.equal(batch[0], control[0])
+    clearance = (signed_distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, batch), batch), obstacles)
+                 - robot.collision_radius).amin(dim=1)
+    assert float(clearance[2]) > float(clearance[1]) > float(clearance[3])  # the wider the margin, the further
     with pytest.raises(ValueError, match="row margins"):
-        polish(control, fit, obstacles, robot.collision_radius, lower, upper, with_(config, row_margins=margins))
+        polish(control[:1], fit, obstacles, robot.collision_radius, lower, upper, with_(config, row_margins=margins))
 
 
 def test_guidance_collision_gradient_matches_autograd(tiny_model):
