@@ -31,8 +31,12 @@ from .worlds import collision_checker, guidance_field, polish_field
 IK_GOALS = 3
 FALLBACK_GOALS = 8
 # IK seeds: IK_SEEDS random ones, and IK_RETRY_SEEDS more when none of those gave a free solution
-# (measured: 2 held-out cage and spheres3d goals with 64 seeds, all solved with 256 more)
-IK_SEEDS, IK_RETRY_SEEDS = 64, 256
+# (measured: 2 held-out cage and spheres3d goals with 64 seeds, all solved with 256 more), then
+# IK_LAST_SEEDS more while the deadline leaves IK_LAST_NEEDS_S: goals among clutter whose few free
+# solutions 320 seeds missed (bench/PANDA_NOVEL.md: 4 of 36 such goals, all with a free solution
+# at 1024 seeds), where NO_IK_SOLUTION would be wrong; ~1 s on the 2-core CPU
+IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS = 64, 256, 1024
+IK_LAST_NEEDS_S = 3.0
 
 
 def endpoint_status(robot: Robot, checker, start: np.ndarray, goal: np.ndarray | None) -> PlanStatus | None:
@@ -81,24 +85,32 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
                         deadline=request.deadline)
 
 
-def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng) -> np.ndarray:
+def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng):
     """models.panda_ik.solve_ik for the request's pose goal: the start a given seed (and the
-    ranking's reference), collision-free by the request's own checker; solutions best first."""
-    from .panda_ik import solve_ik  # Pinocchio: only for a pose goal
+    ranking's reference), collision-free by the request's own checker; its IKResult (solutions
+    best first)."""
+    from . import panda_ik  # Pinocchio: only for a pose goal
 
     pose = request.goal_pose
-    return solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng, random_seeds=random_seeds,
-                    checker=checker.exact, position_tolerance=pose.position_tolerance,
-                    orientation_tolerance=pose.orientation_tolerance).solutions
+    return panda_ik.solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng,
+                             random_seeds=random_seeds, checker=checker.exact, position_tolerance=pose.position_tolerance,
+                             orientation_tolerance=pose.orientation_tolerance)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
     """A pose goal's configurations (K, 7), best first (nearest the start), IK seeded from the
-    request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none."""
-    solutions = _pose_ik(request, checker, IK_SEEDS, request.seed)
-    if not len(solutions) and not _late(request):
-        solutions = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
-    return solutions
+    request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none, and
+    IK_LAST_SEEDS more when those found none either, some reached the pose (it is blocked, not out
+    of reach) and the deadline leaves the time."""
+    result = _pose_ik(request, checker, IK_SEEDS, request.seed)
+    reached = result.converged
+    if not result.found and not _late(request):
+        result = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
+        reached += result.converged
+    remaining = request.deadline.remaining()
+    if not result.found and reached and (remaining is None or remaining >= IK_LAST_NEEDS_S):
+        result = _pose_ik(request, checker, IK_LAST_SEEDS, np.random.default_rng((request.seed, 3)))
+    return result.solutions
 
 
 def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:
@@ -111,7 +123,7 @@ def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> n
     remaining = request.deadline.remaining()
     if remaining is not None and remaining < FallbackSettings.for_robot(request.robot).finish_reserve_s + 1.3:
         return solutions
-    more = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 2)))
+    more = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 2))).solutions
     candidates = np.concatenate([np.asarray(solutions).reshape(-1, request.robot.dof), more])
     return candidates[distinct(candidates)] if len(candidates) else candidates
 

@@ -240,3 +240,28 @@ def test_an_unreachable_pose_answers_no_ik_solution(models):
         (1.5, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0)), obstacles=OBSTACLES, seed=0))
     assert result.status is PlanStatus.NO_IK_SOLUTION and result.trajectories == () and result.num_sampled == 0
     assert result.timing_ms.ik > 0 and result.timing_ms.sampling == 0
+
+
+def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unreachable_one_does_not(models, monkeypatch):
+    # seeds that reach the pose but all collide: IK_LAST_SEEDS more before NO_IK_SOLUTION, when the
+    # deadline leaves IK_LAST_NEEDS_S; a pose out of reach (no seed converges) does not pay for them
+    from dataclasses import replace
+
+    from flowmp.models import panda_ik
+    from flowmp.models.planner import IK_LAST_NEEDS_S, IK_LAST_SEEDS, IK_RETRY_SEEDS, IK_SEEDS
+
+    asked, real = [], panda_ik.solve_ik
+    monkeypatch.setattr(panda_ik, "solve_ik", lambda *a, **k: asked.append(k["random_seeds"]) or real(*a, **k))
+    turned = np.array(READY, dtype=float)
+    turned[0] += 1.5
+    position, orientation = panda_ik.hand_pose(turned)
+    blocked = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose(tuple(position), tuple(orientation)),
+                          obstacles=(Box(tuple(position), (0.2, 0.2, 0.2)),))
+    result = plan(models[1], blocked)
+    assert result.status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS]
+    asked.clear()
+    short = replace(blocked, timeout_s=IK_LAST_NEEDS_S - 1.0)
+    assert plan(models[1], short).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
+    asked.clear()
+    away = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose((1.5, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0)))
+    assert plan(models[1], away).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
