@@ -7,13 +7,13 @@ Each scene is randomised by its seed (positions, sizes, angles); each query is a
 collision-free start in the joint limits and a pose goal for the hand (pointing down with a
 random yaw, or through the window), drawn again until IK with 1024 seeds finds a collision-free
 solution, so NO_IK_SOLUTION counts the service's IK missing one that exists (such goals can be
-rare ones: among the tilted solids, some have a free solution for fewer than 1 in 1000 seeds, the
-service's IK 1344 at most: models.planner.ik_goals). Planned in-process
+rare ones: among the tilted solids, some have a free solution for fewer than 1 in 1000 seeds; the
+service's IK tries up to 1344 random seeds: models.planner.ik_goals). Planned in-process
 with the registry's choice for a request without a scene (panda-random), `fallback: auto`, a 10 s
 deadline; every returned valid trajectory is re-checked by Pinocchio + Coal directly
 (bench/panda_recheck.py).
 
-    python -m flowmp.bench.panda_novel [--queries 8] [--seed 0] [--out bench/PANDA_NOVEL.md]
+    python -m flowmp.bench.panda_novel [--queries 8] [--seed 1] [--scenes ...] [--out bench/PANDA_NOVEL.md]
 """
 from __future__ import annotations
 
@@ -54,6 +54,7 @@ class NovelQuery:
     start: np.ndarray
     position: tuple[float, float, float]
     orientation: tuple[float, float, float, float]   # [x, y, z, w]
+    solution: np.ndarray                             # (7,) the free IK solution that made the goal feasible
 
 
 def _down(rng: np.random.Generator) -> tuple[float, ...]:
@@ -106,42 +107,46 @@ def _ceiling(rng: np.random.Generator):
 SCENES: dict[str, Callable] = {"bin": _bin, "window": _window, "tilted": _tilted, "ceiling": _ceiling}
 
 
-def novel_queries(scene: str, count: int, seed: int) -> list[NovelQuery]:
-    """`count` queries of one scene kind, each in its own randomised scene (seeded)."""
+def novel_queries(scene: str, count: int, seed: int, feasible_seeds: int = FEASIBLE_SEEDS) -> list[NovelQuery | None]:
+    """`count` queries of one scene kind, each in its own randomised scene (seeded); None for a
+    scene where no free start (1000 draws) or no feasible goal (GOAL_TRIES draws) was found."""
     panda = panda_model()
-    out = []
+    out: list[NovelQuery | None] = []
     for k in range(count):
         rng = np.random.default_rng((seed, k, list(SCENES).index(scene)))
         obstacles, goal = SCENES[scene](rng)
         checker = PandaCollisionChecker(world_objects(obstacles))
-        start = rng.uniform(panda.lower, panda.upper)
-        while checker.configurations_in_collision(start[None])[0]:
-            start = rng.uniform(panda.lower, panda.upper)
-        for _ in range(GOAL_TRIES):
+        starts = rng.uniform(panda.lower, panda.upper, size=(1000, panda.dof))
+        free = np.flatnonzero(~checker.configurations_in_collision(starts))
+        query = None
+        for _ in range(GOAL_TRIES if len(free) else 0):
             position, orientation = goal()
-            ik = solve_ik(position, orientation, rng=rng, random_seeds=FEASIBLE_SEEDS, checker=checker,
+            ik = solve_ik(position, orientation, rng=rng, random_seeds=feasible_seeds, checker=checker,
                           position_tolerance=TOLERANCE[0], orientation_tolerance=TOLERANCE[1])
             if ik.found:
-                out.append(NovelQuery(scene, k, tuple(obstacles), start, tuple(map(float, position)),
-                                      tuple(map(float, orientation))))
+                query = NovelQuery(scene, k, tuple(obstacles), starts[free[0]], tuple(map(float, position)),
+                                   tuple(map(float, orientation)), ik.solutions[0])
                 break
+        out.append(query)
     return out
 
 
-def _row(scene: str, rows: list[dict]) -> str:
+def _row(scene: str, rows: list[dict], dropped: int) -> str:
     n = len(rows)
-    ms = np.array([r["ms"] for r in rows]) if rows else np.zeros(1)
+    ms = np.array([r["ms"] for r in rows])
     count = lambda key, value=True: sum(r[key] == value for r in rows)
     share = lambda k: f"{k / n:.0%}" if n else "n/a"
-    return (f"| {scene} | {n} | {share(count('status', 'SUCCESS'))} | {share(count('field'))} | {share(count('fallback'))} | "
-            f"{count('status', 'NO_IK_SOLUTION')} | {count('status', 'NO_VALID_TRAJECTORY')} | {count('status', 'TIMED_OUT')} | "
-            f"{np.median(ms):.0f} | {np.percentile(ms, 95):.0f} | {sum(r['rejected'] for r in rows)} of {sum(r['checked'] for r in rows)} |")
+    others = n - sum(count("status", s) for s in ("SUCCESS", "NO_IK_SOLUTION", "NO_VALID_TRAJECTORY"))
+    times = f"{np.median(ms):.0f} | {ms.max():.0f}" if n else "n/a | n/a"
+    return (f"| {scene} | {n} | {dropped} | {share(count('status', 'SUCCESS'))} | {share(count('field'))} | "
+            f"{share(count('fallback'))} | {count('status', 'NO_IK_SOLUTION')} | {count('status', 'NO_VALID_TRAJECTORY')} | "
+            f"{others} | {times} | {sum(r['rejected'] for r in rows)} of {sum(r['checked'] for r in rows)} |")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--queries", type=int, default=8, help="per scene kind")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=1, help="1: held out (seed 0 showed the IK miss that models.planner.ik_goals fixed)")
     parser.add_argument("--scenes", nargs="*", default=list(SCENES), choices=list(SCENES))
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "PANDA_NOVEL.md")
     args = parser.parse_args(argv)
@@ -149,8 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     model = ModelRegistry.from_directory(device="cpu").select("panda", None)
     lines = []
     for scene in args.scenes:
-        rows = []
-        for i, q in enumerate(novel_queries(scene, args.queries, args.seed)):
+        rows, queries = [], novel_queries(scene, args.queries, args.seed)
+        for i, q in enumerate(q for q in queries if q is not None):
             request = PlanRequest(robot="panda", start=tuple(q.start), obstacles=q.obstacles, seed=i, timeout_s=10.0,
                                   goal_pose=GoalPose(q.position, q.orientation, *TOLERANCE),
                                   fallback=FallbackMode.AUTO, return_mode=ReturnMode.VALID)
@@ -165,19 +170,21 @@ def main(argv: list[str] | None = None) -> int:
                              field=any(tr.source is Source.FIELD for tr in valid), rejected=rejected, checked=len(valid)))
             print(f"{scene} #{q.seed}: {result.status.value}, {len(valid)} valid, {ms:.0f} ms"
                   f"{', fallback' if rows[-1]['fallback'] else ''}", flush=True)
-        lines.append(_row(scene, rows))
+        lines.append(_row(scene, rows, sum(q is None for q in queries)))
     minutes = (time.perf_counter() - started) / 60
     text = "\n".join([
         "# The Panda in scenes of kinds no model was trained on",
         "",
         f"Machine: {machine_description()}; in-process, on the shared machine. Command: "
-        f"`python -m flowmp.bench.panda_novel --queries {args.queries} --seed {args.seed}` ({minutes:.1f} min). Model: "
-        f"{model.id}. Scenes and queries: bench/panda_novel.py's docstring (every goal reachable by a collision-free IK "
-        "solution). `field alone`: answers holding a valid trajectory of the field's batch; `fallback ran`: answers "
-        "whose field batch had none valid; `re-check`: valid trajectories Pinocchio + Coal reject, of those returned.",
+        f"`python -m flowmp.bench.panda_novel --queries {args.queries} --seed {args.seed} --scenes {' '.join(args.scenes)}` "
+        f"({minutes:.1f} min). Model: {model.id}. Scenes and queries: bench/panda_novel.py's docstring (every goal "
+        "reachable by a collision-free IK solution). `no goal`: scenes of the kind where no feasible goal was found "
+        "(left out); `field alone`: answers holding a valid trajectory of the field's batch; `fallback ran`: answers "
+        "in which the fallback stage ran; `other`: any other status (TIMED_OUT, ...); `re-check`: valid trajectories "
+        "Pinocchio + Coal reject, of those returned.",
         "",
-        "| scene | queries | success | field alone | fallback ran | NO_IK | NO_VALID | TIMED_OUT | p50 ms | p95 ms | re-check rejects |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scene | queries | no goal | success | field alone | fallback ran | NO_IK | NO_VALID | other | p50 ms | max ms | re-check rejects |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
         *lines, ""])
     args.out.write_text(text)
     print(text)

@@ -31,10 +31,10 @@ from .worlds import collision_checker, guidance_field, polish_field
 IK_GOALS = 3
 FALLBACK_GOALS = 8
 # IK seeds: IK_SEEDS random ones, and IK_RETRY_SEEDS more when none of those gave a free solution
-# (measured: 2 held-out cage and spheres3d goals with 64 seeds, all solved with 256 more), then
-# IK_LAST_SEEDS more while the deadline leaves IK_LAST_NEEDS_S: goals among clutter whose few free
-# solutions 320 seeds missed (bench/PANDA_NOVEL.md: 4 of 36 such goals, all with a free solution
-# at 1024 seeds), where NO_IK_SOLUTION would be wrong; ~1 s on the 2-core CPU
+# (measured: 2 held-out cage and spheres3d goals with 64 seeds, all solved with 256 more), then up to
+# IK_LAST_SEEDS more in chunks of IK_RETRY_SEEDS, the deadline checked between them, while it leaves
+# IK_LAST_NEEDS_S: a goal behind a window (bench/panda_novel.py) whose few free solutions 320 seeds
+# missed and 1024 found; 1024 seeds took 1.1 s on the 2-core CPU
 IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS = 64, 256, 1024
 IK_LAST_NEEDS_S = 3.0
 
@@ -109,7 +109,10 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
         reached += result.converged
     remaining = request.deadline.remaining()
     if not result.found and reached and (remaining is None or remaining >= IK_LAST_NEEDS_S):
-        result = _pose_ik(request, checker, IK_LAST_SEEDS, np.random.default_rng((request.seed, 3)))
+        for chunk in range(IK_LAST_SEEDS // IK_RETRY_SEEDS):
+            if result.found or _late(request):
+                break
+            result = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 3, chunk)))
     return result.solutions
 
 

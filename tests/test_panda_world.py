@@ -258,9 +258,10 @@ def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unre
     blocked = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose(tuple(position), tuple(orientation)),
                           obstacles=(Box(tuple(position), (0.2, 0.2, 0.2)),))
     result = plan(models[1], blocked)
-    assert result.status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS]
+    chunks = [IK_RETRY_SEEDS] * (IK_LAST_SEEDS // IK_RETRY_SEEDS)
+    assert result.status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS, *chunks]
     asked.clear()
-    short = replace(blocked, timeout_s=IK_LAST_NEEDS_S - 1.0)
+    short = replace(blocked, timeout_s=IK_LAST_NEEDS_S / 2)
     assert plan(models[1], short).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
     asked.clear()
     away = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose((1.5, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0)))
