@@ -190,7 +190,7 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
     (a pose goal's IK solutions; default the request's goal): each run searches towards one of
     them, in turn, and each path is finished towards the one it reached."""
     started = time.perf_counter()
-    robot, horizon = request.robot, request.model.horizon
+    robot = request.robot
     settings = settings or FallbackSettings.for_robot(robot)
     goals = np.asarray(request.goal if goals is None else goals, dtype=np.float64).reshape(-1, robot.dof)
     verified, redrawn, paths = [], [], []
