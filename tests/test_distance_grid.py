@@ -1,10 +1,14 @@
 """The scene's distance grid read by the polish and the smoothing (models.distance_grid):
-close to the exact signed distance, the request's own obstacles exact on top, and used only
-where a 2-D scene has many obstacles."""
+close to the exact signed distance, the request's own obstacles banded into a copy of it, and
+used only where a 2-D problem has many obstacles."""
+import numpy as np
 import torch
 
-from flowmp.models.distance_grid import GRID_MIN_OBSTACLES, clearance_field
-from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, signed_distance_with_gradient
+from flowmp.models.distance_grid import GRID_BAND, GRID_MIN_OBSTACLES, clearance_field
+from flowmp.models.polish import PolishConfig
+from flowmp.models.robots import get_robot
+from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, random_scene, signed_distance_with_gradient
+from flowmp.models.smooth import SmoothConfig
 
 
 def test_grid_follows_the_exact_distance():
@@ -22,18 +26,62 @@ def test_grid_follows_the_exact_distance():
     assert torch.allclose(field.distance(points), sdf)
 
 
-def test_request_obstacles_stay_exact_on_top():
+def _free_points(scene_tensors, count, seed):
+    candidates = torch.rand(2000, 2, generator=torch.Generator().manual_seed(seed)) * 1.8 - 0.9
+    free = candidates[signed_distance_with_gradient(candidates, scene_tensors)[0] > 0.15][:count]
+    assert len(free) == count
+    return free.tolist()
+
+
+def _holds_the_exact_distance_below_the_band(field, obstacles, seed):
+    """Within a few mm of the exact distance where it is below GRID_BAND, and at least about
+    GRID_BAND where it is not; the direction the exact one where the polish acts."""
+    points = torch.rand(20000, 2, generator=torch.Generator().manual_seed(seed)) * 2.2 - 1.1
+    exact, exact_grad = signed_distance_with_gradient(points, ObstacleTensors.from_obstacles(obstacles, 2))
+    sdf, grad = field.distance_with_gradient(points)
+    near = exact < GRID_BAND
+    assert near.sum() > 1000 and (~near).sum() > 1000
+    assert (sdf[near] - exact[near]).abs().max() < 4e-3
+    assert sdf[~near].min() > GRID_BAND - 4e-3
+    acting = exact.abs() < 0.05
+    cos = torch.nn.functional.cosine_similarity(grad[acting], exact_grad[acting])
+    assert acting.sum() > 100 and cos.median() > 0.99
+    assert torch.allclose(field.distance(points), sdf)
+
+
+def test_request_obstacles_are_banded_into_a_copy_of_the_scene_grid():
     scene = load_scene("dense2d")
     scene_tensors = ObstacleTensors.from_obstacles(scene.obstacles, 2)
-    candidates = torch.rand(2000, 2, generator=torch.Generator().manual_seed(1)) * 1.8 - 0.9
-    free = candidates[signed_distance_with_gradient(candidates, scene_tensors)[0] > 0.15][:2]
-    assert len(free) == 2
-    (ax, ay), (bx, by) = free.tolist()
+    (ax, ay), (bx, by) = _free_points(scene_tensors, 2, seed=1)
     extra = (Sphere((ax, ay), 0.04), Box((bx, by), (0.05, 0.05)))
+    plain = clearance_field(tuple(scene.obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0))
+    before = plain.grid.packed.clone()
     field = clearance_field(tuple(scene.obstacles), extra, 2, (-1.0, -1.0), (1.0, 1.0))
-    points = torch.tensor([[ax, ay], [ax + 0.01, ay + 0.01], [bx, by]])  # inside the extras
-    exact = signed_distance_with_gradient(points, ObstacleTensors.from_obstacles(tuple(scene.obstacles) + extra, 2))[0]
-    assert torch.all(exact < 0) and torch.allclose(field.distance(points), exact, atol=1e-6)
+    assert field.grid is not None and field.grid is not plain.grid and field.rest.count == 0
+    inside = torch.tensor([[ax, ay], [ax + 0.01, ay + 0.01], [bx, by]])
+    assert torch.all(field.distance(inside) < 0)
+    _holds_the_exact_distance_below_the_band(field, tuple(scene.obstacles) + extra, seed=2)
+    # the scene's kept grid is not written into: the next request sees the scene alone
+    assert torch.equal(plain.grid.packed, before)
+    assert torch.equal(clearance_field(tuple(scene.obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0)).grid.packed, before)
+
+
+def test_a_novel_scene_of_many_obstacles_gets_a_banded_grid_of_its_own():
+    scene = random_scene(2, np.random.default_rng(3), GRID_MIN_OBSTACLES, GRID_MIN_OBSTACLES + 4)
+    field = clearance_field((), tuple(scene.obstacles), 2, (-1.0, -1.0), (1.0, 1.0))
+    assert field.grid is not None and field.rest.count == 0
+    _holds_the_exact_distance_below_the_band(field, tuple(scene.obstacles), seed=4)
+
+
+def test_the_band_holds_every_level_the_polish_and_the_smoothing_read():
+    """Beyond the band the grid says only 'at least GRID_BAND': every level compared with the
+    clearance (beyond the robot's radius) must sit below it, with two cells to spare."""
+    field = clearance_field(tuple(load_scene("dense2d").obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0))
+    cells = 2 * float(field.grid.cell.max())
+    levels = (PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room)
+    for name in ("point_mass_2d",):
+        radius = get_robot(name).collision_radius
+        assert radius + max(levels) + cells < GRID_BAND
 
 
 def test_few_obstacles_or_3d_stay_analytic():
@@ -42,3 +90,14 @@ def test_few_obstacles_or_3d_stay_analytic():
     many_3d = tuple(Sphere((0.1 * i, 0.0, 0.0), 0.05) for i in range(2 * GRID_MIN_OBSTACLES))
     field = clearance_field(many_3d, (), 3, (-1.0,) * 3, (1.0,) * 3)
     assert field.grid is None and field.count == len(many_3d)
+
+
+def test_obstacles_whose_bands_would_cover_too_many_nodes_stay_analytic():
+    big = tuple(Box((0.02 * i - 0.4, 0.0), (1.5, 1.5)) for i in range(40))
+    scene = load_scene("dense2d")
+    field = clearance_field(tuple(scene.obstacles), big, 2, (-1.0, -1.0), (1.0, 1.0))
+    assert field.grid is not None and field.rest.count == len(big)
+    alone = clearance_field((), big, 2, (-1.0, -1.0), (1.0, 1.0))
+    assert alone.grid is None and alone.rest.count == len(big)
+    few = big[:2]
+    assert clearance_field(tuple(scene.obstacles), few, 2, (-1.0, -1.0), (1.0, 1.0)).rest.count == 0
