@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal, Union
 
+import orjson
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 from pydantic_core import InitErrorDetails
 
@@ -23,7 +24,7 @@ from flowmp.models.robots import get_robot, robot_names
 from flowmp.models.scenes import Box, Obstacle, Sphere
 
 from .moveit import ErrorCodeOut, PlanningTime, ScalingFactor, alias_conflicts, error_code_out, or_alias
-from .trajectories import RejectionOut, SplineOut, TrajectoryOut, trajectory_out  # noqa: F401 - part of the wire
+from .trajectories import RejectionOut, SplineOut, TrajectoryOut, trajectory_out, trajectory_payload  # noqa: F401 - part of the wire
 
 MAX_DOF = 64              # no robot has more joints; bounds list lengths before the robot is known
 MAX_OBSTACLES = 512
@@ -380,20 +381,35 @@ def timing_out(timing: StageTimings) -> TimingOut:
                      limits=timing.limits, fallback=timing.fallback, ik=timing.ik, total=timing.total)
 
 
-def plan_response(result: PlanResult, request_id: str) -> PlanResponse:
-    joint_names = list(get_robot(result.model.robot).joint_names) if result.trajectories else []
+def _joint_names(result: PlanResult) -> list[str]:
+    return list(get_robot(result.model.robot).joint_names) if result.trajectories else []
+
+
+def plan_response(result: PlanResult, request_id: str, trajectories: bool = True) -> PlanResponse:
+    """The answer as its schema; `trajectories` False leaves their list empty (plan_payload fills it)."""
+    joint_names = _joint_names(result)
     return PlanResponse(
         status=result.status.value,
         error_code=error_code_out(result.status.value),
         planning_time=result.timing_ms.total / 1e3,
         best=result.best,
-        trajectories=[trajectory_out(t, joint_names) for t in result.trajectories],
+        trajectories=[trajectory_out(t, joint_names) for t in result.trajectories] if trajectories else [],
         num_sampled=result.num_sampled,
         num_valid=result.num_valid,
         model=model_info_out(result.model),
         timing_ms=timing_out(result.timing_ms),
         request_id=request_id,
     )
+
+
+def plan_payload(result: PlanResult, request_id: str) -> bytes:
+    """`plan_response(...).model_dump_json()`, the same JSON (tests hold them equal), with the
+    trajectories' arrays written by orjson straight from numpy: turning 25 x 64 waypoints of
+    the Panda's 29 numbers into Python floats for pydantic was 17 of a 24 ms answer."""
+    body = plan_response(result, request_id, trajectories=False).model_dump(mode="json")
+    joint_names = _joint_names(result)
+    body["trajectories"] = [trajectory_payload(t, joint_names) for t in result.trajectories]
+    return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def timed_out_result(info: ModelInfo, elapsed_ms: float) -> PlanResult:

@@ -66,6 +66,26 @@ def _rows(a: np.ndarray) -> list:
     return np.asarray(a, dtype=float).tolist()
 
 
+def _array(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def trajectory_payload(t: TrajectoryResult, joint_names: list[str]) -> dict:
+    """`trajectory_out`'s fields as a dict whose arrays stay numpy (service.schemas.plan_payload
+    writes them with orjson, non-finite entries as null, as pydantic's serialiser does)."""
+    s = t.spline
+    return {
+        "duration": float(t.duration), "joint_names": joint_names, "t": _array(t.t), "q": _array(t.q),
+        "qd": _array(t.qd), "qdd": _array(t.qdd), "qddd": None if t.qddd is None else _array(t.qddd),
+        "collision_free": bool(t.collision_free), "min_clearance": _finite_or_none(t.min_clearance),
+        "within_limits": bool(t.within_limits), "limit_ratio": _finite_or_none(t.limit_ratio),
+        "cost": _finite_or_none(t.cost), "valid": bool(t.valid), "rejected_by": [r.value for r in t.rejected_by],
+        "source": t.source.value,
+        "spline": None if s is None else {"degree": int(s.degree), "knots": _array(s.knots),
+                                          "control_points": _array(s.control)},
+    }
+
+
 def _spline(t: TrajectoryResult) -> SplineOut | None:
     s = t.spline
     return None if s is None else SplineOut.model_construct(degree=s.degree, knots=_rows(s.knots),

@@ -371,3 +371,14 @@ def test_answers_the_service_never_gives():
         with pytest.raises(ServerError) as info:
             c.health()
         assert info.value.reason == "boom" and not isinstance(info.value, ServiceUnavailableError)
+
+
+def test_a_plan_answer_that_is_not_json_or_not_the_contract_is_a_protocol_error():
+    """The plan answer is parsed from its bytes (pydantic's JSON parser): both failures say so."""
+    answers = iter([httpx.Response(200, text="<html>ok</html>"), httpx.Response(200, json={"status": "SUCCESS"})])
+    with FlowMPClient("http://proxy", transport=httpx.MockTransport(lambda request: next(answers)),
+                      retry=RetryPolicy(retries=0)) as c:
+        with pytest.raises(ProtocolError, match="not JSON"):
+            c.plan(**PLAN)
+        with pytest.raises(ProtocolError, match="does not follow the contract"):
+            c.plan(**PLAN)

@@ -18,13 +18,12 @@ from fastapi import APIRouter, Request, Response
 from flowmp.models.budget import Deadline
 from flowmp.models.planner import model_info
 from flowmp.models.registry import NoModelError, UnknownModelError
-from flowmp.models.requests import PlanResult
 from flowmp.models.resolve import PlanInputError, request_cost, resolve_request
 from flowmp.models.robots import UnknownRobotError
 from flowmp.models.scenes import SceneFormatError, UnknownSceneError
 
 from ..moveit import moveit_field
-from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_response,
+from ..schemas import (ErrorResponse, PlanRequestIn, PlanResponse, internal_error_item, plan_payload,
                        timed_out_result, to_plan_request)
 from ..settings import BOUND_SETTINGS
 from .deps import CLIENT_CLOSED, PlanFailed, RequestId, SafetyNetExpired, ServiceNotReady, State
@@ -49,10 +48,6 @@ async def _client_gone(request: Request) -> None:
     http.disconnect)."""
     while (await request.receive())["type"] != "http.disconnect":
         pass
-
-
-def _serialised(result: PlanResult, request_id: str) -> str:
-    return plan_response(result, request_id).model_dump_json()
 
 
 @router.post("/plan", response_model=PlanResponse, responses=_ERRORS, summary="Plan trajectories")
@@ -93,7 +88,7 @@ async def plan_endpoint(body: PlanRequestIn, state: State, request_id: RequestId
     if result is None:  # the client went away and its plan was cancelled: nobody to answer
         return Response(status_code=CLIENT_CLOSED)
     serialising = time.perf_counter()
-    payload = await asyncio.to_thread(_serialised, result, request_id)  # a large answer: not on the event loop
+    payload = await asyncio.to_thread(plan_payload, result, request_id)  # a large answer: not on the event loop
     done = time.perf_counter()
     state.metrics.observe_plan(result.status.value, result.timing_ms,
                                validation_ms=(started - validating) * 1e3, serialisation_ms=(done - serialising) * 1e3)

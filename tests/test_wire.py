@@ -1,0 +1,57 @@
+"""The plan answer's JSON (service.schemas.plan_payload, written by orjson from numpy) is the
+JSON of its schema (plan_response's pydantic dump), to the float, and the client reads it."""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from flowmp.models.field.checkpoint import load_checkpoint
+from flowmp.models.planner import plan
+from flowmp.models.requests import PlanRequest, ReturnMode
+from flowmp.service.schemas import PlanResponse, plan_payload, plan_response
+from flowmp_client._protocol import PlanResult as ClientPlanResult
+
+from .conftest import write_tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def answer(tmp_path_factory):
+    model = load_checkpoint(write_tiny_checkpoint(tmp_path_factory.mktemp("wire")))
+    request = PlanRequest(robot="point_mass_2d", start=(-0.8, -0.8), goal=(0.8, 0.75), scene="simple2d",
+                          num_trajectories=6, seed=3, steps=3, return_mode=ReturnMode.ALL)
+    result = plan(model, request)
+    assert len(result.trajectories) == 6
+    return result
+
+
+def _both(result):
+    return json.loads(plan_payload(result, "rid")), json.loads(plan_response(result, "rid").model_dump_json())
+
+
+def test_the_payload_is_the_schemas_json(answer):
+    fast, reference = _both(answer)
+    assert fast == reference
+    assert list(fast) == list(reference)  # the schema's key order too
+    assert list(fast["trajectories"][0]) == list(reference["trajectories"][0])
+    assert fast["trajectories"][0]["spline"]["control_points"]  # arrays were written, not dropped
+    PlanResponse.model_validate(fast)
+
+
+def test_non_finite_entries_are_null_as_in_the_schemas_json(answer):
+    first = answer.trajectories[0]
+    q = first.q.copy()
+    q[1, 0], q[2, 1] = np.nan, np.inf
+    broken = dataclasses.replace(first, q=q, qddd=None, spline=None, cost=float("inf"))
+    result = dataclasses.replace(answer, trajectories=(broken,) + answer.trajectories[1:])
+    fast, reference = _both(result)
+    assert fast == reference
+    row = fast["trajectories"][0]
+    assert row["q"][1][0] is None and row["q"][2][1] is None and row["cost"] is None
+    assert row["qddd"] is None and row["spline"] is None
+
+
+def test_the_client_reads_the_payload(answer):
+    parsed = ClientPlanResult.model_validate_json(plan_payload(answer, "rid"))
+    assert parsed.request_id == "rid" and len(parsed.trajectories) == 6
+    np.testing.assert_array_equal(np.asarray(parsed.trajectories[2].q), answer.trajectories[2].q)
