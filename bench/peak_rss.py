@@ -67,7 +67,7 @@ def run_case(name: str) -> dict:
     from flowmp.models.planner import plan
     from flowmp.models.registry import ModelRegistry
     from flowmp.models.robots import get_robot
-    from flowmp.service.schemas import PlanRequestIn, plan_response, to_plan_request
+    from flowmp.service.schemas import PlanRequestIn, plan_payload, to_plan_request
 
     robot_name, scene, source, kind = CASES_ALL[name]
     robot = get_robot(robot_name)
@@ -91,7 +91,7 @@ def run_case(name: str) -> dict:
         model = registry.select(request.robot, request.scene, request.model)
         started = time.perf_counter()
         result = plan(model, request)
-        payload = plan_response(result, "peak-rss").model_dump_json()
+        payload = plan_payload(result, "peak-rss")
         return result.status.value, time.perf_counter() - started, len(payload)
 
     run({**base, "num_trajectories": 2, "length": 64, "polish_iterations": 2, "fallback": "never", "seed": 0})

@@ -16,6 +16,7 @@ from functools import lru_cache
 
 import torch
 
+from .deadline import NO_DEADLINE, Deadline
 from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_with_gradient
 
 __all__ = ["DistanceGrid", "ClearanceField", "clearance_field", "prepare_scene_field"]
@@ -32,6 +33,7 @@ GRID_BAND = 0.1
 # nodes (in grids' worth) the band of a request's obstacles may cover before they stay analytic on
 # top instead: a few hundred large boxes would cost a second of writing
 GRID_BAND_BUDGET = 4
+BAND_CHECK_EVERY = 32   # obstacles written between deadline checks (512 small ones take ~0.2 s)
 
 
 @dataclass(frozen=True)
@@ -77,14 +79,17 @@ class DistanceGrid:
             total += max(0, hi[0] - lo[0] + 1) * max(0, hi[1] - lo[1] + 1)
         return total
 
-    def with_obstacles(self, obstacles: tuple[Obstacle, ...], band: float = GRID_BAND) -> "DistanceGrid":
+    def with_obstacles(self, obstacles: tuple[Obstacle, ...], band: float = GRID_BAND,
+                       deadline: Deadline = NO_DEADLINE) -> "DistanceGrid":
         """A copy with `obstacles` written in where they are nearer, over the nodes within `band`
         of each one's bounding box (exact there, in Coal's sense of the shapes: the analytic
         distance). One small batch per obstacle: a rectangle of nodes against one shape."""
         r = self.resolution
         packed = self.packed.clone()
         grid = packed.view(r, r, 3)
-        for obstacle in obstacles:
+        for k, obstacle in enumerate(obstacles):
+            if k % BAND_CHECK_EVERY == 0:
+                deadline.check()
             center, half, radius = obstacle.rounded_box()
             window = _window(grid, self.lower, self.cell, center, half, float(radius) + band)
             if window is None:
@@ -197,12 +202,13 @@ def prepare_scene_field(scene_obstacles: tuple[Obstacle, ...], dim: int, lower: 
 
 
 def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tuple[Obstacle, ...], dim: int,
-                    lower: tuple[float, ...], upper: tuple[float, ...]) -> ClearanceField:
+                    lower: tuple[float, ...], upper: tuple[float, ...],
+                    deadline: Deadline = NO_DEADLINE) -> ClearanceField:
     """In 2-D with at least GRID_MIN_OBSTACLES obstacles, a grid: a scene's many obstacles
     (built once per scene and kept) with the request's own written into a copy of it over
     their bands, or, for a scene of few, all of them banded into a new one; analytic on top
     instead where the bands would cover more than GRID_BAND_BUDGET grids' worth of nodes.
-    Otherwise all analytic."""
+    Otherwise all analytic. `deadline` is checked while the bands are written."""
     scene_obstacles, request_obstacles = tuple(scene_obstacles), tuple(request_obstacles)
     everything = scene_obstacles + request_obstacles
     if dim != 2 or len(everything) < GRID_MIN_OBSTACLES:
@@ -216,4 +222,4 @@ def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tu
         return ClearanceField(scene, none)
     if base.band_nodes(banded) > GRID_BAND_BUDGET * base.resolution ** 2:
         return ClearanceField(scene, ObstacleTensors.from_obstacles(banded, dim))
-    return ClearanceField(base.with_obstacles(banded), none)
+    return ClearanceField(base.with_obstacles(banded, deadline=deadline), none)

@@ -76,7 +76,7 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
     `goal`: instead of the request's, (d,) or one per trajectory (N, d): a pose goal's batch
     carries its IK solutions per row; the fallback's finish is given each goal in turn."""
     split = request.scene_obstacles
-    field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:])
+    field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:], request.deadline)
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal if goal is None else goal, request.length,
@@ -193,10 +193,13 @@ def _pipeline(request: ResolvedRequest, started: float, sampler: FlowSampler,
     channels = sampler(model, start, goal, request.num_trajectories, guided, robot.collision_radius,
                        request.guidance, request.steps, request.solver, generator, deadline=request.deadline).channels
     stages = spent[0] = replace(stages, sampling=(time.perf_counter() - t_sampling) * 1e3)
-    inputs = finish_inputs(request, checker, goal)
+    t_field = time.perf_counter()
+    inputs = finish_inputs(request, checker, goal)  # a point robot's grid takes the request's obstacles here
+    field_ms = (time.perf_counter() - t_field) * 1e3
     request.deadline.check()
     verified, finished = finish(channels, inputs)
-    stages = spent[0] = _added(stages, replace(finished, total=0.0))
+    # the clearance field serves the polish (and the smoothing): its build is the polish stage's
+    stages = spent[0] = _added(stages, replace(finished, polish=finished.polish + field_ms, total=0.0))
     num_valid = sum(t.valid for t in verified.trajectories)
     if request.fallback is FallbackMode.AUTO and num_valid < request.min_valid and not _late(request):
         # too few from the field: sampling-based paths through the same finish (models.fallback),

@@ -18,6 +18,7 @@ from typing import Sequence
 import torch
 
 from .collision import CollisionChecker
+from .deadline import NO_DEADLINE, Deadline
 from .distance_grid import clearance_field
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors
@@ -40,11 +41,13 @@ def collision_checker(robot: Robot, obstacles: Sequence[Obstacle]):
     return PandaChecker(robot, obstacles)
 
 
-def polish_field(robot: Robot, scene_obstacles: Sequence[Obstacle], request_obstacles: Sequence[Obstacle]):
-    """What the polish and the smoothing measure clearance with (CPU, float32)."""
+def polish_field(robot: Robot, scene_obstacles: Sequence[Obstacle], request_obstacles: Sequence[Obstacle],
+                 deadline: Deadline = NO_DEADLINE):
+    """What the polish and the smoothing measure clearance with (CPU, float32); `deadline` is
+    checked while a point robot's grid takes the request's obstacles."""
     if robot.is_point:
         return clearance_field(tuple(scene_obstacles), tuple(request_obstacles), robot.dof,
-                               tuple(robot.lower), tuple(robot.upper))
+                               tuple(robot.lower), tuple(robot.upper), deadline)
     _arm(robot)
     from .panda_world import POLISH_CAP, PandaClearance
     return PandaClearance(tuple(scene_obstacles) + tuple(request_obstacles), cap=POLISH_CAP)

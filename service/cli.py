@@ -89,13 +89,13 @@ def _plan_in_process(args: argparse.Namespace, raw: dict) -> tuple[dict, list[di
     from flowmp.models.registry import ModelRegistry
     from flowmp.models.scenes import load_scene
     from flowmp.service.catalog import robots_response
-    from flowmp.service.schemas import PlanRequestIn, plan_response, to_plan_request
+    from flowmp.service.schemas import PlanRequestIn, plan_payload, to_plan_request
 
     body = PlanRequestIn.model_validate(raw)
     registry = ModelRegistry.from_directory(args.checkpoints, device=args.device)
     request = to_plan_request(body)
     model = registry.select(request.robot, request.scene, request.model)
-    answer = plan_response(plan(model, request), request_id="local").model_dump(mode="json")
+    answer = json.loads(plan_payload(plan(model, request), request_id="local"))  # the service's JSON, NaN as null
     if not args.plot:  # the scene and the robot's catalogue entry are only for the figure
         return answer, [], {}
     scene = [o.to_dict() for o in load_scene(body.scene).obstacles] if body.scene else []

@@ -72,7 +72,8 @@ def _array(a: np.ndarray) -> np.ndarray:
 
 def trajectory_payload(t: TrajectoryResult, joint_names: list[str]) -> dict:
     """`trajectory_out`'s fields as a dict whose arrays stay numpy (service.schemas.plan_payload
-    writes them with orjson, non-finite entries as null, as pydantic's serialiser does)."""
+    writes them with orjson, non-finite entries as null, as pydantic's serialiser does). Keep it
+    in step with TrajectoryOut: tests/test_wire.py holds the two JSONs equal byte for byte."""
     s = t.spline
     return {
         "duration": float(t.duration), "joint_names": joint_names, "t": _array(t.t), "q": _array(t.q),

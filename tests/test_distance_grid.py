@@ -1,10 +1,15 @@
 """The scene's distance grid read by the polish and the smoothing (models.distance_grid):
 close to the exact signed distance, the request's own obstacles banded into a copy of it, and
 used only where a 2-D problem has many obstacles."""
+import threading
+
 import numpy as np
+import pytest
 import torch
 
+from flowmp.models.deadline import Deadline, PlanInterrupted
 from flowmp.models.distance_grid import GRID_BAND, GRID_MIN_OBSTACLES, clearance_field
+from flowmp.models.fallback import FallbackSettings
 from flowmp.models.polish import PolishConfig
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, random_scene, signed_distance_with_gradient
@@ -45,8 +50,23 @@ def _holds_the_exact_distance_below_the_band(field, obstacles, seed):
     assert sdf[~near].min() > GRID_BAND - 4e-3
     acting = exact.abs() < 0.05
     cos = torch.nn.functional.cosine_similarity(grad[acting], exact_grad[acting])
-    assert acting.sum() > 100 and cos.median() > 0.99
+    assert acting.sum() > 100 and cos.median() > 0.99 and torch.quantile(cos, 0.01) > 0.9
     assert torch.allclose(field.distance(points), sdf)
+
+
+def _nodes_hold_the_exact_distance(field, obstacles):
+    """At the grid's own nodes within the band (no interpolation), the banded values are the
+    analytic distance and direction, inside the obstacles too."""
+    grid = field.grid
+    r = grid.resolution
+    index = torch.arange(r * r)
+    nodes = grid.lower + grid.cell * torch.stack([index // r, index % r], dim=1).float()
+    exact, exact_grad = signed_distance_with_gradient(nodes, ObstacleTensors.from_obstacles(obstacles, 2))
+    near = exact < GRID_BAND - 0.01
+    inside = exact < 0
+    assert inside.sum() > 50 and near.sum() > 1000
+    assert (grid.packed[near, 0] - exact[near]).abs().max() < 1e-5
+    assert (grid.packed[near, 1:] - exact_grad[near]).abs().max() < 1e-4  # float32 directions near a surface
 
 
 def test_request_obstacles_are_banded_into_a_copy_of_the_scene_grid():
@@ -61,6 +81,7 @@ def test_request_obstacles_are_banded_into_a_copy_of_the_scene_grid():
     inside = torch.tensor([[ax, ay], [ax + 0.01, ay + 0.01], [bx, by]])
     assert torch.all(field.distance(inside) < 0)
     _holds_the_exact_distance_below_the_band(field, tuple(scene.obstacles) + extra, seed=2)
+    _nodes_hold_the_exact_distance(field, tuple(scene.obstacles) + extra)
     # the scene's kept grid is not written into: the next request sees the scene alone
     assert torch.equal(plain.grid.packed, before)
     assert torch.equal(clearance_field(tuple(scene.obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0)).grid.packed, before)
@@ -71,6 +92,22 @@ def test_a_novel_scene_of_many_obstacles_gets_a_banded_grid_of_its_own():
     field = clearance_field((), tuple(scene.obstacles), 2, (-1.0, -1.0), (1.0, 1.0))
     assert field.grid is not None and field.rest.count == 0
     _holds_the_exact_distance_below_the_band(field, tuple(scene.obstacles), seed=4)
+    _nodes_hold_the_exact_distance(field, tuple(scene.obstacles))
+
+
+def test_obstacles_at_or_beyond_the_grids_edge():
+    """The grid spans the workspace +- GRID_PAD (1.25 here): an obstacle across its edge is
+    written where it overlaps, one wholly beyond is skipped, and neither raises."""
+    scene = load_scene("dense2d")
+    across = Box((1.25, 0.0), (0.2, 0.3))
+    beyond = Sphere((3.0, 3.0), 0.1)
+    field = clearance_field(tuple(scene.obstacles), (across, beyond), 2, (-1.0, -1.0), (1.0, 1.0))
+    plain = clearance_field(tuple(scene.obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0))
+    edge = torch.tensor([[1.2, 0.0], [1.25, 0.1], [1.1, -0.1]])
+    exact = signed_distance_with_gradient(edge, ObstacleTensors.from_obstacles((across,), 2))[0]
+    assert torch.allclose(field.distance(edge), exact, atol=4e-3) and torch.all(exact < 0.1)
+    far = torch.tensor([[-0.5, 0.9]])
+    assert torch.allclose(field.distance(far), plain.distance(far))
 
 
 def test_the_band_holds_every_level_the_polish_and_the_smoothing_read():
@@ -78,7 +115,8 @@ def test_the_band_holds_every_level_the_polish_and_the_smoothing_read():
     clearance (beyond the robot's radius) must sit below it, with two cells to spare."""
     field = clearance_field(tuple(load_scene("dense2d").obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0))
     cells = 2 * float(field.grid.cell.max())
-    levels = (PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room)
+    levels = (PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room,
+              *FallbackSettings().polish_margins, *FallbackSettings.for_robot(get_robot("panda")).polish_margins)
     for name in ("point_mass_2d",):
         radius = get_robot(name).collision_radius
         assert radius + max(levels) + cells < GRID_BAND
@@ -101,3 +139,12 @@ def test_obstacles_whose_bands_would_cover_too_many_nodes_stay_analytic():
     assert alone.grid is None and alone.rest.count == len(big)
     few = big[:2]
     assert clearance_field(tuple(scene.obstacles), few, 2, (-1.0, -1.0), (1.0, 1.0)).rest.count == 0
+
+
+def test_writing_the_bands_stops_at_the_deadline():
+    cancelled = threading.Event()
+    cancelled.set()
+    scene = load_scene("dense2d")
+    with pytest.raises(PlanInterrupted):
+        clearance_field(tuple(scene.obstacles), (Sphere((0.0, 0.0), 0.05),), 2, (-1.0, -1.0), (1.0, 1.0),
+                        deadline=Deadline(cancel=cancelled))

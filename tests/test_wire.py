@@ -8,8 +8,8 @@ import pytest
 
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan
-from flowmp.models.requests import PlanRequest, ReturnMode
-from flowmp.service.schemas import PlanResponse, plan_payload, plan_response
+from flowmp.models.requests import PlanRequest, ReturnMode, Source
+from flowmp.service.schemas import PlanResponse, plan_payload, plan_response, timed_out_result
 from flowmp_client._protocol import PlanResult as ClientPlanResult
 
 from .conftest import write_tiny_checkpoint
@@ -26,12 +26,13 @@ def answer(tmp_path_factory):
 
 
 def _both(result):
-    return json.loads(plan_payload(result, "rid")), json.loads(plan_response(result, "rid").model_dump_json())
+    fast, reference = plan_payload(result, "rid"), plan_response(result, "rid").model_dump_json().encode()
+    assert fast == reference  # byte for byte: types, float digits and key order alike
+    return json.loads(fast), json.loads(reference)
 
 
 def test_the_payload_is_the_schemas_json(answer):
     fast, reference = _both(answer)
-    assert fast == reference
     assert list(fast) == list(reference)  # the schema's key order too
     assert list(fast["trajectories"][0]) == list(reference["trajectories"][0])
     assert fast["trajectories"][0]["spline"]["control_points"]  # arrays were written, not dropped
@@ -49,6 +50,19 @@ def test_non_finite_entries_are_null_as_in_the_schemas_json(answer):
     row = fast["trajectories"][0]
     assert row["q"][1][0] is None and row["q"][2][1] is None and row["cost"] is None
     assert row["qddd"] is None and row["spline"] is None
+
+
+def test_float32_transposed_and_fallback_rows_and_empty_answers(answer):
+    first = answer.trajectories[0]
+    odd = dataclasses.replace(first, q=np.asfortranarray(first.q.astype(np.float32)), qd=first.qd.T.copy().T,
+                              source=Source.FALLBACK)
+    assert not odd.q.flags.c_contiguous and not odd.qd.flags.c_contiguous
+    fast, _ = _both(dataclasses.replace(answer, trajectories=(odd,)))
+    assert fast["trajectories"][0]["source"] == "fallback"
+    np.testing.assert_array_equal(np.asarray(fast["trajectories"][0]["q"]), first.q.astype(np.float32).astype(float))
+    timed_out = timed_out_result(answer.model, 12.5)
+    fast, _ = _both(timed_out)
+    assert fast["status"] == "TIMED_OUT" and fast["trajectories"] == [] and fast["best"] is None
 
 
 def test_the_client_reads_the_payload(answer):
