@@ -31,7 +31,7 @@ GRID_PAD = 0.25         # the grid reaches this far beyond the workspace bounds
 # the band above them).
 GRID_BAND = 0.1
 # nodes (in grids' worth) the band of a request's obstacles may cover before they stay analytic on
-# top instead: a few hundred large boxes would cost a second of writing
+# top instead (a few workspace-sized boxes, or ~100 of 30 cm): hundreds would cost a second of writing
 GRID_BAND_BUDGET = 4
 BAND_CHECK_EVERY = 32   # obstacles written between deadline checks (512 small ones take ~0.2 s)
 
@@ -216,6 +216,7 @@ def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tu
     bounds = tuple(map(float, lower)), tuple(map(float, upper))
     none = ObstacleTensors.from_obstacles((), dim)
     scene = _scene_grid(scene_obstacles, *bounds) if len(scene_obstacles) >= GRID_MIN_OBSTACLES else None
+    deadline.check()  # a scene's first grid (no warm-up built it) takes 0.3-1.7 s
     banded = request_obstacles if scene is not None else everything
     base = scene if scene is not None else DistanceGrid.far(*bounds)
     if not banded:

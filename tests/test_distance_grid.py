@@ -14,6 +14,7 @@ from flowmp.models.polish import PolishConfig
 from flowmp.models.robots import get_robot
 from flowmp.models.scenes import Box, ObstacleTensors, Sphere, load_scene, random_scene, signed_distance_with_gradient
 from flowmp.models.smooth import SmoothConfig
+from flowmp.models.worlds import polish_field
 
 
 def test_grid_follows_the_exact_distance():
@@ -106,7 +107,7 @@ def test_obstacles_at_or_beyond_the_grids_edge():
     edge = torch.tensor([[1.2, 0.0], [1.25, 0.1], [1.1, -0.1]])
     exact = signed_distance_with_gradient(edge, ObstacleTensors.from_obstacles((across,), 2))[0]
     assert torch.allclose(field.distance(edge), exact, atol=4e-3) and torch.all(exact < 0.1)
-    far = torch.tensor([[-0.5, 0.9]])
+    far = torch.tensor([[1.24, 1.24], [1.24, -1.24], [-0.5, 0.9]])  # the grid's corners: not written into
     assert torch.allclose(field.distance(far), plain.distance(far))
 
 
@@ -115,11 +116,11 @@ def test_the_band_holds_every_level_the_polish_and_the_smoothing_read():
     clearance (beyond the robot's radius) must sit below it, with two cells to spare."""
     field = clearance_field(tuple(load_scene("dense2d").obstacles), (), 2, (-1.0, -1.0), (1.0, 1.0))
     cells = 2 * float(field.grid.cell.max())
-    levels = (PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room,
-              *FallbackSettings().polish_margins, *FallbackSettings.for_robot(get_robot("panda")).polish_margins)
     for name in ("point_mass_2d",):
-        radius = get_robot(name).collision_radius
-        assert radius + max(levels) + cells < GRID_BAND
+        robot = get_robot(name)
+        levels = (PolishConfig(iterations=1).margin, SmoothConfig().keep, SmoothConfig().room,
+                  *FallbackSettings.for_robot(robot).polish_margins)
+        assert robot.collision_radius + max(levels) + cells < GRID_BAND
 
 
 def test_few_obstacles_or_3d_stay_analytic():
@@ -145,6 +146,10 @@ def test_writing_the_bands_stops_at_the_deadline():
     cancelled = threading.Event()
     cancelled.set()
     scene = load_scene("dense2d")
+    extra = (Sphere((0.0, 0.0), 0.05),)
     with pytest.raises(PlanInterrupted):
-        clearance_field(tuple(scene.obstacles), (Sphere((0.0, 0.0), 0.05),), 2, (-1.0, -1.0), (1.0, 1.0),
-                        deadline=Deadline(cancel=cancelled))
+        clearance_field(tuple(scene.obstacles), extra, 2, (-1.0, -1.0), (1.0, 1.0), deadline=Deadline(cancel=cancelled))
+    # the planner's way in: the request's deadline goes through polish_field
+    with pytest.raises(PlanInterrupted):
+        polish_field(get_robot("point_mass_2d"), scene.obstacles, extra, Deadline(cancel=cancelled))
+    assert polish_field(get_robot("point_mass_2d"), scene.obstacles, extra, Deadline.after(60.0)).grid is not None

@@ -237,7 +237,7 @@ def _parse(model, payload: Any, what: str):
 
 def parse_plan(response: httpx.Response) -> PlanResult:
     """The plan answer, parsed and validated from its bytes in one pass (pydantic's JSON parser:
-    json.loads and then validating the Python objects took 37 ms for a Panda answer of 25 x 64
+    json.loads and then validating the Python objects took 29 ms for a Panda answer of 25 x 64
     waypoints, this 10)."""
     if response.status_code >= 400:
         raise error_for(response)
