@@ -50,8 +50,7 @@ class DistanceGrid:
     @staticmethod
     def build(obstacles: ObstacleTensors, lower: tuple[float, float], upper: tuple[float, float],
               resolution: int = GRID_RESOLUTION, chunk: int = 16384) -> "DistanceGrid":
-        lo = torch.tensor(lower, dtype=torch.float32) - GRID_PAD
-        hi = torch.tensor(upper, dtype=torch.float32) + GRID_PAD
+        lo, hi = _padded(lower, upper)
         axes = [torch.linspace(float(lo[k]), float(hi[k]), resolution) for k in range(2)]
         nodes = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 2)
         packed = torch.empty(len(nodes), 3)
@@ -64,20 +63,10 @@ class DistanceGrid:
     def far(lower: tuple[float, float], upper: tuple[float, float], resolution: int = GRID_RESOLUTION,
             level: float = GRID_BAND) -> "DistanceGrid":
         """A grid with no obstacle written in: distance `level` everywhere, no direction."""
-        lo = torch.tensor(lower, dtype=torch.float32) - GRID_PAD
-        hi = torch.tensor(upper, dtype=torch.float32) + GRID_PAD
+        lo, hi = _padded(lower, upper)
         packed = torch.zeros(resolution * resolution, 3)
         packed[:, 0] = level
         return DistanceGrid(lo, (hi - lo) / (resolution - 1), resolution, packed)
-
-    def band_nodes(self, obstacles: tuple[Obstacle, ...], band: float = GRID_BAND) -> int:
-        """How many nodes `with_obstacles` would write (counted with overlaps)."""
-        total = 0
-        for obstacle in obstacles:
-            center, half, radius = obstacle.rounded_box()
-            lo, hi = _node_range(self.resolution, self.lower, self.cell, center, half, float(radius) + band)
-            total += max(0, hi[0] - lo[0] + 1) * max(0, hi[1] - lo[1] + 1)
-        return total
 
     def with_obstacles(self, obstacles: tuple[Obstacle, ...], band: float = GRID_BAND,
                        deadline: Deadline = NO_DEADLINE) -> "DistanceGrid":
@@ -113,6 +102,23 @@ class DistanceGrid:
         wx, wy = w[:, :1], w[:, 1:]
         out = torch.lerp(torch.lerp(row(0), row(r), wx), torch.lerp(row(1), row(r + 1), wx), wy)
         return out[:, 0].reshape(shape).to(points.dtype), out[:, 1:].reshape(*shape, 2).to(points.dtype)
+
+
+def _padded(lower: tuple[float, float], upper: tuple[float, float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The corners of a grid over the workspace bounds, GRID_PAD beyond them."""
+    return (torch.tensor(lower, dtype=torch.float32) - GRID_PAD, torch.tensor(upper, dtype=torch.float32) + GRID_PAD)
+
+
+def _band_nodes(obstacles: tuple[Obstacle, ...], lower: torch.Tensor, cell: torch.Tensor, r: int,
+                band: float = GRID_BAND) -> int:
+    """How many nodes `DistanceGrid.with_obstacles` would write on a grid of this frame (counted
+    with overlaps)."""
+    total = 0
+    for obstacle in obstacles:
+        center, half, radius = obstacle.rounded_box()
+        lo, hi = _node_range(r, lower, cell, center, half, float(radius) + band)
+        total += max(0, hi[0] - lo[0] + 1) * max(0, hi[1] - lo[1] + 1)
+    return total
 
 
 def _node_range(r: int, lower: torch.Tensor, cell: torch.Tensor, center, half, reach: float):
@@ -218,9 +224,11 @@ def clearance_field(scene_obstacles: tuple[Obstacle, ...], request_obstacles: tu
     scene = _scene_grid(scene_obstacles, *bounds) if len(scene_obstacles) >= GRID_MIN_OBSTACLES else None
     deadline.check()  # a scene's first grid (no warm-up built it) takes 0.3-1.7 s
     banded = request_obstacles if scene is not None else everything
-    base = scene if scene is not None else DistanceGrid.far(*bounds)
     if not banded:
         return ClearanceField(scene, none)
-    if base.band_nodes(banded) > GRID_BAND_BUDGET * base.resolution ** 2:
+    lo, hi = _padded(*bounds)   # the frame of the scene's grid and of a new one alike
+    r = GRID_RESOLUTION
+    if _band_nodes(banded, lo, (hi - lo) / (r - 1), r) > GRID_BAND_BUDGET * r * r:
         return ClearanceField(scene, ObstacleTensors.from_obstacles(banded, dim))
+    base = scene if scene is not None else DistanceGrid.far(*bounds)
     return ClearanceField(base.with_obstacles(banded, deadline=deadline), none)

@@ -387,7 +387,7 @@ def _joint_names(result: PlanResult) -> list[str]:
 
 def plan_response(result: PlanResult, request_id: str, trajectories: bool = True) -> PlanResponse:
     """The answer as its schema; `trajectories` False leaves their list empty (plan_payload fills it)."""
-    joint_names = _joint_names(result)
+    joint_names = _joint_names(result) if trajectories else []
     return PlanResponse(
         status=result.status.value,
         error_code=error_code_out(result.status.value),
