@@ -11,7 +11,15 @@ and orientation quaternion [x, y, z, w] (ROS order). Each iteration, per active 
 - the damped step dq = J^T (J J^T + damping^2 I)^-1 e, its largest joint move capped at
   `max_step`, then q clamped to the joint limits.
 
-A seed stops once within the tolerance (position metres and orientation radians both). Why
+A seed stops once within the tolerance (position metres and orientation radians both), or, with
+`stall_window`, once its error (in tolerances, the larger of position and orientation) has not
+fallen by `stall_drop` in that many iterations: a seed pinned against a joint limit or circling
+a singularity runs the full `max_iterations` otherwise. Measured on 15 held-out queries each of
+cage, shelf, spheres, table top and spheres3d: 60% of the 65 seeds never converge; stopping them
+after 10 stalled iterations took the call from 32-49 ms to 11-18 ms, kept 95-97% of the
+solutions and every query's having one, and left the nearest solution unchanged in 66 of 75.
+The planner uses it; scene generation does not (its instances stay those the shipped models and
+held-out queries were drawn from). Why
 Pinocchio and not a batched torch version on models/panda_kinematics.py: the 6 x 6 solves are
 batched over seeds in numpy, and the kinematics of one seed cost ~3 us in Pinocchio's C++
 (Jacobians, frame, log3), so 64 seeds x 100 iterations take ~30 ms on the 2-core dev CPU,
@@ -135,6 +143,7 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
              obstacles: Sequence[Obstacle | WorldObject] = (), checker: PandaCollisionChecker | None = None,
              position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
              max_iterations: int = 100, damping: float = 0.05, max_step: float = 0.5,
+             stall_window: int | None = None, stall_drop: float = 0.1,
              duplicate_within: float = DUPLICATE_WITHIN, reference=None, panda: PandaModel | None = None) -> IKResult:
     """Collision-free configurations that put the hand at `position` (3,) with `orientation`
     [x, y, z, w], within `position_tolerance` (m) and `orientation_tolerance` (rad).
@@ -145,6 +154,8 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
     obstacles / checker: the world (scene obstacles or world objects, or a built checker);
                    self-collision is always checked
     reference:     (7,) the ranking's reference; default the first given seed, else READY
+    stall_window:  drop a seed whose error has not fallen by the fraction `stall_drop` in this
+                   many iterations (None: every seed runs until it converges or max_iterations)
     """
     start = time.perf_counter()
     panda = panda or panda_model()
@@ -159,11 +170,16 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
                         generator.uniform(lower, upper, size=(random_seeds, panda.dof))])
     n = len(q)
     done = np.zeros(n, dtype=bool)
+    stalled = np.zeros(n, dtype=bool)
+    if stall_window is not None and stall_window < 1:
+        raise ValueError(f"stall_window must be >= 1, got {stall_window}")
+    # each seed's error (in tolerances) of the last stall_window + 1 iterations, a ring
+    history = np.full((stall_window + 1, n), np.inf) if stall_window else None
     damping_sq = damping * damping * np.eye(6)
     jacobians, errors = np.empty((n, 6, panda.dof)), np.empty((n, 6))
     iterations = 0
     for iteration in range(max_iterations + 1):
-        active = np.flatnonzero(~done)
+        active = np.flatnonzero(~done & ~stalled)
         if not len(active):
             break
         for i in active:
@@ -176,6 +192,15 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
         done[active] = ((np.linalg.norm(e[:, :3], axis=1) <= position_tolerance)
                         & (np.linalg.norm(e[:, 3:], axis=1) <= orientation_tolerance))
         active = active[~done[active]]
+        if history is not None and len(active):
+            error = np.maximum(np.linalg.norm(errors[active, :3], axis=1) / position_tolerance,
+                               np.linalg.norm(errors[active, 3:], axis=1) / orientation_tolerance)
+            history[iteration % (stall_window + 1), active] = error
+            if iteration >= stall_window:
+                earlier = history[(iteration + 1) % (stall_window + 1), active]
+                stop = error > (1.0 - stall_drop) * earlier
+                stalled[active[stop]] = True
+                active = active[~stop]
         if iteration == max_iterations or not len(active):
             break
         iterations = iteration + 1

@@ -37,6 +37,8 @@ FALLBACK_GOALS = 8
 # missed and 1024 found; 1024 seeds took 1.1 s on the 2-core CPU
 IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS = 64, 256, 1024
 IK_LAST_NEEDS_S = 3.0
+# a seed whose pose error has not fallen by a tenth in this many iterations is dropped (panda_ik)
+IK_STALL_WINDOW = 10
 
 
 def endpoint_status(robot: Robot, checker, start: np.ndarray, goal: np.ndarray | None) -> PlanStatus | None:
@@ -94,7 +96,7 @@ def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng):
     pose = request.goal_pose
     return panda_ik.solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng,
                              random_seeds=random_seeds, checker=checker.exact, position_tolerance=pose.position_tolerance,
-                             orientation_tolerance=pose.orientation_tolerance)
+                             orientation_tolerance=pose.orientation_tolerance, stall_window=IK_STALL_WINDOW)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:

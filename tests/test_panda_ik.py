@@ -79,6 +79,26 @@ def test_an_unreachable_target_gives_an_empty_result_not_an_error(checker):
     assert result.converged == 0 and result.seeds == 64 and result.iterations == 100
 
 
+def test_stalled_seeds_stop_early_and_the_solutions_stay(checker):
+    # unreachable: every seed stalls, so the call ends long before max_iterations
+    result = solve_ik([2.0, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], rng=0, checker=checker, stall_window=10)
+    assert not result.found and result.converged == 0 and result.iterations < 60
+    kept, total = 0, 0
+    for k, q in enumerate(free_configurations(checker, 4, seed=13)):
+        position, orientation = ros_target(q)
+        full = solve_ik(position, orientation, rng=k, checker=checker)
+        quick = solve_ik(position, orientation, rng=k, checker=checker, stall_window=10)
+        assert quick.found and quick.converged <= full.converged
+        target = pinocchio_hand(q)
+        for solution in quick.solutions:
+            position_error, orientation_error = errors_to(solution, target)
+            assert position_error <= 1e-3 and orientation_error <= 1e-2
+        kept, total = kept + len(quick.solutions), total + len(full.solutions)
+    assert kept >= 0.8 * total
+    with pytest.raises(ValueError):
+        solve_ik([0.5, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], checker=checker, stall_window=0)
+
+
 def test_a_target_inside_a_box_gives_no_solution(checker):
     q = free_configurations(checker, 1, seed=5)[0]
     position, orientation = ros_target(q)
