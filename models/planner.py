@@ -71,6 +71,12 @@ def model_info(model: LoadedModel) -> ModelInfo:
 # covering spheres through the kinematics (~40x a point's), and Coal's 1 cm sub-steps judge the
 # whole motion afterwards; 48 of a 32-control-point quintic's points still see every span.
 ARM_DENSE = 48
+# The arm's polish steps in radians, not a point's metres: Adam's step (models.polish) is about the
+# learning rate per control point per step, and 0.01 moved a joint too little to clear an object
+# in 30 steps. Interleaved on 20 held-out queries each (cage, spheres, shelf + extra, table top +
+# extra; field alone): 0.05-0.08 for 15 steps gave 0.05-0.23 more of the batch valid than 0.01
+# for 30, at half the polish's time; 0.15 less again, with more jerk.
+ARM_POLISH_LEARNING_RATE = 0.08
 
 
 def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = None) -> FinishInputs:
@@ -80,9 +86,10 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:], request.deadline)
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
+    rate = {} if request.robot.is_point else {"learning_rate": ARM_POLISH_LEARNING_RATE}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal if goal is None else goal, request.length,
-                        PolishConfig(iterations=request.polish_iterations, **dense), request.duration,
+                        PolishConfig(iterations=request.polish_iterations, **dense, **rate), request.duration,
                         ranking=request.ranking, smooth=SmoothConfig(**dense), dt=request.dt,
                         deadline=request.deadline)
 

@@ -155,6 +155,33 @@ def test_polish_moves_the_arm_off_an_obstacle():
     torch.testing.assert_close(polished[:, -3:], control[:, -3:], rtol=0, atol=0)
 
 
+def test_the_arms_learning_rate_clears_in_fewer_steps_and_the_planner_uses_it(models):
+    """The same sweep through a sphere: 15 steps at the arm's learning rate clear more than 30 at
+    the point robots' (Adam moves a control point by about the rate per step, here radians)."""
+    from flowmp.models.planner import ARM_POLISH_LEARNING_RATE, finish_inputs
+
+    goal = np.array([1.2, -0.3, 0.0, -2.0, 0.0, 1.8, 0.785])
+    wall = (Sphere((0.25, 0.25, 0.55), 0.07),)
+    field = PandaClearance(wall)
+    fit = fit_for_horizon(64)
+    line = path_channels([np.stack([READY, goal])], 64)
+    control = fit.fit(line.q, line.qd, line.qdd).float()
+    lower, upper = (torch.as_tensor(v, dtype=torch.float32) for v in (PANDA.lower, PANDA.upper))
+
+    def clearance(iterations: int, rate: float) -> float:
+        polished = polish(control, fit, field, 0.0, lower, upper,
+                          PolishConfig(iterations=iterations, learning_rate=rate, early_stop=False))
+        return float(field.distance(torch.einsum("lc,ncd->nld", fit.basis(128, 0, polished), polished)).min())
+
+    assert ARM_POLISH_LEARNING_RATE > PolishConfig(iterations=1).learning_rate
+    # measured: +2.5 cm after 15 steps at 0.08 rad, still -4.7 cm inside after 30 at 0.01
+    assert clearance(15, ARM_POLISH_LEARNING_RATE) > 0.0 > clearance(30, PolishConfig(iterations=1).learning_rate)
+    model = models[1]
+    request = resolve_request(PlanRequest(robot="panda", start=tuple(READY), goal=tuple(goal), obstacles=wall), model)
+    inputs = finish_inputs(request, collision_checker(PANDA, wall))
+    assert inputs.polish.learning_rate == ARM_POLISH_LEARNING_RATE
+
+
 def test_shares_split_the_batch_between_the_goals():
     assert _shares(25, 3) == [9, 8, 8] and _shares(2, 3) == [1, 1] and _shares(7, 1) == [7]
 
