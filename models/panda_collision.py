@@ -19,12 +19,7 @@ Between waypoints the path is linear in joint space and is checked at sub-steps 
 that no point of the arm moves more than `check_step` between two checks. The bound: while
 joint i turns by dq_i, a point moves at most |dq_i| * (its distance from joint i's axis), so
 a segment moves any point by at most sum_i |dq_i| r_i, where r_i bounds the axis distance of
-every point carried by joint i over the segment. r_i is the least of two bounds: `joint_reach`,
-over every configuration, and, from the segment's own configurations, the axis distance at
-either end (`panda_kinematics.axis_reach`) plus how far the later joints can carry a point
-relative to joint i's axis over the segment (sum_(j>i) |dq_j| joint_reach_j). On the planner's
-answers (6 held-out queries each of cage, table top and spheres, all 25 trajectories) the second
-bound checked 19-20% fewer configurations, and Coal's time fell by 12-14% with its 5-8 ms counted.
+every point carried by joint i, in every configuration (`joint_reach`).
 """
 from __future__ import annotations
 
@@ -39,7 +34,6 @@ import pinocchio as pin
 
 from .arrays import batched_paths
 from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
-from .panda_kinematics import axis_reach
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
@@ -299,19 +293,10 @@ class PandaCollisionChecker:
 
     # -- trajectories --------------------------------------------------------------------------
     def substeps(self, q) -> np.ndarray:
-        """(N, L - 1) configurations checked per segment: ceil(sum_i |dq_i| r_i / check_step), >= 1,
-        r_i the segment's reach of joint i (the module's note). Non-finite segments get 1 (their
-        configuration is reported in collision)."""
+        """(N, L - 1) configurations checked per segment: ceil(sum_i |dq_i| r_i / check_step), >= 1.
+        Non-finite segments get 1 (their configuration is reported in collision)."""
         q = batched_paths(q)
-        step = np.abs(np.diff(q, axis=1))                                      # (N, L - 1, 7)
-        finite = np.isfinite(q).all(axis=-1)
-        at = np.broadcast_to(self._reach, q.shape).copy()
-        if finite.any():
-            at[finite] = np.minimum(axis_reach(q[finite]), self._reach)
-        moved = step * self._reach
-        beyond = np.cumsum(moved[..., ::-1], axis=-1)[..., ::-1] - moved     # sum over j > i of |dq_j| r_j
-        reach = np.minimum(self._reach, np.minimum(at[:, :-1], at[:, 1:]) + beyond)
-        travel = (step * reach).sum(axis=-1)                                   # (N, L - 1) metres
+        travel = np.abs(np.diff(q, axis=1)) @ self._reach                     # (N, L - 1) metres
         with np.errstate(invalid="ignore"):
             steps = np.ceil(np.nan_to_num(travel, nan=0.0, posinf=0.0) / self.check_step)
         return np.maximum(steps, 1).astype(np.int64)

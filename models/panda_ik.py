@@ -173,6 +173,8 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
     stalled = np.zeros(n, dtype=bool)
     if stall_window is not None and stall_window < 1:
         raise ValueError(f"stall_window must be >= 1, got {stall_window}")
+    if not 0.0 < stall_drop < 1.0:
+        raise ValueError(f"stall_drop must be in (0, 1), got {stall_drop}")
     # each seed's error (in tolerances) of the last stall_window + 1 iterations, a ring
     history = np.full((stall_window + 1, n), np.inf) if stall_window else None
     damping_sq = damping * damping * np.eye(6)

@@ -21,11 +21,9 @@ import torch
 from .panda import PandaModel, joint_axis, panda_model
 
 __all__ = ["PandaKinematics", "panda_kinematics", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
-           "sphere_jacobian", "axis_reach", "read_sphere_file", "COVER_TOLERANCE"]
+           "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
-COVER_TOLERANCE = 1e-3  # m: every collision-geometry vertex lies within this of the union of its link's spheres
-_REACH_CHUNK = 4096     # configurations per batch in axis_reach: its arrays are (batch, 7, spheres)
 
 
 def read_sphere_file(text: str) -> dict[str, np.ndarray]:
@@ -211,49 +209,3 @@ def sphere_jacobian_at(r_joint: torch.Tensor, t_joint: torch.Tensor, sphere: tor
     moves = torch.cross(axis, center[:, None] - t_joint[:, 1:], dim=-1)  # (B, 7, 3)
     carried = torch.arange(1, kin.dof + 1, device=q.device)[None] <= joint[:, None]       # (B, 7)
     return center, (moves * carried[..., None].to(q.dtype)).transpose(1, 2)
-
-
-@lru_cache(maxsize=4)
-def _joint_balls(kin: PandaKinematics) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per moving joint carrying spheres: the joint (G,), a ball's centre in its frame (G, 3) and
-    radius (G,) holding that joint's spheres."""
-    joints, centres, radii = [], [], []
-    for j in sorted(set(kin.sphere_joint.tolist()) - {0}):
-        on = kin.sphere_joint == j
-        local, r = kin.sphere_local[on], kin.radii[on]
-        centre = 0.5 * (local.amin(dim=0) + local.amax(dim=0))
-        joints.append(j)
-        centres.append(centre)
-        radii.append(((local - centre).norm(dim=1) + r).max())
-    return torch.tensor(joints), torch.stack(centres), torch.stack(radii)
-
-
-def axis_reach(q: np.ndarray, kin: PandaKinematics | None = None) -> np.ndarray:
-    """rho (M, 7) for configurations q (M, 7): an upper bound on the distance from joint i's axis of
-    any point of the collision geometry that joint i moves, at that configuration: over the
-    joints from i on, the distance from the axis of a ball holding that joint's covering spheres,
-    plus its radius and COVER_TOLERANCE. Sound because every vertex lies within COVER_TOLERANCE
-    of the spheres (tests/test_panda_kinematics.py) and a distance from a line, being convex,
-    peaks over a convex solid or a box at a vertex. The joint-space sub-steps of the exact check
-    read it (models.panda_collision). One ball a joint, not its 5-20 spheres: on planned paths the
-    spheres' bound left 72-75% of the all-configuration bound's sub-steps, the balls' 81%, but the
-    spheres cost 25 ms for 1600 configurations and the balls 4 ms."""
-    kin = kin or panda_kinematics()
-    q = np.asarray(q, dtype=np.float64).reshape(-1, kin.dof)
-    joint, ball, radius = _joint_balls(kin)
-    skew = kin.joint_axis_skew[1:]
-    axis_local = torch.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], dim=-1)         # (7, 3)
-    carried = joint[None, :] >= torch.arange(1, kin.dof + 1)[:, None]                       # (7, G)
-    out = np.empty_like(q)
-    for lo in range(0, len(q), _REACH_CHUNK):
-        rotation, translation = _joint_poses(kin, torch.from_numpy(q[lo:lo + _REACH_CHUNK]))
-        centre = translation[:, joint] + torch.einsum("bgij,gj->bgi", rotation[:, joint], ball)     # (B, G, 3)
-        axis = torch.einsum("bjik,jk->bji", rotation[:, 1:], axis_local)                     # (B, 7, 3)
-        origin = translation[:, 1:]                                                           # (B, 7, 3)
-        # |c - o|^2 - ((c - o) . a)^2, from (B, 7, G) products instead of a (B, 7, G, 3) difference
-        squared = ((centre * centre).sum(-1)[:, None] - 2 * torch.bmm(origin, centre.transpose(1, 2))
-                   + (origin * origin).sum(-1)[..., None])
-        along = torch.bmm(axis, centre.transpose(1, 2)) - (origin * axis).sum(-1)[..., None]
-        distance = (squared - along * along).clamp_(min=0.0).sqrt_() + radius + COVER_TOLERANCE    # (B, 7, G)
-        out[lo:lo + len(centre)] = distance.masked_fill_(~carried, 0.0).amax(dim=-1).numpy()
-    return out

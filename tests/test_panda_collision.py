@@ -12,7 +12,7 @@ import pinocchio as pin
 import pytest
 
 from flowmp.models.panda import READY, geometry_vertices, panda_model
-from flowmp.models.panda_collision import (CHECK_STEP, PandaCollisionChecker, WorldBox, WorldCylinder, WorldSphere,
+from flowmp.models.panda_collision import (PandaCollisionChecker, WorldBox, WorldCylinder, WorldSphere,
                                            joint_reach, world_objects)
 from flowmp.models.scenes import Box, Sphere
 
@@ -186,41 +186,6 @@ def test_no_point_moves_more_than_check_step_between_sub_steps():
     assert worst > 0.3 * checker.check_step, "the bound is not absurdly loose"
     reach = joint_reach(panda)
     assert reach.shape == (7,) and np.all(reach > 0) and np.all(np.diff(reach) <= 1e-12)
-
-
-def test_axis_reach_bounds_every_vertex_at_its_configuration_and_beats_the_global_bound():
-    from flowmp.models.panda import joint_axis
-    from flowmp.models.panda_kinematics import axis_reach
-
-    panda = panda_model()
-    model, geometry = panda.model, panda.solid_model
-    data, gdata = model.createData(), geometry.createData()
-    local = [geometry_vertices(o.geometry) for o in geometry.geometryObjects]
-    parent = np.array([o.parentJoint for o in geometry.geometryObjects])
-    axes = [joint_axis(model, j) for j in range(1, 8)]
-    rng = np.random.default_rng(5)
-    q = rng.uniform(panda.lower, panda.upper, size=(60, 7))
-    rho = axis_reach(q)
-    global_reach = joint_reach(panda)
-    slack = []
-    for qi, bound in zip(q, rho):
-        pin.updateGeometryPlacements(model, data, geometry, gdata, qi)
-        for i in range(1, 8):
-            a = data.oMi[i].rotation @ axes[i - 1]
-            o = data.oMi[i].translation
-            p = np.concatenate([local[k] @ gdata.oMg[k].rotation.T + gdata.oMg[k].translation
-                                for k in np.flatnonzero(parent >= i).tolist()]) - o
-            actual = np.linalg.norm(p - np.outer(p @ a, a), axis=1).max()
-            assert actual <= bound[i - 1] + 1e-9, (i, actual, bound[i - 1])
-            slack.append(bound[i - 1] - actual)
-    assert np.median(slack) < 0.08, "the balls hold the vertices within centimetres"
-    assert np.mean(rho[:, :4] < global_reach[:4] - 0.05) > 0.5, "tighter than the bound over all configurations"
-    # and so fewer sub-steps than the all-configuration bound on the same segments
-    b = np.clip(q + rng.uniform(-0.3, 0.3, size=q.shape), panda.lower, panda.upper)
-    paths = np.stack([q, b], axis=1)
-    tight = PandaCollisionChecker().substeps(paths)[:, 0]
-    loose = np.maximum(np.ceil(np.abs(b - q) @ global_reach / CHECK_STEP), 1)
-    assert np.all(tight <= loose) and tight.sum() < 0.95 * loose.sum()  # 0.92 here; ~0.81 on planned paths
 
 
 def test_non_finite_configurations_are_reported_in_collision():

@@ -97,6 +97,8 @@ def test_stalled_seeds_stop_early_and_the_solutions_stay(checker):
     assert kept >= 0.8 * total
     with pytest.raises(ValueError):
         solve_ik([0.5, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], checker=checker, stall_window=0)
+    with pytest.raises(ValueError):
+        solve_ik([0.5, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0], checker=checker, stall_window=5, stall_drop=1.0)
 
 
 def test_a_target_inside_a_box_gives_no_solution(checker):
