@@ -29,7 +29,7 @@ from flowmp.models.fallback import FallbackSettings, path_channels
 from flowmp.models.finish import FinishInputs, finish, fit_for_horizon
 from flowmp.models.panda_queries import BENCHMARK_SEEDS, PandaHeldOutQuery, panda_queries
 from flowmp.models.panda_scenes import FAMILIES, SHIPPED
-from flowmp.models.planner import ARM_DENSE, ARM_POLISH_LEARNING_RATE
+from flowmp.models.planner import ARM_DENSE
 from flowmp.models.polish import PolishConfig
 from flowmp.models.smooth import SmoothConfig
 from flowmp.models.requests import Limits
@@ -148,7 +148,7 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
         inputs = FinishInputs(robot, collision_checker(robot, q.all_obstacles), fit,
                               polish_field(robot, q.scene_obstacles, q.obstacles + q.extra), limits, q.start, q.goal,
                               LENGTH, PolishConfig(iterations=FALLBACK.polish_iterations, dense=ARM_DENSE,
-                                                   learning_rate=ARM_POLISH_LEARNING_RATE),
+                                                   learning_rate=FALLBACK.polish_learning_rate),
                               smooth=SmoothConfig(dense=ARM_DENSE))      # as the service finishes the arm's
         finished, timing = finish(path_channels([path], FALLBACK.path_horizon), inputs)
         latencies.append((time.perf_counter() - t) * 1e3)

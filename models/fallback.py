@@ -78,6 +78,13 @@ class FallbackSettings:
     exact_horizon: int = 256
     exact_control_points: int = 128
     polish_iterations: int = 60  # at least; the request's when it asks for more
+    # the fallback's own polish step (models.polish), not the field's: an RRT path's clear stretches
+    # keep their shape at 0.01 (measured on the Panda benchmark's OMPL rows, RRT-Connect + simplify
+    # through this finish: at the arm's field rate, 0.08 rad for 60 steps, 5-15 points fewer answered,
+    # and more jerk, in every variant; on the 8 of 120 held-out cage, cage + extra and spheres queries
+    # whose field alone failed, 4.1 valid fallback trajectories an answer against 3.1, the best one
+    # 5.3 s against 6.1 s, normalised jerk 973 against 1245)
+    polish_learning_rate: float = 0.01
     refine_copies: int = 0
     refine_t0: float = 0.6
     # OMPL's shortcutting per path, until it converges (0): a wall-clock bound would make a seeded
@@ -285,6 +292,7 @@ def _finish_round(request: ResolvedRequest, finish_inputs: FinishInputs, setting
         polished = replace(ours, goal=np.tile(ours.goal, (copies, 1)),
                            fit=fit_for_horizon(settings.path_horizon, settings.path_control_points),
                            polish=replace(ours.polish, iterations=iterations,
+                                          learning_rate=settings.polish_learning_rate,
                                           row_margins=tuple(float(m) for m in np.repeat(settings.polish_margins,
                                                                                        len(new)))))
         finish_and_keep(rows, polished, np.tile(paths, copies))

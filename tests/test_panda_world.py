@@ -180,6 +180,8 @@ def test_the_arms_learning_rate_clears_in_fewer_steps_and_the_planner_uses_it(mo
     request = resolve_request(PlanRequest(robot="panda", start=tuple(READY), goal=tuple(goal), obstacles=wall), model)
     inputs = finish_inputs(request, collision_checker(PANDA, wall))
     assert inputs.polish.learning_rate == ARM_POLISH_LEARNING_RATE
+    # the fallback's RRT paths keep their own, smaller step (models.fallback)
+    assert FallbackSettings.for_robot(PANDA).polish_learning_rate < ARM_POLISH_LEARNING_RATE
     point = resolve_request(PlanRequest(robot="point_mass_2d", start=(-0.5, -0.5), goal=(0.5, 0.5)), models[0])
     assert finish_inputs(point, collision_checker(point.robot, ())).polish.learning_rate == 0.01   # metres: its own
 
