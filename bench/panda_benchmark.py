@@ -130,7 +130,8 @@ def run_flowmp(client, scene: str, extra: bool, queries: list[PandaHeldOutQuery]
 
 
 def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> PandaRow:
-    """RRT-Connect + simplify to the goal configuration, then the service's finish."""
+    """RRT-Connect + simplify to the goal configuration, then the service's finish, as its fallback
+    finishes a path (the fallback's polish rate)."""
     robot = get_robot("panda")
     limits = resolve_limits(robot, Limits())
     motion = MotionStats(limits)
@@ -149,7 +150,7 @@ def run_ompl(scene: str, extra: bool, queries: list[PandaHeldOutQuery]) -> Panda
                               polish_field(robot, q.scene_obstacles, q.obstacles + q.extra), limits, q.start, q.goal,
                               LENGTH, PolishConfig(iterations=FALLBACK.polish_iterations, dense=ARM_DENSE,
                                                    learning_rate=FALLBACK.polish_learning_rate),
-                              smooth=SmoothConfig(dense=ARM_DENSE))      # as the service finishes the arm's
+                              smooth=SmoothConfig(dense=ARM_DENSE))      # as the service's fallback finishes the arm's paths
         finished, timing = finish(path_channels([path], FALLBACK.path_horizon), inputs)
         latencies.append((time.perf_counter() - t) * 1e3)
         coal_ms.append(timing.collision), ruckig.append(timing.limits)

@@ -206,7 +206,8 @@ def run_ompl(robot, obstacles, queries, time_limit: float = 1.0) -> tuple[Row, R
         finished, _ = finish(path_channels([path], FALLBACK.path_horizon),
                              FinishInputs(robot, checker, fit_for_horizon(FALLBACK.path_horizon, FALLBACK.path_control_points),
                                           tensors, limits, q.start, q.goal, LENGTH,
-                                          PolishConfig(iterations=FALLBACK.polish_iterations)))
+                                          PolishConfig(iterations=FALLBACK.polish_iterations,
+                                                       learning_rate=FALLBACK.polish_learning_rate)))
         finished_ms.append(latencies[-1] + (time.perf_counter() - t_finish) * 1e3)
         best = finished.trajectories[0]
         finished_ok.append(best.valid)

@@ -30,7 +30,7 @@ GUIDANCE_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0)  # lambda 1 pushes a waypoint ~0
 ARM_REFERENCE = (Solver.RK4, 4)
 ARM_SOLVER_GRID = {Solver.EULER: (1, 2), Solver.MIDPOINT: (1,)}
 # at the arm's own polish learning rate (models.planner.ARM_POLISH_LEARNING_RATE) 15 steps did what 30
-# did at a point's: the grid's low end is where the choice falls
+# did at the point robots' rate (0.01): the grid reaches below 15
 ARM_POLISH_GRID = (10, 15, 20, 30)
 ARM_GUIDANCE_GRID = (0.0, 0.5)
 # the paper's setting is the reference; the solver and guidance sweeps run with its polish

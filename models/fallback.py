@@ -80,7 +80,7 @@ class FallbackSettings:
     polish_iterations: int = 60  # at least; the request's when it asks for more
     # the fallback's own polish step (models.polish), not the field's: an RRT path's clear stretches
     # keep their shape at 0.01 (measured on the Panda benchmark's OMPL rows, RRT-Connect + simplify
-    # through this finish: at the arm's field rate, 0.08 rad for 60 steps, 5-15 points fewer answered,
+    # through a finish like this one: at the arm's field rate, 0.08 rad for 60 steps, 5-15 points fewer answered,
     # and more jerk, in every variant; on the 8 of 120 held-out cage, cage + extra and spheres queries
     # whose field alone failed, 4.1 valid fallback trajectories an answer against 3.1, the best one
     # 5.3 s against 6.1 s, normalised jerk 973 against 1245)

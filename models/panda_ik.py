@@ -157,6 +157,8 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
     stall_window:  drop a seed whose error has not fallen by the fraction `stall_drop` in this
                    many iterations (None: every seed runs until it converges or max_iterations)
     """
+    if stall_window is not None and (stall_window < 1 or not 0.0 < stall_drop < 1.0):
+        raise ValueError(f"stall_window must be >= 1 and stall_drop in (0, 1), got {stall_window} and {stall_drop}")
     start = time.perf_counter()
     panda = panda or panda_model()
     model, data = panda.model, panda.model.createData()
@@ -171,10 +173,6 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
     n = len(q)
     done = np.zeros(n, dtype=bool)
     stalled = np.zeros(n, dtype=bool)
-    if stall_window is not None and stall_window < 1:
-        raise ValueError(f"stall_window must be >= 1, got {stall_window}")
-    if not 0.0 < stall_drop < 1.0:
-        raise ValueError(f"stall_drop must be in (0, 1), got {stall_drop}")
     # each seed's error (in tolerances) of the last stall_window + 1 iterations, a ring
     history = np.full((stall_window + 1, n), np.inf) if stall_window else None
     damping_sq = damping * damping * np.eye(6)

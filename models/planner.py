@@ -37,7 +37,9 @@ FALLBACK_GOALS = 8
 # missed and 1024 found; 1024 seeds took 1.1 s on the 2-core CPU
 IK_SEEDS, IK_RETRY_SEEDS, IK_LAST_SEEDS = 64, 256, 1024
 IK_LAST_NEEDS_S = 3.0
-# a seed whose pose error has not fallen by a tenth in this many iterations is dropped (panda_ik)
+# the first IK call drops a seed whose pose error has not fallen by a tenth in this many iterations
+# (panda_ik); the retries, for goals that call left unsolved, run every seed to the end, as before:
+# a blocked goal's converged-but-colliding seeds are what open the last retry
 IK_STALL_WINDOW = 10
 
 
@@ -75,7 +77,7 @@ ARM_DENSE = 48
 # learning rate per control point per step, and 0.01 moved a joint too little to clear an object
 # in 30 steps. Interleaved on 20 held-out queries each (cage, spheres, shelf + extra, table top +
 # extra; field alone): 0.05-0.08 for 15 steps gave 0.05-0.23 more of the batch valid than 0.01
-# for 30, at half the polish's time; 0.15 less again, with more jerk.
+# for 30, at half the polish's time; a rate of 0.15 left fewer valid, with more jerk.
 ARM_POLISH_LEARNING_RATE = 0.08
 
 
@@ -94,7 +96,7 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
                         deadline=request.deadline)
 
 
-def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng):
+def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng, stall_window: int | None = None):
     """models.panda_ik.solve_ik for the request's pose goal: the start a given seed (and the
     ranking's reference), collision-free by the request's own checker; its IKResult (solutions
     best first)."""
@@ -103,7 +105,7 @@ def _pose_ik(request: ResolvedRequest, checker, random_seeds: int, rng):
     pose = request.goal_pose
     return panda_ik.solve_ik(pose.position, pose.orientation, seeds=request.start[None], rng=rng,
                              random_seeds=random_seeds, checker=checker.exact, position_tolerance=pose.position_tolerance,
-                             orientation_tolerance=pose.orientation_tolerance, stall_window=IK_STALL_WINDOW)
+                             orientation_tolerance=pose.orientation_tolerance, stall_window=stall_window)
 
 
 def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
@@ -111,7 +113,7 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
     request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none, and
     IK_LAST_SEEDS more when those found none either, some reached the pose (it is blocked, not out
     of reach) and the deadline leaves the time."""
-    result = _pose_ik(request, checker, IK_SEEDS, request.seed)
+    result = _pose_ik(request, checker, IK_SEEDS, request.seed, IK_STALL_WINDOW)
     reached = result.converged
     if not result.found and not _late(request):
         result = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))

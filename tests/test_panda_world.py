@@ -279,10 +279,16 @@ def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unre
     from dataclasses import replace
 
     from flowmp.models import panda_ik
-    from flowmp.models.planner import IK_LAST_NEEDS_S, IK_LAST_SEEDS, IK_RETRY_SEEDS, IK_SEEDS
+    from flowmp.models.planner import IK_LAST_NEEDS_S, IK_LAST_SEEDS, IK_RETRY_SEEDS, IK_SEEDS, IK_STALL_WINDOW
 
-    asked, real = [], panda_ik.solve_ik
-    monkeypatch.setattr(panda_ik, "solve_ik", lambda *a, **k: asked.append(k["random_seeds"]) or real(*a, **k))
+    asked, stalls, real = [], [], panda_ik.solve_ik
+
+    def recorded(*a, **k):
+        asked.append(k["random_seeds"])
+        stalls.append(k.get("stall_window"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(panda_ik, "solve_ik", recorded)
     turned = np.array(READY, dtype=float)
     turned[0] += 1.5
     position, orientation = panda_ik.hand_pose(turned)
@@ -291,6 +297,8 @@ def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unre
     result = plan(models[1], blocked)
     chunks = [IK_RETRY_SEEDS] * (IK_LAST_SEEDS // IK_RETRY_SEEDS)
     assert result.status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS, *chunks]
+    # only the first call drops stalled seeds: the retries run every seed, as a blocked goal needs
+    assert IK_STALL_WINDOW is not None and stalls == [IK_STALL_WINDOW] + [None] * (len(asked) - 1)
     asked.clear()
     short = replace(blocked, timeout_s=IK_LAST_NEEDS_S / 2)
     assert plan(models[1], short).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
