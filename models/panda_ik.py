@@ -189,12 +189,13 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
             errors[i, 3:] = pin.log3(target_r @ hand.rotation.T)
             jacobians[i] = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
         e = errors[active]
-        done[active] = ((np.linalg.norm(e[:, :3], axis=1) <= position_tolerance)
-                        & (np.linalg.norm(e[:, 3:], axis=1) <= orientation_tolerance))
-        active = active[~done[active]]
+        position_error, orientation_error = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
+        converged = (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
+        done[active] = converged
+        active = active[~converged]
         if history is not None and len(active):
-            error = np.maximum(np.linalg.norm(errors[active, :3], axis=1) / position_tolerance,
-                               np.linalg.norm(errors[active, 3:], axis=1) / orientation_tolerance)
+            error = np.maximum(position_error / position_tolerance,
+                               orientation_error / orientation_tolerance)[~converged]
             history[iteration % (stall_window + 1), active] = error
             if iteration >= stall_window:
                 earlier = history[(iteration + 1) % (stall_window + 1), active]

@@ -88,10 +88,10 @@ def finish_inputs(request: ResolvedRequest, checker, goal: np.ndarray | None = N
     split = request.scene_obstacles
     field = polish_field(request.robot, request.obstacles[:split], request.obstacles[split:], request.deadline)
     dense = {} if request.robot.is_point else {"dense": ARM_DENSE}
-    rate = {} if request.robot.is_point else {"learning_rate": ARM_POLISH_LEARNING_RATE}
+    arm_polish = {} if request.robot.is_point else {**dense, "learning_rate": ARM_POLISH_LEARNING_RATE}
     return FinishInputs(request.robot, checker, fit_for_horizon(request.model.horizon), field, request.limits,
                         request.start, request.goal if goal is None else goal, request.length,
-                        PolishConfig(iterations=request.polish_iterations, **dense, **rate), request.duration,
+                        PolishConfig(iterations=request.polish_iterations, **arm_polish), request.duration,
                         ranking=request.ranking, smooth=SmoothConfig(**dense), dt=request.dt,
                         deadline=request.deadline)
 
