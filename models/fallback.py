@@ -60,9 +60,12 @@ class FallbackSettings:
     margins: tuple[float, ...] = (0.002, 0.0)
     rounds: int = 2
     time_limit_s: float = 1.0
-    # None: wait for every run of a round, so a seeded answer does not depend on which child
-    # was faster; a number stops the others that long after a first path (faster, not seeded)
-    settle_s: float | None = None
+    # True: keep only a round's first path in run order (ompl_forked.plan_rrt_isolated_many), so
+    # the round ends when it is in instead of waiting out a later run that fails at its time
+    # limit; False: every run's path, the round lasting as long as its slowest run (the point
+    # robots': measured on 60 held-out maze2d + extra queries, True shortened their fallback by
+    # 11% but lengthened the best motion of 4 of the 19 it answered, one from 7.8 to 21.8 s)
+    first_path: bool = False
     path_horizon: int = 128
     path_control_points: int = 64
     # each path is polished once per clearance goal (ARCHITECTURE.md §5, step 1): the field's 2 cm
@@ -106,7 +109,7 @@ class FallbackSettings:
         if robot.is_point:
             return FallbackSettings()
         return FallbackSettings(margins=(0.0, 0.01), rounds=4, time_limit_s=1.5, finish_reserve_s=1.0,
-                                polish_margins=(0.02, 0.005))
+                                polish_margins=(0.02, 0.005), first_path=True)
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
@@ -216,7 +219,7 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         shift = math.gcd(len(goals), len(settings.margins)) > 1
         margins = [settings.margins[(j + (j // len(goals) if shift else 0)) % len(settings.margins)] for j in runs]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
-                                                  seeds, margins=margins, settle_s=settings.settle_s, goals=towards,
+                                                  seeds, margins=margins, first_path=settings.first_path, goals=towards,
                                                   deadline_monotonic=deadline,
                                                   simplify_time=settings.simplify_time_s,
                                                   cancelled=lambda: request.deadline.cancelled)

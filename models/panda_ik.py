@@ -35,7 +35,7 @@ service's NO_IK_SOLUTION); nothing raises for an unreachable or blocked target.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -46,7 +46,7 @@ from .panda_collision import PandaCollisionChecker, WorldObject, world_objects
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
-__all__ = ["IKResult", "solve_ik", "distinct", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
+__all__ = ["IKResult", "solve_ik", "sweep_self_motion", "distinct", "hand_pose", "hand_poses", "pose_errors", "HAND_FRAME"]
 
 HAND_FRAME = "panda_hand"
 DUPLICATE_WITHIN = 0.05  # rad: two solutions whose joints all differ by less are one
@@ -65,6 +65,7 @@ class IKResult:
     converged:          seeds that reached the tolerance, before the collision check and dedup
     in_collision:       of those, how many Coal found in collision
     time_s:             wall time of the call
+    blocked:            (B, 7) those in collision, distinct (a self-motion search starts there)
     """
 
     solutions: np.ndarray
@@ -76,6 +77,7 @@ class IKResult:
     converged: int
     in_collision: int
     time_s: float
+    blocked: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
 
     @property
     def found(self) -> bool:
@@ -182,12 +184,7 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
         active = np.flatnonzero(~done & ~stalled)
         if not len(active):
             break
-        for i in active:
-            pin.computeJointJacobians(model, data, q[i])
-            hand = pin.updateFramePlacement(model, data, frame)
-            errors[i, :3] = target_p - hand.translation
-            errors[i, 3:] = pin.log3(target_r @ hand.rotation.T)
-            jacobians[i] = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+        _measure(model, data, frame, q, active, target_p, target_r, errors, jacobians)
         e = errors[active]
         position_error, orientation_error = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
         converged = (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
@@ -211,18 +208,117 @@ def solve_ik(position, orientation, *, seeds=None, random_seeds: int = 64,
         largest = np.abs(dq).max(axis=1, keepdims=True)
         dq *= np.minimum(1.0, max_step / np.maximum(largest, 1e-12))
         q[active] = np.clip(q[active] + dq, lower, upper)
-    candidates = q[done]
-    collides = _checker(obstacles, checker, panda).configurations_in_collision(candidates) if len(candidates) \
-        else np.zeros(0, dtype=bool)
-    free = candidates[~collides]
+    checker = _checker(obstacles, checker, panda)
     if reference is None:
         reference = given[0] if len(given) else np.array(READY)
+    return _result(q[done], target_p, orientation, checker, reference, duplicate_within, panda, seeds=n,
+                   iterations=iterations, started=start)
+
+
+def _measure(model, data, frame: int, q: np.ndarray, rows: np.ndarray, target_p: np.ndarray, target_r: np.ndarray,
+             errors: np.ndarray, jacobians: np.ndarray) -> None:
+    """errors[rows] (pose error [position; log3 rotation], world-aligned) and jacobians[rows]
+    (the hand's, LOCAL_WORLD_ALIGNED) at q[rows]: ~3 us a row in Pinocchio's C++."""
+    for i in rows:
+        pin.computeJointJacobians(model, data, q[i])
+        hand = pin.updateFramePlacement(model, data, frame)
+        errors[i, :3] = target_p - hand.translation
+        errors[i, 3:] = pin.log3(target_r @ hand.rotation.T)
+        jacobians[i] = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+
+
+def _result(candidates: np.ndarray, target_p: np.ndarray, orientation, checker: PandaCollisionChecker, reference,
+            duplicate_within: float, panda: PandaModel, seeds: int, iterations: int, started: float) -> IKResult:
+    """Configurations within the tolerance -> IKResult: Coal drops those in collision (kept,
+    distinct, as `blocked`), the rest are deduplicated and ranked by distance from `reference`."""
+    collides = checker.configurations_in_collision(candidates) if len(candidates) else np.zeros(0, dtype=bool)
+    free = candidates[~collides]
     distances = np.linalg.norm(free - np.asarray(reference, dtype=np.float64).reshape(1, panda.dof), axis=1)
     order = np.argsort(distances, kind="stable")
     keep = order[distinct(free[order], duplicate_within)] if len(free) else np.zeros(0, dtype=np.int64)
     solutions = free[keep]
     position_errors, orientation_errors = pose_errors(solutions, target_p, orientation, panda) if len(solutions) \
         else (np.zeros(0), np.zeros(0))
+    hit = candidates[collides]
+    blocked = hit[distinct(hit, duplicate_within)] if len(hit) else np.zeros((0, panda.dof))
     return IKResult(solutions=solutions, position_errors=position_errors, orientation_errors=orientation_errors,
-                    distances=distances[keep], seeds=n, iterations=iterations, converged=int(done.sum()),
-                    in_collision=int(collides.sum()), time_s=time.perf_counter() - start)
+                    distances=distances[keep], seeds=seeds, iterations=iterations, converged=len(candidates),
+                    in_collision=int(collides.sum()), time_s=time.perf_counter() - started, blocked=blocked)
+
+
+def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollisionChecker,
+                      position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
+                      walkers: int = 16, steps: int = 60, step: float = 0.05, corrections: int = 2,
+                      spread: float = 0.3, duplicate_within: float = DUPLICATE_WITHIN, reference=None,
+                      panda: PandaModel | None = None) -> IKResult:
+    """Free solutions of a blocked pose goal, found along the arm's self-motion.
+
+    A 7-joint arm holding a 6-D pose keeps one degree of freedom: the configurations that
+    reach the pose form curves (one per branch: elbow, wrist). Where every solution random
+    seeds found collides, free ones often lie further along the same curve (the elbow swung
+    clear of a board). From up to `walkers` of the blocked solutions (`blocked`, (B, 7); kept
+    when at least `spread` rad apart), both ways: a step of `step` rad along the Jacobian's
+    null space (its last right singular vector, its sign kept from step to step), then
+    `corrections` Gauss-Newton steps back onto the pose, `steps` times; a walker stops at a
+    joint limit or once it loses the pose (10x the tolerance). Every configuration met within
+    the tolerance goes to Coal in one call; of each walker's runs of free steps, the middle one is
+    a solution (a run's ends only just clear the objects: a goal a motion can hardly reach with
+    room), ranked like `solve_ik`'s. The IKResult's `seeds` counts the walkers, `iterations` the
+    steps, `converged` and `in_collision` the configurations met and those in collision. Measured
+    on blocked goals among tilted boards (bench/panda_novel.py): 16 walkers x 2 ways x 60 steps
+    took 15-80 ms."""
+    started = time.perf_counter()
+    panda = panda or panda_model()
+    model, data = panda.model, panda.model.createData()
+    frame = model.getFrameId(HAND_FRAME)
+    target_p = np.asarray(position, dtype=np.float64).reshape(3)
+    target_r = _rotation(orientation)
+    blocked = np.asarray(blocked, dtype=np.float64).reshape(-1, panda.dof)
+    origins = blocked[distinct(blocked, spread)][:walkers] if len(blocked) else blocked
+    q = np.concatenate([origins, origins])
+    way = np.repeat([1.0, -1.0], len(origins))
+    n = len(q)
+    direction = np.zeros((n, panda.dof))
+    alive = np.ones(n, dtype=bool)
+    errors, jacobians = np.empty((n, 6)), np.empty((n, 6, panda.dof))
+    lost = 10.0 * np.array([position_tolerance, orientation_tolerance])
+    walk = np.full((steps, n, panda.dof), np.nan)                            # the configurations met, per step
+    taken = 0
+    for taken in range(1, steps + 1):
+        rows = np.flatnonzero(alive)
+        if not len(rows):
+            break
+        _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
+        null = np.linalg.svd(jacobians[rows])[2][:, -1]                       # (R, 7) unit, sign arbitrary
+        reference_way = np.where((direction[rows] != 0).any(axis=1, keepdims=True), direction[rows],
+                                 way[rows, None] * np.sign(null[:, :1] + 1e-12) * null)
+        null *= np.where((null * reference_way).sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
+        direction[rows] = null
+        q[rows] += step * null
+        for _ in range(corrections):
+            _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
+            J = jacobians[rows]
+            y = np.linalg.solve(J @ J.transpose(0, 2, 1) + 1e-6 * np.eye(6), errors[rows][..., None])
+            q[rows] += (J.transpose(0, 2, 1) @ y)[..., 0]
+        outside = ((q[rows] < panda.lower) | (q[rows] > panda.upper)).any(axis=1)
+        _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
+        position_error = np.linalg.norm(errors[rows, :3], axis=1)
+        orientation_error = np.linalg.norm(errors[rows, 3:], axis=1)
+        alive[rows[outside | (position_error > lost[0]) | (orientation_error > lost[1])]] = False
+        within = ~outside & (position_error <= position_tolerance) & (orientation_error <= orientation_tolerance)
+        walk[taken - 1, rows[within]] = q[rows[within]]
+    met = np.isfinite(walk).all(axis=2)                                      # (steps, n)
+    free = np.zeros_like(met)
+    if met.any():
+        free[met] = ~checker.configurations_in_collision(walk[met])
+    middles = [walk[(a + b) // 2, w] for w in range(n) for a, b in _runs(free[:, w])]
+    reference = READY if reference is None else reference
+    result = _result(np.array(middles).reshape(-1, panda.dof), target_p, orientation, checker, reference,
+                     duplicate_within, panda, seeds=n, iterations=taken, started=started)
+    return replace(result, converged=int(met.sum()), in_collision=int((met & ~free).sum()))
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) of each run of True in a 1-D bool array."""
+    edges = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))

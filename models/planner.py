@@ -41,6 +41,8 @@ IK_LAST_NEEDS_S = 3.0
 # (panda_ik); the retries, for goals that call left unsolved, run every seed to the end, as before:
 # a blocked goal's converged-but-colliding seeds are what open the last retry
 IK_STALL_WINDOW = 10
+# blocked IK solutions at least this far apart (rad, every joint) start their own self-motion search
+SELF_MOTION_SPREAD = 0.3
 
 
 def endpoint_status(robot: Robot, checker, start: np.ndarray, goal: np.ndarray | None) -> PlanStatus | None:
@@ -112,19 +114,43 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
     """A pose goal's configurations (K, 7), best first (nearest the start), IK seeded from the
     request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none, and
     IK_LAST_SEEDS more when those found none either, some reached the pose (it is blocked, not out
-    of reach) and the deadline leaves the time."""
-    result = _pose_ik(request, checker, IK_SEEDS, request.seed, IK_STALL_WINDOW)
+    of reach) and the deadline leaves the time. After each call that reached the pose only in
+    collision, the arm's self-motion is searched from those solutions (panda_ik.sweep_self_motion)."""
+    swept = np.zeros((0, request.robot.dof))
+
+    def unblocked(result):
+        nonlocal swept
+        fresh = result.blocked
+        if len(swept) and len(fresh):
+            fresh = fresh[np.abs(fresh[:, None] - swept[None]).max(axis=2).min(axis=1) >= SELF_MOTION_SPREAD]
+        if result.found or not len(fresh) or _late(request):
+            return result
+        swept = np.concatenate([swept, fresh])
+        freed = _self_motion(request, checker, fresh)
+        return freed if freed.found else result
+
+    result = unblocked(_pose_ik(request, checker, IK_SEEDS, request.seed, IK_STALL_WINDOW))
     reached = result.converged
     if not result.found and not _late(request):
-        result = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1)))
+        result = unblocked(_pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 1))))
         reached += result.converged
     remaining = request.deadline.remaining()
     if not result.found and reached and (remaining is None or remaining >= IK_LAST_NEEDS_S):
         for chunk in range(IK_LAST_SEEDS // IK_RETRY_SEEDS):
             if result.found or _late(request):
                 break
-            result = _pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 3, chunk)))
+            result = unblocked(_pose_ik(request, checker, IK_RETRY_SEEDS, np.random.default_rng((request.seed, 3, chunk))))
     return result.solutions
+
+
+def _self_motion(request: ResolvedRequest, checker, blocked: np.ndarray):
+    from . import panda_ik
+
+    pose = request.goal_pose
+    return panda_ik.sweep_self_motion(blocked, pose.position, pose.orientation, checker=checker.exact,
+                                      position_tolerance=pose.position_tolerance,
+                                      orientation_tolerance=pose.orientation_tolerance, spread=SELF_MOTION_SPREAD,
+                                      reference=request.start)
 
 
 def more_ik_goals(request: ResolvedRequest, checker, solutions: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.planner import plan
 from flowmp.models.requests import FallbackMode, PlanRequest, ReturnMode, Source
 from flowmp.models.robots import get_robot
-from flowmp.models.scenes import load_scene
+from flowmp.models.scenes import Box, load_scene
 
 ROBOT = get_robot("point_mass_2d")
 START, GOAL = (-0.85, 0.85), (0.85, -0.85)  # across the maze
@@ -104,6 +104,36 @@ def test_a_child_past_the_deadline_is_stopped_and_reaped(monkeypatch):
     assert len(pids) == 1
     with pytest.raises(ProcessLookupError):  # killed and reaped: not even a zombie is left
         os.kill(pids[0], 0)
+
+
+ROOM = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
+        Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around (0.5, 0.35): no path gets in
+
+
+def test_first_path_keeps_the_first_run_in_order_and_does_not_wait_for_later_ones():
+    """first_path: a run that finds its path ends the round at once (a later run that can only
+    fail is stopped, not waited for); a run before it that fails is waited for, and a later
+    run's path is dropped however fast it came, so the answer follows the seeds."""
+    import time
+
+    inside, outside = (0.5, 0.35), (0.5, -0.6)
+    started = time.monotonic()
+    quick = plan_rrt_isolated_many(ROBOT, ROOM, (-0.8, -0.8), None, 5.0, seeds=(1, 2), goals=[outside, inside],
+                                   first_path=True)
+    elapsed = time.monotonic() - started
+    assert quick[0] is not None and np.allclose(quick[0][-1], outside) and quick[1] is None
+    assert elapsed < 2.5  # not the 5 s the shut-in run would have used
+    again = plan_rrt_isolated_many(ROBOT, ROOM, (-0.8, -0.8), None, 5.0, seeds=(1, 2), goals=[outside, inside],
+                                   first_path=True)
+    assert np.array_equal(quick[0], again[0])
+
+    started = time.monotonic()
+    later = plan_rrt_isolated_many(ROBOT, ROOM, (-0.8, -0.8), None, 0.4, seeds=(3, 1), goals=[inside, outside],
+                                   first_path=True)
+    assert later[0] is None and np.array_equal(later[1], quick[0]) and time.monotonic() - started >= 0.35
+    both = plan_rrt_isolated_many(ROBOT, ROOM, (-0.8, -0.8), None, 2.0, seeds=(1, 4), goals=[outside, outside],
+                                  first_path=True)
+    assert np.array_equal(both[0], quick[0]) and both[1] is None  # run 1 found one too: dropped
 
 
 def test_source_and_the_fallback_timing_come_through_http(base_url):

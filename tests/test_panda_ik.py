@@ -154,3 +154,32 @@ def test_cylinders_among_the_obstacles_are_checked_not_fatal():
     position, orientation = np.array([0.45, 0.0, 0.4]), np.array([1.0, 0.0, 0.0, 0.0])
     result = solve_ik(position, orientation, obstacles=[far], rng=0)
     assert len(result.solutions) > 0
+
+
+def test_a_goal_blocked_at_the_elbow_is_freed_along_the_self_motion():
+    """A sphere where the elbow of a reaching posture q0 is: the solutions near q0 collide; the
+    self-motion search from q0 alone swings the elbow clear, keeping the hand on the pose."""
+    from flowmp.models.panda_collision import WorldSphere
+    from flowmp.models.panda_ik import sweep_self_motion
+
+    panda = panda_model()
+    q0 = np.array([0.0, 0.3, 0.0, -1.8, 0.0, 2.1, 0.785])
+    data = panda.model.createData()
+    pin.forwardKinematics(panda.model, data, q0)
+    elbow = data.oMi[4].translation.copy()
+    position, orientation = ros_target(q0)
+    world = PandaCollisionChecker([WorldSphere(tuple(elbow), 0.08)])
+    assert world.configurations_in_collision(q0[None])[0]
+    blocked = solve_ik(position, orientation, seeds=q0[None], random_seeds=0, checker=world)
+    assert not blocked.found and len(blocked.blocked) == 1                  # IK from q0 stays at q0
+    freed = sweep_self_motion(blocked.blocked, position, orientation, checker=world, reference=q0)
+    assert freed.found and freed.in_collision > 0                           # it walked through the blocked part
+    assert not world.configurations_in_collision(freed.solutions).any()
+    assert np.all(freed.solutions >= panda.lower) and np.all(freed.solutions <= panda.upper)
+    target = pinocchio_hand(q0)
+    for q in freed.solutions:
+        distance, angle = errors_to(q, target)
+        assert distance <= 1e-3 and angle <= 1e-2
+        pin.forwardKinematics(panda.model, data, q)
+        assert np.linalg.norm(data.oMi[4].translation - elbow) > 0.08         # the elbow moved out of the sphere
+    assert np.all(np.diff(freed.distances) >= 0)                             # ranked from the reference

@@ -289,6 +289,9 @@ def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unre
         return real(*a, **k)
 
     monkeypatch.setattr(panda_ik, "solve_ik", recorded)
+    swept, real_sweep = [], panda_ik.sweep_self_motion
+    monkeypatch.setattr(panda_ik, "sweep_self_motion", lambda blocked, *a, **k: swept.append(len(blocked)) or
+                        real_sweep(blocked, *a, **k))
     turned = np.array(READY, dtype=float)
     turned[0] += 1.5
     position, orientation = panda_ik.hand_pose(turned)
@@ -299,9 +302,14 @@ def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unre
     assert result.status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS, *chunks]
     # only the first call drops stalled seeds: the retries run every seed, as a blocked goal needs
     assert IK_STALL_WINDOW is not None and stalls == [IK_STALL_WINDOW] + [None] * (len(asked) - 1)
+    # each call's blocked solutions not yet swept start a self-motion search (none frees a hand in a box)
+    assert 1 <= len(swept) <= len(asked) and all(n > 0 for n in swept)
     asked.clear()
+    swept.clear()
     short = replace(blocked, timeout_s=IK_LAST_NEEDS_S / 2)
     assert plan(models[1], short).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
     asked.clear()
+    swept.clear()
     away = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose((1.5, 0.0, 0.5), (1.0, 0.0, 0.0, 0.0)))
     assert plan(models[1], away).status is PlanStatus.NO_IK_SOLUTION and asked == [IK_SEEDS, IK_RETRY_SEEDS]
+    assert not swept  # out of reach: nothing blocked to search from

@@ -61,7 +61,7 @@ def plan_rrt_isolated(robot: Robot, obstacles: Sequence[Obstacle], start, goal, 
 
 def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, goal, time_limit: float,
                            seeds: Sequence[int], resolution: float | None = None,
-                           margins: Sequence[float] | None = None, settle_s: float | None = None,
+                           margins: Sequence[float] | None = None, first_path: bool = False,
                            deadline_monotonic: float | None = None,
                            simplify_time: float = 0.0,
                            cancelled: Callable[[], bool] | None = None,
@@ -70,8 +70,10 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
     MAX_CHILDREN); the paths (or None) in the order of `seeds`.
 
     margins: one per seed, the clearance each run demands beyond the robot's radius (default
-    ompl_rrt.DEFAULT_MARGIN). settle_s: once a first path is in, the others get at most that
-    long (faster, but which runs finish first is then a matter of timing, not of the seed).
+    ompl_rrt.DEFAULT_MARGIN). first_path: keep only the first path in the order of `seeds` (the
+    lowest-indexed run that found one), stopping the later runs as soon as it is in: a round
+    waits for the runs before it, never for a slower run after it, and which path is kept
+    depends on the seeds, not on which child finished first.
     deadline_monotonic: no child outlives it (time.monotonic clock). simplify_time: OMPL's
     simplification budget per path (0: until it converges). cancelled: polled while the
     children run; once it answers True they are killed (a plan cancelled by its caller).
@@ -104,10 +106,12 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
             if deadline_monotonic is not None:
                 give_up_at = min(give_up_at, deadline_monotonic)
             children = _fork_children([(seeds[i], margins[i], goals[i]) for i in batch], plan)
-            for index, path in zip(batch, _collect(children, len(batch), give_up_at, settle_s, cancelled)):
+            for index, path in zip(batch, _collect(children, len(batch), give_up_at, first_path, cancelled)):
                 paths[index] = path
         finally:
             slots.release()
+        if first_path and any(p is not None for p in paths):  # later batches come after it in order
+            break
     return paths
 
 
@@ -216,8 +220,12 @@ def _child(read_fd: int, write_fd: int, plan) -> None:
 
 
 def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float,
-             settle_s: float | None = None, cancelled: Callable[[], bool] | None = None) -> list[np.ndarray | None]:
+             first_path: bool = False, cancelled: Callable[[], bool] | None = None) -> list[np.ndarray | None]:
+    """The children's paths in their order (None: none found, or not in by `give_up_at`); with
+    `first_path`, only the lowest-indexed one found, the collection ending once every child
+    before it is done."""
     paths: list[np.ndarray | None] = [None] * count
+    done = [False] * count
     chunks: dict[int, list[bytes]] = {fd: [] for fd in children}
     open_fds = set(children)
     selector = None
@@ -239,19 +247,34 @@ def _collect(children: dict[int, tuple[int, int]], count: int, give_up_at: float
                     continue
                 open_fds.discard(fd)  # the child closed its end: its answer is complete
                 selector.unregister(fd)
+                done[children[fd][0]] = True
                 if chunks[fd]:
                     try:
                         paths[children[fd][0]] = array_from_bytes(b"".join(chunks[fd])).astype(np.float64, copy=False)
                     except ValueError:
                         log.error("RRT-Connect child %d sent an unreadable path", children[fd][1])
                         continue
-                    if settle_s is not None:
-                        give_up_at = min(give_up_at, time.monotonic() + settle_s)
+            if first_path and _first_decided(paths, done):
+                break
     finally:
         if selector is not None:
             selector.close()
         _stop(children, open_fds)
+    if first_path:
+        first = next((i for i, p in enumerate(paths) if p is not None), None)
+        paths = [p if i == first else None for i, p in enumerate(paths)]
     return paths
+
+
+def _first_decided(paths: list[np.ndarray | None], done: list[bool]) -> bool:
+    """Whether the first path in order is known: some child has one and every child before it
+    is done (without one)."""
+    for path, finished in zip(paths, done):
+        if path is not None:
+            return True
+        if not finished:
+            return False
+    return False
 
 
 def _stop(children: dict[int, tuple[int, int]], still_open: set[int]) -> None:
