@@ -60,11 +60,13 @@ class FallbackSettings:
     margins: tuple[float, ...] = (0.002, 0.0)
     rounds: int = 2
     time_limit_s: float = 1.0
-    # True: keep only a round's first path in run order (ompl_forked.plan_rrt_isolated_many), so
-    # the round ends when it is in instead of waiting out a later run that fails at its time
-    # limit; False: every run's path, the round lasting as long as its slowest run (the point
-    # robots': measured on 60 held-out maze2d + extra queries, True shortened their fallback by
-    # 11% but lengthened the best motion of 4 of the 19 it answered, one from 7.8 to 21.8 s)
+    # True: while one more valid trajectory is needed, keep only a round's first path in run order
+    # (ompl_forked.plan_rrt_isolated_many), so the round ends when it is in instead of waiting out
+    # a later run that fails at its time limit (the arm's second run, in a world grown by 1 cm,
+    # then answers only where the first finds nothing); False: every run's path, the round lasting
+    # as long as its slowest run (the point robots': measured on 60 held-out maze2d + extra
+    # queries, True shortened their fallback by 11% but lengthened the best motion of 4 of the 19
+    # it answered, one from 7.8 to 21.8 s)
     first_path: bool = False
     path_horizon: int = 128
     path_control_points: int = 64
@@ -104,7 +106,8 @@ class FallbackSettings:
         rounds, each towards other IK solutions of a pose goal (measured on held-out cage
         queries: 0.3-3 s to a reachable solution, none to some), the world objects grown by
         1 cm on one run of each round so its path is likelier to survive the finish (none on the
-        other, first, for the gaps only just wide enough), and a second of the finish reserved (its polish of 75
+        other, first, for the gaps only just wide enough; with `first_path` the grown run's path is
+        kept where the first run finds none), and a second of the finish reserved (its polish of 75
         spheres per configuration costs 0.3-0.8 s)."""
         if robot.is_point:
             return FallbackSettings()
@@ -219,7 +222,7 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         shift = math.gcd(len(goals), len(settings.margins)) > 1
         margins = [settings.margins[(j + (j // len(goals) if shift else 0)) % len(settings.margins)] for j in runs]
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
-                                                  seeds, margins=margins, first_path=settings.first_path, goals=towards,
+                                                  seeds, margins=margins, first_path=settings.first_path and needed - found <= 1, goals=towards,
                                                   deadline_monotonic=deadline,
                                                   simplify_time=settings.simplify_time_s,
                                                   cancelled=lambda: request.deadline.cancelled)

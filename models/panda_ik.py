@@ -30,7 +30,10 @@ The converged seeds are re-measured, checked with Coal (`PandaCollisionChecker`:
 and the world objects), deduplicated (two solutions whose joints all differ by less than
 `duplicate_within` are one) and ranked by Euclidean joint distance from a reference (default:
 the first given seed, else the ready posture). When none survives, the result is empty (the
-service's NO_IK_SOLUTION); nothing raises for an unreachable or blocked target.
+service's NO_IK_SOLUTION); nothing raises for an unreachable or blocked target. The colliding
+ones are kept as `blocked`: `sweep_self_motion` walks the arm's self-motion from them (along the
+Jacobian's null space, the hand held on the pose), where free solutions of a blocked goal often
+lie.
 """
 from __future__ import annotations
 
@@ -248,7 +251,7 @@ def _result(candidates: np.ndarray, target_p: np.ndarray, orientation, checker: 
 
 def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollisionChecker,
                       position_tolerance: float = 1e-3, orientation_tolerance: float = 1e-2,
-                      walkers: int = 16, steps: int = 60, step: float = 0.05, corrections: int = 2,
+                      origins: int = 16, steps: int = 60, step: float = 0.05, corrections: int = 2,
                       spread: float = 0.3, duplicate_within: float = DUPLICATE_WITHIN, reference=None,
                       panda: PandaModel | None = None) -> IKResult:
     """Free solutions of a blocked pose goal, found along the arm's self-motion.
@@ -256,17 +259,19 @@ def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollision
     A 7-joint arm holding a 6-D pose keeps one degree of freedom: the configurations that
     reach the pose form curves (one per branch: elbow, wrist). Where every solution random
     seeds found collides, free ones often lie further along the same curve (the elbow swung
-    clear of a board). From up to `walkers` of the blocked solutions (`blocked`, (B, 7); kept
-    when at least `spread` rad apart), both ways: a step of `step` rad along the Jacobian's
-    null space (its last right singular vector, its sign kept from step to step), then
-    `corrections` Gauss-Newton steps back onto the pose, `steps` times; a walker stops at a
-    joint limit or once it loses the pose (10x the tolerance). Every configuration met within
-    the tolerance goes to Coal in one call; of each walker's runs of free steps, the middle one is
-    a solution (a run's ends only just clear the objects: a goal a motion can hardly reach with
-    room), ranked like `solve_ik`'s. The IKResult's `seeds` counts the walkers, `iterations` the
-    steps, `converged` and `in_collision` the configurations met and those in collision. Measured
-    on blocked goals among tilted boards (bench/panda_novel.py): 16 walkers x 2 ways x 60 steps
-    took 15-80 ms."""
+    clear of a board). From up to `origins` of the blocked solutions (`blocked`, (B, 7), in
+    their order; one kept when its largest joint difference from every earlier one is at least
+    `spread` rad), a walker each way: a step of `step` rad along the Jacobian's null space (its
+    last right singular vector, its sign kept from step to step), then `corrections`
+    Gauss-Newton steps back onto the pose (each at most `step` rad in any joint: near a
+    singularity it would leap), `steps` times; a walker stops at a joint limit or once it loses
+    the pose (10x the tolerance). Every configuration met within the tolerance goes to Coal in one
+    call; of each walker's runs of free steps, the middle one is a solution (a run's ends only
+    just clear the objects: a goal a motion can hardly reach with room), ranked like
+    `solve_ik`'s. The IKResult's `seeds` counts the walkers, `iterations` the steps run,
+    `converged` and `in_collision` the configurations met and those in collision, `blocked` the
+    origins walked from. Measured on blocked goals among tilted boards (bench/panda_novel.py):
+    16 origins x 2 ways x 60 steps took 15-80 ms."""
     started = time.perf_counter()
     panda = panda or panda_model()
     model, data = panda.model, panda.model.createData()
@@ -274,9 +279,9 @@ def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollision
     target_p = np.asarray(position, dtype=np.float64).reshape(3)
     target_r = _rotation(orientation)
     blocked = np.asarray(blocked, dtype=np.float64).reshape(-1, panda.dof)
-    origins = blocked[distinct(blocked, spread)][:walkers] if len(blocked) else blocked
-    q = np.concatenate([origins, origins])
-    way = np.repeat([1.0, -1.0], len(origins))
+    starts = blocked[distinct(blocked, spread)][:origins] if len(blocked) else blocked
+    q = np.concatenate([starts, starts])
+    way = np.repeat([1.0, -1.0], len(starts))
     n = len(q)
     direction = np.zeros((n, panda.dof))
     alive = np.ones(n, dtype=bool)
@@ -284,24 +289,30 @@ def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollision
     lost = 10.0 * np.array([position_tolerance, orientation_tolerance])
     walk = np.full((steps, n, panda.dof), np.nan)                            # the configurations met, per step
     taken = 0
-    for taken in range(1, steps + 1):
+    _measure(model, data, frame, q, np.arange(n), target_p, target_r, errors, jacobians)
+    for _ in range(steps):
         rows = np.flatnonzero(alive)
         if not len(rows):
             break
-        _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
         null = np.linalg.svd(jacobians[rows])[2][:, -1]                       # (R, 7) unit, sign arbitrary
         reference_way = np.where((direction[rows] != 0).any(axis=1, keepdims=True), direction[rows],
                                  way[rows, None] * np.sign(null[:, :1] + 1e-12) * null)
         null *= np.where((null * reference_way).sum(axis=1, keepdims=True) < 0, -1.0, 1.0)
         direction[rows] = null
         q[rows] += step * null
+        broken = np.zeros(len(rows), dtype=bool)
         for _ in range(corrections):
             _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
             J = jacobians[rows]
             y = np.linalg.solve(J @ J.transpose(0, 2, 1) + 1e-6 * np.eye(6), errors[rows][..., None])
-            q[rows] += (J.transpose(0, 2, 1) @ y)[..., 0]
-        outside = ((q[rows] < panda.lower) | (q[rows] > panda.upper)).any(axis=1)
+            dq = (J.transpose(0, 2, 1) @ y)[..., 0]
+            dq *= np.minimum(1.0, step / np.maximum(np.abs(dq).max(axis=1, keepdims=True), 1e-12))
+            q[rows] += dq
+            broken |= ~np.isfinite(q[rows]).all(axis=1)
+            q[rows[broken]] = starts[rows[broken] % len(starts)]              # kept finite; the walker stops
         _measure(model, data, frame, q, rows, target_p, target_r, errors, jacobians)
+        taken += 1
+        outside = broken | ((q[rows] < panda.lower) | (q[rows] > panda.upper)).any(axis=1)
         position_error = np.linalg.norm(errors[rows, :3], axis=1)
         orientation_error = np.linalg.norm(errors[rows, 3:], axis=1)
         alive[rows[outside | (position_error > lost[0]) | (orientation_error > lost[1])]] = False
@@ -315,7 +326,7 @@ def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollision
     reference = READY if reference is None else reference
     result = _result(np.array(middles).reshape(-1, panda.dof), target_p, orientation, checker, reference,
                      duplicate_within, panda, seeds=n, iterations=taken, started=started)
-    return replace(result, converged=int(met.sum()), in_collision=int((met & ~free).sum()))
+    return replace(result, converged=int(met.sum()), in_collision=int((met & ~free).sum()), blocked=starts)
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int]]:

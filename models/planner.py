@@ -41,7 +41,8 @@ IK_LAST_NEEDS_S = 3.0
 # (panda_ik); the retries, for goals that call left unsolved, run every seed to the end, as before:
 # a blocked goal's converged-but-colliding seeds are what open the last retry
 IK_STALL_WINDOW = 10
-# blocked IK solutions at least this far apart (rad, every joint) start their own self-motion search
+# a blocked IK solution starts a self-motion search of its own when its largest joint difference
+# from every one searched from before is at least this (rad)
 SELF_MOTION_SPREAD = 0.3
 
 
@@ -120,13 +121,13 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
 
     def unblocked(result):
         nonlocal swept
-        fresh = result.blocked
+        fresh = result.blocked[np.argsort(np.abs(result.blocked - request.start).max(axis=1), kind="stable")]
         if len(swept) and len(fresh):
             fresh = fresh[np.abs(fresh[:, None] - swept[None]).max(axis=2).min(axis=1) >= SELF_MOTION_SPREAD]
         if result.found or not len(fresh) or _late(request):
             return result
-        swept = np.concatenate([swept, fresh])
         freed = _self_motion(request, checker, fresh)
+        swept = np.concatenate([swept, freed.blocked])  # the origins it walked from, the nearest first
         return freed if freed.found else result
 
     result = unblocked(_pose_ik(request, checker, IK_SEEDS, request.seed, IK_STALL_WINDOW))

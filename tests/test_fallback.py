@@ -17,6 +17,8 @@ from flowmp.models.scenes import Box, load_scene
 
 ROBOT = get_robot("point_mass_2d")
 START, GOAL = (-0.85, 0.85), (0.85, -0.85)  # across the maze
+ROOM = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
+        Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around (0.5, 0.35): no path gets in
 
 
 @pytest.fixture(scope="module")
@@ -87,27 +89,20 @@ def test_a_child_past_the_deadline_is_stopped_and_reaped(monkeypatch):
     import time
 
     from flowmp.models.baselines import ompl_forked
-    from flowmp.models.scenes import Box
 
     pids = []
     real_fork_children = ompl_forked._fork_children
     monkeypatch.setattr(ompl_forked, "_fork_children",
                         lambda *a: (lambda c: pids.extend(pid for _, pid in c.values()) or c)(real_fork_children(*a)))
 
-    walls = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
-             Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around the goal
     started = time.monotonic()
-    (path,) = plan_rrt_isolated_many(ROBOT, walls, (-0.8, -0.8), (0.5, 0.35), 5.0, seeds=(1,),
+    (path,) = plan_rrt_isolated_many(ROBOT, ROOM, (-0.8, -0.8), (0.5, 0.35), 5.0, seeds=(1,),
                                      deadline_monotonic=time.monotonic() + 0.3)
     elapsed = time.monotonic() - started
     assert path is None and 0.25 < elapsed < 1.5  # it ran (a valid query) until the deadline stopped it
     assert len(pids) == 1
     with pytest.raises(ProcessLookupError):  # killed and reaped: not even a zombie is left
         os.kill(pids[0], 0)
-
-
-ROOM = (Box((0.5, 0.5), (0.6, 0.02)), Box((0.5, 0.2), (0.6, 0.02)), Box((0.2, 0.35), (0.02, 0.32)),
-        Box((0.8, 0.35), (0.02, 0.32)))  # a closed room around (0.5, 0.35): no path gets in
 
 
 def test_first_path_keeps_the_first_run_in_order_and_does_not_wait_for_later_ones():

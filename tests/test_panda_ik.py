@@ -183,3 +183,5 @@ def test_a_goal_blocked_at_the_elbow_is_freed_along_the_self_motion():
         pin.forwardKinematics(panda.model, data, q)
         assert np.linalg.norm(data.oMi[4].translation - elbow) > 0.08         # the elbow moved out of the sphere
     assert np.all(np.diff(freed.distances) >= 0)                             # ranked from the reference
+    again = sweep_self_motion(blocked.blocked, position, orientation, checker=world, reference=q0)
+    assert np.array_equal(again.solutions, freed.solutions)                  # no randomness in it

@@ -4,6 +4,8 @@ report against the exact one, OMPL's state validity against Coal, the polish mov
 an obstacle, the point robots keeping their own world, and pose goals resolved and answered."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import time
 
 import numpy as np
@@ -273,11 +275,38 @@ def test_an_unreachable_pose_answers_no_ik_solution(models):
     assert result.timing_ms.ik > 0 and result.timing_ms.sampling == 0
 
 
+def test_a_self_motion_search_that_frees_the_goal_ends_the_ik(models, monkeypatch):
+    # the first call's solutions all collide; the search from them finds a free one: its solutions
+    # are the goals, and no retry of random seeds runs
+    from flowmp.models import panda_ik
+    from flowmp.models.planner import IK_SEEDS, ik_goals
+    from flowmp.models.worlds import collision_checker
+
+    asked, searched, real = [], [], panda_ik.solve_ik
+    monkeypatch.setattr(panda_ik, "solve_ik", lambda *a, **k: asked.append(k["random_seeds"]) or
+                        (lambda r: replace(r, solutions=r.solutions[:0], blocked=r.solutions))(real(*a, **k)))
+    freed = np.array([READY, READY], dtype=float)
+    freed[1, 0] += 0.4
+
+    def search(blocked, *a, **k):
+        searched.append(np.array(blocked))
+        return panda_ik.IKResult(freed, np.zeros(2), np.zeros(2), np.zeros(2), 2, 1, 2, 0, 0.0, blocked=blocked[:1])
+
+    monkeypatch.setattr(panda_ik, "sweep_self_motion", search)
+    position, orientation = panda_ik.hand_pose(np.array(READY))
+    request = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose(tuple(position), tuple(orientation)))
+    resolved = resolve_request(request, models[1])
+    goals = ik_goals(resolved, collision_checker(resolved.robot, resolved.obstacles))
+    assert asked == [IK_SEEDS] and len(searched) == 1 and len(searched[0]) > 0
+    assert np.array_equal(goals, freed)
+    # the search starts from the blocked solutions nearest the start
+    distance = np.abs(searched[0] - np.array(READY)).max(axis=1)
+    assert np.all(np.diff(distance) >= 0)
+
+
 def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unreachable_one_does_not(models, monkeypatch):
     # seeds that reach the pose but all collide: IK_LAST_SEEDS more before NO_IK_SOLUTION, when the
     # deadline leaves IK_LAST_NEEDS_S; a pose out of reach (no seed converges) does not pay for them
-    from dataclasses import replace
-
     from flowmp.models import panda_ik
     from flowmp.models.planner import IK_LAST_NEEDS_S, IK_LAST_SEEDS, IK_RETRY_SEEDS, IK_SEEDS, IK_STALL_WINDOW
 

@@ -91,7 +91,10 @@ def plan_rrt_isolated_many(robot: Robot, obstacles: Sequence[Obstacle], start, g
         robot, obstacles, start, towards, time_limit=time_limit, seed=seed, resolution=resolution, margin=margin,
         simplify_time=simplify_time)
     if not hasattr(os, "fork"):  # no fork (Windows): in-process, seeded only on a first call
-        return [plan(*job) for job in zip(seeds, margins, goals)]
+        paths = []
+        for job in zip(seeds, margins, goals):
+            paths.append(None if first_path and any(p is not None for p in paths) else plan(*job))
+        return paths
     _warn_if_rng_started(ompl_rrt)
     paths: list[np.ndarray | None] = [None] * len(seeds)
     for first in range(0, len(seeds), MAX_CHILDREN):  # in batches of at most MAX_CHILDREN
