@@ -205,6 +205,7 @@ class PandaStateChecker:
         self.upper = np.asarray(robot.upper, dtype=np.float64)
         self.checker = PandaCollisionChecker(inflated(world_objects(tuple(obstacles)), margin))
         self._scratch = PandaCollisionScratch(self.checker)
+        self._bounds = tuple(zip(self.lower.tolist(), self.upper.tolist()))
 
     def valid_point(self, q) -> bool:
         q = np.asarray(q, dtype=np.float64).reshape(self.dim)
@@ -213,4 +214,10 @@ class PandaStateChecker:
         return not self._scratch.hit(q)
 
     def __call__(self, state) -> bool:
-        return self.valid_point([state[i] for i in range(self.dim)])
+        """OMPL's call, once per state: the limits compared in Python (numpy's comparisons of
+        7 numbers cost a third as much as Coal's verdict: 20 instead of 27 us a state)."""
+        values = [state[i] for i in range(self.dim)]
+        for x, (low, high) in zip(values, self._bounds):
+            if not low <= x <= high:  # also rejects nan
+                return False
+        return not self._scratch.hit(np.array(values))

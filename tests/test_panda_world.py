@@ -123,6 +123,24 @@ def test_state_checker_is_coal_within_the_limits():
     outside[3] = PANDA.upper[3] + 0.01
     assert validity.valid_point(READY) and not validity.valid_point(outside)
     assert not validity.valid_point(np.full(7, np.nan))
+    # OMPL's call on its own states gives the same verdicts
+    from ompl import base as ob
+
+    space = ob.RealVectorStateSpace(7)
+    bounds = ob.RealVectorBounds(7)
+    for i in range(7):
+        bounds.setLow(i, float(PANDA.lower[i]))
+        bounds.setHigh(i, float(PANDA.upper[i]))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    state = si.allocState()
+    verdicts = []
+    for p in [*points, outside, np.full(7, np.nan)]:
+        for i in range(7):
+            state[i] = float(p[i])
+        verdicts.append(validity(state))
+    assert verdicts == [validity.valid_point(p) for p in points] + [False, False]
+    assert any(verdicts) and not all(verdicts)
 
 
 def test_worlds_keep_the_point_robots_own():
