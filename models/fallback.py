@@ -61,9 +61,9 @@ class FallbackSettings:
     rounds: int = 2
     time_limit_s: float = 1.0
     # True: while one more valid trajectory is needed, keep only a round's first path in run order
-    # (ompl_forked.plan_rrt_isolated_many), so the round ends when it is in instead of waiting out
-    # a later run that fails at its time limit (the arm's second run, in a world grown by 1 cm,
-    # then answers only where the first finds nothing); False: every run's path, the round lasting
+    # (ompl_forked.plan_rrt_isolated_many), the runs ordered by margin, so the round ends when it is
+    # in instead of waiting out a later run that fails at its time limit (the arm's run in a world
+    # grown by 1 cm then answers only where the other finds nothing); False: every run's path, the round lasting
     # as long as its slowest run (the point robots': measured on 60 held-out maze2d + extra
     # queries, True shortened their fallback by 11% but lengthened the best motion of 4 of the 19
     # it answered, one from 7.8 to 21.8 s)
@@ -221,8 +221,12 @@ def run_fallback(request: ResolvedRequest, finish_inputs: FinishInputs, needed: 
         # each pass over the goals shifts the margins by one where G would pair each goal with some only
         shift = math.gcd(len(goals), len(settings.margins)) > 1
         margins = [settings.margins[(j + (j // len(goals) if shift else 0)) % len(settings.margins)] for j in runs]
+        first_path = settings.first_path and needed - found <= 1
+        if first_path:  # the round waits for the runs before the one it keeps: the least demanding first
+            order = sorted(range(len(runs)), key=lambda k: margins[k])
+            seeds, towards, margins = ([x[k] for k in order] for x in (seeds, towards, margins))
         new = [p for p in plan_rrt_isolated_many(robot, request.obstacles, request.start, None, budget,
-                                                  seeds, margins=margins, first_path=settings.first_path and needed - found <= 1, goals=towards,
+                                                  seeds, margins=margins, first_path=first_path, goals=towards,
                                                   deadline_monotonic=deadline,
                                                   simplify_time=settings.simplify_time_s,
                                                   cancelled=lambda: request.deadline.cancelled)

@@ -69,6 +69,8 @@ class IKResult:
     in_collision:       of those, how many Coal found in collision
     time_s:             wall time of the call
     blocked:            (B, 7) those in collision, distinct (a self-motion search starts there)
+
+    `sweep_self_motion` returns one too, its fields counted over its walk (see its docstring).
     """
 
     solutions: np.ndarray

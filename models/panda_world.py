@@ -214,8 +214,8 @@ class PandaStateChecker:
         return not self._scratch.hit(q)
 
     def __call__(self, state) -> bool:
-        """OMPL's call, once per state: the limits compared in Python (numpy's comparisons of
-        7 numbers cost a third as much as Coal's verdict: 20 instead of 27 us a state)."""
+        """OMPL's call, once per state: the limits compared in Python, not numpy (measured on the
+        2-core CPU: 20 instead of 27 us a state, Coal's verdict ~12.6 of them)."""
         values = [state[i] for i in range(self.dim)]
         for x, (low, high) in zip(values, self._bounds):
             if not low <= x <= high:  # also rejects nan

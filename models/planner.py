@@ -116,15 +116,19 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
     request's seed; IK_RETRY_SEEDS more random seeds when the first IK_SEEDS found none, and
     IK_LAST_SEEDS more when those found none either, some reached the pose (it is blocked, not out
     of reach) and the deadline leaves the time. After each call that reached the pose only in
-    collision, the arm's self-motion is searched from those solutions (panda_ik.sweep_self_motion)."""
+    collision, while the deadline has not passed, the arm's self-motion is searched
+    (panda_ik.sweep_self_motion) from its blocked solutions, the nearest the start first, but for
+    those within SELF_MOTION_SPREAD of an origin an earlier search walked from."""
     swept = np.zeros((0, request.robot.dof))
 
     def unblocked(result):
         nonlocal swept
-        fresh = result.blocked[np.argsort(np.abs(result.blocked - request.start).max(axis=1), kind="stable")]
+        if result.found or _late(request):
+            return result
+        fresh = result.blocked[np.argsort(np.linalg.norm(result.blocked - request.start, axis=1), kind="stable")]
         if len(swept) and len(fresh):
             fresh = fresh[np.abs(fresh[:, None] - swept[None]).max(axis=2).min(axis=1) >= SELF_MOTION_SPREAD]
-        if result.found or not len(fresh) or _late(request):
+        if not len(fresh):
             return result
         freed = _self_motion(request, checker, fresh)
         swept = np.concatenate([swept, freed.blocked])  # the origins it walked from, the nearest first

@@ -131,6 +131,26 @@ def test_first_path_keeps_the_first_run_in_order_and_does_not_wait_for_later_one
     assert np.array_equal(both[0], quick[0]) and both[1] is None  # run 1 found one too: dropped
 
 
+def test_first_path_holds_without_fork_too(monkeypatch):
+    """Where the process cannot fork, the runs plan in turn in-process: with first_path the runs
+    after the first that found a path are not planned at all."""
+    import os
+
+    planned = []
+
+    def fake(robot, obstacles, start, goal, time_limit, seed, **kwargs):
+        planned.append(seed)
+        return None if seed == 1 else np.array([start, goal], dtype=float)
+
+    monkeypatch.setattr(ompl_rrt, "plan_rrt_connect", fake)
+    monkeypatch.delattr(os, "fork")
+    paths = plan_rrt_isolated_many(ROBOT, (), START, GOAL, 1.0, seeds=(1, 2, 3), first_path=True)
+    assert planned == [1, 2] and paths[0] is None and paths[1] is not None and paths[2] is None
+    planned.clear()
+    every = plan_rrt_isolated_many(ROBOT, (), START, GOAL, 1.0, seeds=(1, 2, 3))
+    assert planned == [1, 2, 3] and every[0] is None and every[1] is not None and every[2] is not None
+
+
 def test_source_and_the_fallback_timing_come_through_http(base_url):
     from flowmp_client import FlowMPClient
 

@@ -203,17 +203,27 @@ def test_a_cancelled_plan_answers_timed_out_whatever_it_found(tiny, monkeypatch,
 def test_over_the_rounds_every_goal_is_searched_with_every_margin(tiny, monkeypatch, goals, arm):
     """The runs' (seed, margin, goal), recorded without planning: a point robot's single goal keeps
     the seeds request.seed + 7919 j and the margins in turn; several goals each see both margins."""
-    asked = []
+    asked, calls = [], []
     monkeypatch.setattr(fallback_module, "plan_rrt_isolated_many",
                         lambda robot, obstacles, start, goal, time_limit, seeds, margins, goals, **k:
+                        calls.append((list(margins), k["first_path"])) or
                         asked.extend(zip(seeds, margins, [tuple(g) for g in goals])) or [None] * len(seeds))
     request = _request(tiny)
     settings = replace(FallbackSettings.for_robot(get_robot("panda")) if arm else FallbackSettings(), rounds=8,
                        time_limit_s=0.1)
     targets = np.array([[0.1 * i, -0.5] for i in range(goals)])
-    run_fallback(request, finish_inputs(request, CollisionChecker(ROBOT, request.obstacles)), needed=1,
-                 settings=settings, goals=targets)
+    inputs = finish_inputs(request, CollisionChecker(ROBOT, request.obstacles))
+    run_fallback(request, inputs, needed=1, settings=settings, goals=targets)
     assert len(asked) == 2 * settings.rounds
+    # the arm keeps a round's first path, its runs ordered by margin (the round waits for the runs
+    # before the one it keeps); the point robots keep every run's path in run order
+    assert all(first is arm for _, first in calls)
+    if arm:
+        assert all(margins == sorted(margins) for margins, _ in calls)
+        calls.clear()
+        run_fallback(request, inputs, needed=2, settings=settings, goals=targets)
+        assert calls and not any(first for _, first in calls)  # two more needed: every path counts
+        asked[:] = asked[:2 * settings.rounds]
     if goals == 1:
         assert [s for s, _, _ in asked] == [(request.seed + 7919 * j) % (2**31 - 1) for j in range(len(asked))]
         assert [m for _, m, _ in asked] == [settings.margins[j % 2] for j in range(len(asked))]

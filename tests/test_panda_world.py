@@ -302,7 +302,7 @@ def test_a_self_motion_search_that_frees_the_goal_ends_the_ik(models, monkeypatc
 
     asked, searched, real = [], [], panda_ik.solve_ik
     monkeypatch.setattr(panda_ik, "solve_ik", lambda *a, **k: asked.append(k["random_seeds"]) or
-                        (lambda r: replace(r, solutions=r.solutions[:0], blocked=r.solutions))(real(*a, **k)))
+                        (lambda r: replace(r, solutions=r.solutions[:0], blocked=r.solutions[::-1]))(real(*a, **k)))
     freed = np.array([READY, READY], dtype=float)
     freed[1, 0] += 0.4
 
@@ -317,9 +317,47 @@ def test_a_self_motion_search_that_frees_the_goal_ends_the_ik(models, monkeypatc
     goals = ik_goals(resolved, collision_checker(resolved.robot, resolved.obstacles))
     assert asked == [IK_SEEDS] and len(searched) == 1 and len(searched[0]) > 0
     assert np.array_equal(goals, freed)
-    # the search starts from the blocked solutions nearest the start
-    distance = np.abs(searched[0] - np.array(READY)).max(axis=1)
-    assert np.all(np.diff(distance) >= 0)
+    # the search starts from the blocked solutions nearest the start (IK's came farthest first)
+    distance = np.linalg.norm(searched[0] - np.array(READY), axis=1)
+    assert len(searched[0]) >= 3 and np.all(np.diff(distance) >= 0)
+
+
+def test_a_later_self_motion_search_starts_only_where_none_walked(models, monkeypatch):
+    # the first search walks from one of two blocked solutions; the retry's blocked solutions near
+    # that one are left out of the second search, the unwalked one and a new one are not
+    from flowmp.models import panda_ik
+    from flowmp.models.planner import ik_goals
+    from flowmp.models.worlds import collision_checker
+
+    a = np.array(READY, dtype=float)
+    b, c, near_a = a.copy(), a.copy(), a.copy()
+    b[0] += 1.0
+    c[2] += 1.5
+    near_a[1] += 0.1
+    calls = iter([np.stack([a, b]), np.stack([near_a, b, c])])
+    empty = np.zeros((0, 7))
+
+    def blocked_only(*args, **kwargs):
+        blocked = next(calls, np.stack([near_a, b, c]))
+        return panda_ik.IKResult(empty, np.zeros(0), np.zeros(0), np.zeros(0), 64, 10, len(blocked), len(blocked), 0.0,
+                                 blocked=blocked)
+
+    searched = []
+
+    def search(blocked, *args, **kwargs):  # walks from the first origin only the first time, all later
+        searched.append(np.array(blocked))
+        walked = blocked[:1] if len(searched) == 1 else blocked
+        return panda_ik.IKResult(empty, np.zeros(0), np.zeros(0), np.zeros(0), 2, 60, 0, 0, 0.0, blocked=walked)
+
+    monkeypatch.setattr(panda_ik, "solve_ik", blocked_only)
+    monkeypatch.setattr(panda_ik, "sweep_self_motion", search)
+    position, orientation = panda_ik.hand_pose(a)
+    request = PlanRequest(robot="panda", start=tuple(READY), seed=0, goal_pose=GoalPose(tuple(position), tuple(orientation)))
+    resolved = resolve_request(request, models[1])
+    assert len(ik_goals(resolved, collision_checker(resolved.robot, resolved.obstacles))) == 0
+    assert len(searched) == 2                                   # then everything blocked has been walked from
+    np.testing.assert_array_equal(searched[0], np.stack([a, b]))   # nearest the start first
+    np.testing.assert_array_equal(searched[1], np.stack([b, c]))   # near_a is within reach of a's walk
 
 
 def test_a_blocked_pose_gets_more_ik_seeds_while_the_deadline_allows_and_an_unreachable_one_does_not(models, monkeypatch):
