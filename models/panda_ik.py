@@ -233,10 +233,13 @@ def _measure(model, data, frame: int, q: np.ndarray, rows: np.ndarray, target_p:
 
 
 def _result(candidates: np.ndarray, target_p: np.ndarray, orientation, checker: PandaCollisionChecker, reference,
-            duplicate_within: float, panda: PandaModel, seeds: int, iterations: int, started: float) -> IKResult:
+            duplicate_within: float, panda: PandaModel, seeds: int, iterations: int, started: float,
+            collides: np.ndarray | None = None) -> IKResult:
     """Configurations within the tolerance -> IKResult: Coal drops those in collision (kept,
-    distinct, as `blocked`), the rest are deduplicated and ranked by distance from `reference`."""
-    collides = checker.configurations_in_collision(candidates) if len(candidates) else np.zeros(0, dtype=bool)
+    distinct, as `blocked`; `collides`: its verdicts, when already known), the rest are
+    deduplicated and ranked by distance from `reference`."""
+    if collides is None:
+        collides = checker.configurations_in_collision(candidates) if len(candidates) else np.zeros(0, dtype=bool)
     free = candidates[~collides]
     distances = np.linalg.norm(free - np.asarray(reference, dtype=np.float64).reshape(1, panda.dof), axis=1)
     order = np.argsort(distances, kind="stable")
@@ -327,7 +330,8 @@ def sweep_self_motion(blocked, position, orientation, *, checker: PandaCollision
     middles = [walk[(a + b) // 2, w] for w in range(n) for a, b in _runs(free[:, w])]
     reference = READY if reference is None else reference
     result = _result(np.array(middles).reshape(-1, panda.dof), target_p, orientation, checker, reference,
-                     duplicate_within, panda, seeds=n, iterations=taken, started=started)
+                     duplicate_within, panda, seeds=n, iterations=taken, started=started,
+                     collides=np.zeros(len(middles), dtype=bool))  # Coal found them free above
     return replace(result, converged=int(met.sum()), in_collision=int((met & ~free).sum()), blocked=starts)
 
 

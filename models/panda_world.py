@@ -208,15 +208,15 @@ class PandaStateChecker:
         self._bounds = tuple(zip(self.lower.tolist(), self.upper.tolist()))
 
     def valid_point(self, q) -> bool:
-        q = np.asarray(q, dtype=np.float64).reshape(self.dim)
-        if not (np.all(q >= self.lower) and np.all(q <= self.upper)):  # also rejects nan
-            return False
-        return not self._scratch.hit(q)
+        return self._valid(np.asarray(q, dtype=np.float64).reshape(self.dim).tolist())
 
     def __call__(self, state) -> bool:
-        """OMPL's call, once per state: the limits compared in Python, not numpy (measured on the
-        2-core CPU: 20 instead of 27 us a state, Coal's verdict ~12.6 of them)."""
-        values = [state[i] for i in range(self.dim)]
+        """OMPL's call, once per state."""
+        return self._valid([state[i] for i in range(self.dim)])
+
+    def _valid(self, values: list[float]) -> bool:
+        """The limits compared in Python, not numpy (measured on the 2-core CPU: 20 instead of
+        27 us a state, Coal's verdict ~12.6 of them), then Coal's verdict."""
         for x, (low, high) in zip(values, self._bounds):
             if not low <= x <= high:  # also rejects nan
                 return False

@@ -125,9 +125,11 @@ def ik_goals(request: ResolvedRequest, checker) -> np.ndarray:
         nonlocal swept
         if result.found or _late(request):
             return result
+        from .panda_ik import distinct
+
         fresh = result.blocked[np.argsort(np.linalg.norm(result.blocked - request.start, axis=1), kind="stable")]
-        if len(swept) and len(fresh):
-            fresh = fresh[np.abs(fresh[:, None] - swept[None]).max(axis=2).min(axis=1) >= SELF_MOTION_SPREAD]
+        kept = distinct(np.concatenate([swept, fresh]), SELF_MOTION_SPREAD)  # the walked-from ones come first
+        fresh = np.concatenate([swept, fresh])[kept[kept >= len(swept)]]
         if not len(fresh):
             return result
         freed = _self_motion(request, checker, fresh)
