@@ -19,7 +19,9 @@ Between waypoints the path is linear in joint space and is checked at sub-steps 
 that no point of the arm moves more than `check_step` between two checks. The bound: while
 joint i turns by dq_i, a point moves at most |dq_i| * (its distance from joint i's axis), so
 a segment moves any point by at most sum_i |dq_i| r_i, where r_i bounds the axis distance of
-every point carried by joint i, in every configuration (`joint_reach`).
+every point carried by joint i, in every configuration (`joint_reach`), or by a sharper
+bound from every point's speed at the segment's two ends (models.panda_travel), whichever
+is smaller.
 """
 from __future__ import annotations
 
@@ -33,7 +35,9 @@ import numpy as np
 import pinocchio as pin
 
 from .arrays import batched_paths
-from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
+from .panda import PandaModel, panda_model
+from .panda_kinematics import panda_kinematics
+from .panda_travel import SegmentTravel, joint_reach, segment_travel
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
 
@@ -173,41 +177,6 @@ def world_objects(obstacles: Sequence[Obstacle]) -> tuple[WorldObject, ...]:
     return tuple(out)
 
 
-def joint_reach(panda: PandaModel) -> np.ndarray:
-    """r (7,): an upper bound, over all configurations, on the distance from joint i's axis of any
-    point of the collision geometry that joint i moves (its link and every link after it).
-
-    Geometry on joint i sits fixed in joint i's frame, so its axis distance is exact. Geometry
-    further out lies within R_(i+1) of joint i+1's origin, R_j being the largest distance from
-    joint j's origin of any point on joints j..7 (the triangle inequality along the chain:
-    R_j = max(own vertices, |o_(j+1)| + R_(j+1)), each term constant in joint j's frame).
-    Distances are convex, so over a mesh or a box they peak at a vertex."""
-    model, geometry = panda.model, panda.collision_model
-    n = model.njoints - 1
-    if any(model.parents[j] != j - 1 for j in range(1, n + 1)):
-        raise NotImplementedError("joint_reach expects a serial chain")
-    points: list[list[np.ndarray]] = [[] for _ in range(n + 1)]
-    for obj in geometry.geometryObjects:
-        v = geometry_vertices(obj.geometry)
-        # GeometryObject.placement is the geometry's pose in its parent joint's frame
-        points[obj.parentJoint].append(v @ obj.placement.rotation.T + obj.placement.translation)
-    own = [np.concatenate(p) if p else np.zeros((0, 3)) for p in points]
-    radius = np.zeros(n + 2)                    # R_j; R_(n+1) = 0 stands for nothing beyond
-    for j in range(n, 0, -1):
-        beyond = np.linalg.norm(model.jointPlacements[j + 1].translation) + radius[j + 1] if j < n else 0.0
-        radius[j] = max(np.linalg.norm(own[j], axis=1).max(initial=0.0), beyond)
-    reach = np.zeros(n)
-    for i in range(1, n + 1):
-        a = joint_axis(model, i)
-
-        def axis_distance(p):
-            return np.linalg.norm(p - np.outer(p @ a, a), axis=-1)
-
-        child = axis_distance(model.jointPlacements[i + 1].translation[None])[0] + radius[i + 1] if i < n else 0.0
-        reach[i - 1] = max(axis_distance(own[i]).max(initial=0.0), child)
-    return reach
-
-
 @dataclass(frozen=True)
 class PandaCollisionReport:
     """Batched result, one entry per trajectory.
@@ -239,7 +208,7 @@ class PandaCollisionChecker:
     panda: PandaModel = field(default_factory=panda_model, repr=False)
     _geometry: pin.GeometryModel = field(init=False, repr=False)
     _pair_names: tuple[tuple[str, str], ...] = field(init=False, repr=False)
-    _reach: np.ndarray = field(init=False, repr=False)
+    _travel: SegmentTravel = field(init=False, repr=False)
 
     def __post_init__(self):
         if not self.check_step > 0:
@@ -255,19 +224,18 @@ class PandaCollisionChecker:
                 geometry.addCollisionPair(pin.CollisionPair(g, index))
         names = tuple((geometry.geometryObjects[p.first].name, geometry.geometryObjects[p.second].name)
                       for p in geometry.collisionPairs)
-        reach = joint_reach(self.panda)
-        reach.setflags(write=False)
+        travel = segment_travel() if self.panda is panda_model() else SegmentTravel.build(self.panda, panda_kinematics())
         set_ = object.__setattr__  # frozen: the derived parts are set once, here
         set_(self, "objects", objects)
         set_(self, "check_step", float(self.check_step))
         set_(self, "_geometry", geometry)
         set_(self, "_pair_names", names)
-        set_(self, "_reach", reach)
+        set_(self, "_travel", travel)
 
     @property
     def reach(self) -> np.ndarray:
         """(7,) joint_reach of the arm: metres a point may move per radian of each joint."""
-        return self._reach
+        return self._travel.reach.axis
 
     def pair_names(self, pair_index: int) -> tuple[str, str]:
         return self._pair_names[pair_index]
@@ -293,10 +261,11 @@ class PandaCollisionChecker:
 
     # -- trajectories --------------------------------------------------------------------------
     def substeps(self, q) -> np.ndarray:
-        """(N, L - 1) configurations checked per segment: ceil(sum_i |dq_i| r_i / check_step), >= 1.
-        Non-finite segments get 1 (their configuration is reported in collision)."""
-        q = batched_paths(q)
-        travel = np.abs(np.diff(q, axis=1)) @ self._reach                     # (N, L - 1) metres
+        """(N, L - 1) configurations checked per segment: ceil(travel / check_step), >= 1, travel
+        bounding how far any point of the arm moves on the segment (models.panda_travel: the
+        smaller of sum_i |dq_i| r_i and the bound from the ends' speeds). Non-finite segments
+        get 1 (their configuration is reported in collision)."""
+        travel = self._travel.bound(q)                                          # (N, L - 1) metres
         with np.errstate(invalid="ignore"):
             steps = np.ceil(np.nan_to_num(travel, nan=0.0, posinf=0.0) / self.check_step)
         return np.maximum(steps, 1).astype(np.int64)

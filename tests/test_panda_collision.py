@@ -14,6 +14,7 @@ import pytest
 from flowmp.models.panda import READY, geometry_vertices, panda_model
 from flowmp.models.panda_collision import (PandaCollisionChecker, WorldBox, WorldCylinder, WorldSphere,
                                            joint_reach, world_objects)
+from flowmp.models.panda_travel import segment_travel
 from flowmp.models.scenes import Box, Sphere
 
 # Found by sampling within the limits: the hand comes down onto the base.
@@ -160,7 +161,11 @@ def test_oriented_objects_agree_with_coal_distance_near_the_hand(kind):
     assert disagreements_unturned > 0, "the orientation changes verdicts, so it was applied"
 
 
-def test_no_point_moves_more_than_check_step_between_sub_steps():
+@pytest.mark.parametrize("spread", [0.05, 0.4])
+def test_no_point_moves_more_than_check_step_between_sub_steps(spread):
+    """Every vertex of the geometry Coal checks, followed at 8 looks between two checks, on short
+    segments (a planner's 64 waypoints: the speed bound decides) and long ones (the joint
+    reach decides)."""
     panda = panda_model()
     checker = PandaCollisionChecker(check_step=0.01)
     model, geometry = panda.model, panda.solid_model
@@ -172,20 +177,45 @@ def test_no_point_moves_more_than_check_step_between_sub_steps():
         return np.concatenate([v @ gdata.oMg[k].rotation.T + gdata.oMg[k].translation for k, v in enumerate(local)])
 
     rng = np.random.default_rng(0)
-    worst = 0.0
+    worst, sharper = 0.0, []
     for _ in range(12):
         a = rng.uniform(panda.lower, panda.upper)
-        b = np.clip(a + rng.uniform(-0.4, 0.4, size=7), panda.lower, panda.upper)
-        steps = int(checker.substeps(np.stack([a, b])[None])[0, 0])
+        b = np.clip(a + rng.uniform(-spread, spread, size=7), panda.lower, panda.upper)
+        segment = np.stack([a, b])[None]
+        steps = int(checker.substeps(segment)[0, 0])
+        sharper.append(steps / np.ceil(float(np.abs(b - a) @ checker.reach) / checker.check_step))
         fine = np.linspace(0.0, 1.0, 8 * steps + 1)           # 8 looks between two checks
         p = np.stack([points(a + t * (b - a)) for t in fine])
         for s in range(steps):
             window = p[8 * s: 8 * s + 9]
             worst = max(worst, float(np.linalg.norm(window - window[0], axis=-1).max()))
     assert worst <= checker.check_step
-    assert worst > 0.3 * checker.check_step, "the bound is not absurdly loose"
+    assert worst > (0.6 if spread < 0.1 else 0.3) * checker.check_step, "the bound is not absurdly loose"
+    assert max(sharper) <= 1.0, "never more checks than the joint-reach bound asks for"
+    if spread < 0.1:
+        assert np.mean(sharper) < 0.7, "on short segments the ends' speeds give a sharper bound"
     reach = joint_reach(panda)
     assert reach.shape == (7,) and np.all(reach > 0) and np.all(np.diff(reach) <= 1e-12)
+
+
+def test_the_speed_bound_holds_every_vertex_and_is_nan_where_a_waypoint_is():
+    panda = panda_model()
+    travel = segment_travel()
+    kin = travel.kinematics
+    joint, local = kin.sphere_joint.numpy(), kin.sphere_local.numpy()
+    # every vertex of the convex geometry lies in a grown sphere of its own joint
+    for obj in panda.solid_model.geometryObjects:
+        v = geometry_vertices(obj.geometry) @ obj.placement.rotation.T + obj.placement.translation
+        mine = joint == obj.parentJoint
+        gap = np.linalg.norm(v[:, None] - local[mine][None], axis=-1) - travel.radii[mine][None]
+        assert gap.min(axis=1).max() <= 1e-12, obj.name
+    assert np.all(travel.radii >= kin.radii.numpy())
+    q = np.stack([np.array(READY)] * 4)[None].copy()
+    q[0, 1:, 0] += 0.05
+    q[0, 3, 2] = np.nan
+    bound = travel.bound(q)[0]
+    assert bound[0] > 0 and bound[1] == 0 and np.isnan(bound[2])   # joint 1 turning; standing still; nan
+    assert int(PandaCollisionChecker().substeps(q)[0, 2]) == 1
 
 
 def test_non_finite_configurations_are_reported_in_collision():
