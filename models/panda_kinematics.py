@@ -124,26 +124,38 @@ def panda_kinematics() -> PandaKinematics:
     return PandaKinematics.build(panda_model(), read_sphere_file(text))
 
 
+@lru_cache(maxsize=16)
+def _rodrigues_terms(kin: PandaKinematics, dtype: torch.dtype, device: torch.device
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Joint j's rotation in its parent's frame is P_j (I + sin q [a]x + (1 - cos q) [a]x^2)
+    (Rodrigues): P, P [a]x and P [a]x^2 (7, 3, 3) and the placements' translations (7, 3), in
+    the dtype and device asked for, made once rather than at every call."""
+    like = dict(dtype=dtype, device=device)
+    placement = kin.joint_rotation[1:].to(**like)
+    skew = kin.joint_axis_skew[1:].to(**like)
+    return placement, placement @ skew, placement @ skew @ skew, kin.joint_translation[1:].to(**like)
+
+
 def _joint_poses(kin: PandaKinematics, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """World poses of the base and every joint frame for q (B, 7): (B, 8, 3, 3), (B, 8, 3)."""
     if q.ndim != 2 or q.shape[-1] != kin.dof:
         raise ValueError(f"expected configurations of shape (B, {kin.dof}), got {tuple(q.shape)}")
-    like = dict(dtype=q.dtype, device=q.device)
-    placement_r, placement_t = kin.joint_rotation.to(**like), kin.joint_translation.to(**like)
-    skew = kin.joint_axis_skew.to(**like)
+    placement, turn_sin, turn_cos, offset = _rodrigues_terms(kin, q.dtype, q.device)
     batch = q.shape[0]
-    eye = torch.eye(3, **like)
-    rotations = [eye.expand(batch, 3, 3)]
-    translations = [torch.zeros(batch, 3, **like)]
+    # every joint's rotation in its parent's frame at once, then the chain's products
+    local = (placement + torch.sin(q)[..., None, None] * turn_sin
+             + (1 - torch.cos(q))[..., None, None] * turn_cos)                # (B, 7, 3, 3)
+    rotations = [torch.eye(3, dtype=q.dtype, device=q.device).expand(batch, 3, 3)]
+    translations = [q.new_zeros(batch, 3)]
     for j in range(1, kin.dof + 1):
         parent = kin.joint_parent[j]
-        r_parent, t_parent = rotations[parent], translations[parent]
-        theta = q[:, j - 1].reshape(batch, 1, 1)
-        k = skew[j]
-        # Rodrigues: rotation by theta about the joint's axis
-        motion = eye + torch.sin(theta) * k + (1 - torch.cos(theta)) * (k @ k)
-        rotations.append(r_parent @ placement_r[j] @ motion)
-        translations.append(t_parent + r_parent @ placement_t[j])
+        if parent == 0:   # the base's frame is the world's
+            rotations.append(local[:, j - 1])
+            translations.append(offset[j - 1].expand(batch, 3))
+        else:
+            r_parent = rotations[parent]
+            rotations.append(r_parent @ local[:, j - 1])
+            translations.append(translations[parent] + r_parent @ offset[j - 1])
     return torch.stack(rotations, dim=1), torch.stack(translations, dim=1)
 
 
