@@ -45,6 +45,9 @@ __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_obj
            "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
+# m: how far outside the covering spheres a point of the collision geometry may lie (they hold every
+# vertex, and the surface to within 1.5 mm: tests/test_panda_kinematics.py), taken twice over
+SPHERE_SLACK = 0.003
 # Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each, ~2 ms to
 # make): the machine's cores, at most MAX_COAL_THREADS, for batches of PARALLEL_FROM configurations
 # or more (25 trajectories x 64 waypoints are ~23,000 with their sub-steps: 215 ms on one core of
@@ -260,17 +263,34 @@ class PandaCollisionChecker:
         return self._pair_names[scratch.pair_index()] if scratch.hit(np.asarray(q, dtype=np.float64)) else None
 
     # -- trajectories --------------------------------------------------------------------------
-    def substeps(self, q) -> np.ndarray:
+    def substeps(self, q, clearance=None) -> np.ndarray:
         """(N, L - 1) configurations checked per segment: ceil(travel / check_step), >= 1, travel
-        bounding how far any point of the arm moves on the segment (models.panda_travel: the
-        smaller of sum_i |dq_i| r_i and the bound from the ends' speeds). Non-finite segments
-        get 1 (their configuration is reported in collision)."""
-        travel = self._travel.bound(q)                                          # (N, L - 1) metres
+        bounding how far any point of the arm moves on the segment.
+
+        Without `clearance`, travel is the joint reach's sum_i |dq_i| r_i. `clearance` (N, L):
+        the covering spheres' clearance from the world objects at each waypoint
+        (PandaClearance; a lower bound on the arm's own distance, less SPHERE_SLACK). A point
+        that moves at most M on a segment stays within s M of where it started and (1 - s) M of
+        where it ends, so it cannot touch an object anywhere on the segment when the two ends'
+        clearances add up to more than M: there only self-collision is left to find, and the
+        sharper bound of models.panda_travel sets the sub-steps. Every other segment, where an
+        object is near, keeps the joint reach's sub-steps (a grazing contact between two sharper
+        checks is missed more easily: measured, 31 of 16,904 valid trajectories touched an object
+        by 0.1-1.2 mm between them). Non-finite segments get 1 (their configuration is reported
+        in collision)."""
+        q = batched_paths(q)
+        travel = self._travel.joint_reach_bound(q)                               # (N, L - 1) metres
+        if clearance is not None:
+            clearance = np.asarray(clearance, dtype=np.float64).reshape(q.shape[:2]) - SPHERE_SLACK
+            sharp = self._travel.bound(q)
+            with np.errstate(invalid="ignore"):
+                free = clearance[:, :-1] + clearance[:, 1:] > sharp
+            travel = np.where(free, sharp, travel)
         with np.errstate(invalid="ignore"):
             steps = np.ceil(np.nan_to_num(travel, nan=0.0, posinf=0.0) / self.check_step)
         return np.maximum(steps, 1).astype(np.int64)
 
-    def dense_configurations(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def dense_configurations(self, q, clearance=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Waypoints and sub-steps of (N, L, 7) trajectories in path order: configurations (P, 7),
         trajectory index (P,) and position along the path (P,), waypoint index + fraction.
         Segment k gets `substeps` evenly spaced configurations from waypoint k on; the last
@@ -279,7 +299,7 @@ class PandaCollisionChecker:
         n, length, d = q.shape
         if length == 1:
             return q[:, 0].copy(), np.arange(n), np.zeros(n)
-        steps = self.substeps(q)
+        steps = self.substeps(q, clearance)
         count = steps.copy()
         count[:, -1] += 1                                                      # the last waypoint
         flat = np.repeat(np.arange(n * (length - 1)), count.reshape(-1))
@@ -291,8 +311,9 @@ class PandaCollisionChecker:
         configs = start[flat] + frac[:, None] * delta[flat]
         return configs, flat // (length - 1), flat % (length - 1) + frac
 
-    def check(self, q) -> PandaCollisionReport:
-        """Collision report for (N, L, 7) joint trajectories, linear between waypoints.
+    def check(self, q, clearance=None) -> PandaCollisionReport:
+        """Collision report for (N, L, 7) joint trajectories, linear between waypoints; `clearance`
+        (N, L), optional: the covering spheres' clearance at the waypoints (`substeps`).
 
         Every trajectory is checked in path order at its dense configurations and stops at the
         first one in collision (a non-finite configuration counts as one, unchecked). All
@@ -305,7 +326,7 @@ class PandaCollisionChecker:
         n = q.shape[0]
         if q.shape[2] != self.panda.dof:
             raise ValueError(f"expected (N, L, {self.panda.dof}) joint trajectories, got {q.shape}")
-        configs, traj, where = self.dense_configurations(q)
+        configs, traj, where = self.dense_configurations(q, clearance)
         bounds = np.searchsorted(traj, np.arange(n + 1))
         finite = np.isfinite(configs).all(axis=1)
         # each trajectory up to (not including) its first non-finite configuration

@@ -10,8 +10,9 @@ interfaces the point robots' stages use, over joint configurations instead of po
   Self-collision is not in it: Coal judges that.
 - `PandaChecker`, for the endpoint check and the verdict: `check(q)` -> a
   `models.collision.CollisionReport` (Coal through Pinocchio, `models.panda_collision`, at every
-  waypoint and its 1 cm sub-steps; `min_clearance` the spheres' clearance at the waypoints,
-  +inf without world objects) and `points_in_collision(configurations)`.
+  waypoint and its 1 cm sub-steps, fewer where the spheres' clearance proves a segment clear of
+  the objects; `min_clearance` the spheres' clearance at the waypoints, +inf without world
+  objects) and `points_in_collision(configurations)`.
 - `PandaStateChecker`, for OMPL in the fallback's forked children: one configuration is
   valid when it is inside the joint limits and Coal finds it free (self and world).
 """
@@ -24,6 +25,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from .arrays import batched_paths
 from .deadline import NO_DEADLINE, Deadline
 from .collision import PAIR_BUDGET, CollisionReport, checked_in_chunks
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, inflated, world_objects
@@ -183,13 +185,12 @@ class PandaChecker:
         return checked_in_chunks(self._check, np.asarray(q, dtype=np.float64), deadline)
 
     def _check(self, q: np.ndarray) -> CollisionReport:
-        q = np.asarray(q, dtype=np.float64)
-        report = self.exact.check(q)
-        if not self._clearance.count:
-            clearance = np.full(len(report.collision_free), np.inf)
-        else:
-            clearance = self.clearance(q.reshape(len(report.collision_free), -1, q.shape[-1])).min(axis=1)
-        return CollisionReport(report.collision_free, clearance, report.first_collision)
+        q = batched_paths(q)
+        # the waypoints' clearance first: where it proves a segment clear of every object, Coal's
+        # sub-steps there need only find self-collision (PandaCollisionChecker.substeps)
+        clearance = self.clearance(q) if self._clearance.count else np.full(q.shape[:2], np.inf)
+        report = self.exact.check(q, clearance=clearance)
+        return CollisionReport(report.collision_free, clearance.min(axis=1), report.first_collision)
 
 
 class PandaStateChecker:

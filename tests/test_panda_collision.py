@@ -182,8 +182,11 @@ def test_no_point_moves_more_than_check_step_between_sub_steps(spread):
         a = rng.uniform(panda.lower, panda.upper)
         b = np.clip(a + rng.uniform(-spread, spread, size=7), panda.lower, panda.upper)
         segment = np.stack([a, b])[None]
-        steps = int(checker.substeps(segment)[0, 0])
-        sharper.append(steps / np.ceil(float(np.abs(b - a) @ checker.reach) / checker.check_step))
+        # far from every object (the clearance proves it), only the sharper bound sets the sub-steps
+        steps = int(checker.substeps(segment, clearance=np.full((1, 2), np.inf))[0, 0])
+        reach_steps = np.ceil(float(np.abs(b - a) @ checker.reach) / checker.check_step)
+        assert int(checker.substeps(segment)[0, 0]) == int(checker.substeps(segment, clearance=np.zeros((1, 2)))[0, 0]) == reach_steps
+        sharper.append(steps / reach_steps)
         fine = np.linspace(0.0, 1.0, 8 * steps + 1)           # 8 looks between two checks
         p = np.stack([points(a + t * (b - a)) for t in fine])
         for s in range(steps):

@@ -18,7 +18,7 @@ from flowmp.models.distance_grid import ClearanceField
 from flowmp.models.fallback import FallbackSettings, path_channels
 from flowmp.models.field.checkpoint import load_checkpoint
 from flowmp.models.finish import fit_for_horizon
-from flowmp.models.panda_collision import PandaCollisionChecker, world_objects
+from flowmp.models.panda_collision import SPHERE_SLACK, PandaCollisionChecker, world_objects
 from flowmp.models.panda_kinematics import panda_kinematics, sphere_centers, sphere_jacobian
 from flowmp.models.panda_world import POLISH_CAP, PandaChecker, PandaClearance, PandaStateChecker
 from flowmp.models.card import read_card
@@ -112,6 +112,36 @@ def test_checker_reports_coal_and_the_spheres_clearance():
     points = random_configurations(30, seed=3)
     np.testing.assert_array_equal(checker.points_in_collision(points), exact.configurations_in_collision(points))
     assert np.all(np.isinf(PandaChecker(PANDA, ()).check(q).min_clearance))
+
+
+def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clear():
+    """Its premise first: the spheres' clearance, less SPHERE_SLACK, is below Coal's own distance
+    from the meshes' hulls. Then: a segment whose ends' clearances cannot cover how far the arm
+    moves keeps the joint reach's sub-steps, one far from every object gets fewer."""
+    import pinocchio as pin
+
+    exact = PandaCollisionChecker(world_objects(OBSTACLES))
+    model, geometry = exact.panda.model, exact._geometry
+    data, gdata = model.createData(), geometry.createData()
+    spheres = PandaClearance(OBSTACLES, dtype=torch.float64)
+    world = [k for k, p in enumerate(geometry.collisionPairs) if geometry.geometryObjects[p.second].name.startswith("world_")]
+    gaps = []
+    for q in random_configurations(40, seed=5):
+        pin.computeDistances(model, data, geometry, gdata, q)
+        coal_distance = min(gdata.distanceResults[k].min_distance for k in world)
+        gaps.append(coal_distance - (float(spheres.distance(torch.as_tensor(q))) - SPHERE_SLACK))
+    assert min(gaps) >= 0.0
+    checker = PandaChecker(PANDA, OBSTACLES)
+    starts = random_configurations(400, seed=6)
+    clear = checker.clearance(starts)
+    far, near = starts[np.argmax(clear)], starts[np.argmin(np.where(clear > 0, clear, np.inf))]
+    segments = np.stack([np.linspace(far, far + 0.1, 6), np.linspace(near, near + 0.1, 6)])
+    clearance = checker.clearance(segments)
+    reach_steps, thinned = exact.substeps(segments), exact.substeps(segments, clearance)
+    free = clearance[:, :-1] + clearance[:, 1:] - 2 * SPHERE_SLACK > exact._travel.bound(segments)
+    assert free[0].all() and not free[1].any(), "the test's segments are far and near as meant"
+    assert (thinned[0] < reach_steps[0]).all()
+    np.testing.assert_array_equal(thinned[1], reach_steps[1])
 
 
 def test_state_checker_is_coal_within_the_limits():
