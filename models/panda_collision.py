@@ -19,9 +19,9 @@ Between waypoints the path is linear in joint space and is checked at sub-steps 
 that no point of the arm moves more than `check_step` between two checks. The bound: while
 joint i turns by dq_i, a point moves at most |dq_i| * (its distance from joint i's axis), so
 a segment moves any point by at most sum_i |dq_i| r_i, where r_i bounds the axis distance of
-every point carried by joint i, in every configuration (`joint_reach`), or by a sharper
-bound from every point's speed at the segment's two ends (models.panda_travel), whichever
-is smaller.
+every point carried by joint i, in every configuration (`joint_reach`). Where the covering
+spheres' clearance proves a segment clear of every object (`substeps`), a sharper bound from
+every point's speed at the segment's two ends (models.panda_travel) sets them instead.
 """
 from __future__ import annotations
 
