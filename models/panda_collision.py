@@ -36,7 +36,7 @@ import pinocchio as pin
 
 from .arrays import batched_paths
 from .panda import PandaModel, panda_model
-from .panda_kinematics import panda_kinematics
+from .panda_kinematics import kinematics_of
 from .panda_travel import SegmentTravel, joint_reach, segment_travel
 from .oriented import Cylinder
 from .scenes import Box, Obstacle, Sphere
@@ -45,12 +45,12 @@ __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_obj
            "PandaCollisionReport", "PandaCollisionChecker", "PandaCollisionScratch", "CHECK_STEP"]
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
-# m: how far outside the covering spheres a point of the collision geometry may lie (they hold every
-# vertex, and the surface to within 1.5 mm: tests/test_panda_kinematics.py), taken twice over
+# m: how far outside the covering spheres a point of the solids Coal checks may lie, taken twice
+# over: tests/test_panda_kinematics.py certifies every hull's and box's surface within 1.5 mm
 SPHERE_SLACK = 0.003
 # Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each, ~2 ms to
 # make): the machine's cores, at most MAX_COAL_THREADS, for batches of PARALLEL_FROM configurations
-# or more (25 trajectories x 64 waypoints are ~23,000 with their sub-steps: 215 ms on one core of
+# or more (25 trajectories x 64 waypoints were ~23,000 with the joint reach's sub-steps: 215 ms on one core of
 # the 2-core dev CPU, 105 ms on two); one in a forked child, where the parent's OpenMP threads are
 # gone (a parallel call there waits for them forever) and each worker is meant to hold one core.
 # A setting (the service's FLOWMP_COAL_THREADS, set_coal_threads) or OMP_NUM_THREADS replaces the
@@ -204,7 +204,7 @@ class PandaCollisionReport:
 @dataclass(frozen=True, eq=False)
 class PandaCollisionChecker:
     """The immutable, shareable part: the arm and world objects in one Pinocchio GeometryModel
-    with their collision pairs, the names of the pairs and the joint reach of the sub-step bound."""
+    with their collision pairs, the names of the pairs and the sub-steps' motion bounds."""
 
     objects: Sequence[WorldObject] = ()
     check_step: float = CHECK_STEP
@@ -227,7 +227,7 @@ class PandaCollisionChecker:
                 geometry.addCollisionPair(pin.CollisionPair(g, index))
         names = tuple((geometry.geometryObjects[p.first].name, geometry.geometryObjects[p.second].name)
                       for p in geometry.collisionPairs)
-        travel = segment_travel() if self.panda is panda_model() else SegmentTravel.build(self.panda, panda_kinematics())
+        travel = segment_travel() if self.panda is panda_model() else SegmentTravel.build(self.panda, kinematics_of(self.panda))
         set_ = object.__setattr__  # frozen: the derived parts are set once, here
         set_(self, "objects", objects)
         set_(self, "check_step", float(self.check_step))
@@ -267,17 +267,20 @@ class PandaCollisionChecker:
         """(N, L - 1) configurations checked per segment: ceil(travel / check_step), >= 1, travel
         bounding how far any point of the arm moves on the segment.
 
-        Without `clearance`, travel is the joint reach's sum_i |dq_i| r_i. `clearance` (N, L):
-        the covering spheres' clearance from the world objects at each waypoint
-        (PandaClearance; a lower bound on the arm's own distance, less SPHERE_SLACK). A point
-        that moves at most M on a segment stays within s M of where it started and (1 - s) M of
-        where it ends, so it cannot touch an object anywhere on the segment when the two ends'
-        clearances add up to more than M: there only self-collision is left to find, and the
-        sharper bound of models.panda_travel sets the sub-steps. Every other segment, where an
-        object is near, keeps the joint reach's sub-steps (a grazing contact between two sharper
-        checks is missed more easily: measured, 31 of 16,904 valid trajectories touched an object
-        by 0.1-1.2 mm between them). Non-finite segments get 1 (their configuration is reported
-        in collision)."""
+        Without `clearance`, travel is the joint reach's sum_i |dq_i| r_i. `clearance` (N, L)
+        must be the covering spheres' clearance from this checker's own objects at each waypoint
+        (PandaChecker passes PandaClearance's; less SPHERE_SLACK it is a lower bound on the arm's
+        distance; the base's spheres are left out, as the base never moves and the waypoints'
+        checks see it). A point that moves at most M on a segment stays within s M of where it
+        started and (1 - s) M of where it ends, so no point can touch an object anywhere on the
+        segment when the two ends' clearances add up to more than M. There the sharper bound of
+        models.panda_travel sets the sub-steps: they still keep every point within check_step
+        between checks, and are there to find self-collision, now sampled more thinly than
+        with the joint reach (the benchmark's re-check, at the joint reach's sub-steps, found
+        none missed). Every other segment, where an object is near, keeps the joint reach's
+        sub-steps: with the sharper bound there too, the re-check found 31 of 16,904 valid
+        trajectories touching an object by 0.1-1.2 mm between two checks. Non-finite segments
+        get 1 (their configuration is reported in collision)."""
         q = batched_paths(q)
         travel = self._travel.joint_reach_bound(q)                               # (N, L - 1) metres
         if clearance is not None:

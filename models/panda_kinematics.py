@@ -20,7 +20,7 @@ import torch
 
 from .panda import PandaModel, joint_axis, panda_model
 
-__all__ = ["PandaKinematics", "panda_kinematics", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
+__all__ = ["PandaKinematics", "panda_kinematics", "kinematics_of", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
            "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
@@ -120,8 +120,13 @@ class PandaKinematics:
 
 @lru_cache(maxsize=1)
 def panda_kinematics() -> PandaKinematics:
+    return kinematics_of(panda_model())
+
+
+def kinematics_of(panda: PandaModel) -> PandaKinematics:
+    """The kinematics and covering spheres (the shipped sphere file) of an arm model."""
     text = (resources.files("flowmp.models") / "data" / SPHERE_FILE).read_text()
-    return PandaKinematics.build(panda_model(), read_sphere_file(text))
+    return PandaKinematics.build(panda, read_sphere_file(text))
 
 
 @lru_cache(maxsize=16)
@@ -131,9 +136,12 @@ def _rodrigues_terms(kin: PandaKinematics, dtype: torch.dtype, device: torch.dev
     (Rodrigues): P, P [a]x and P [a]x^2 (7, 3, 3) and the placements' translations (7, 3), in
     the dtype and device asked for, made once rather than at every call."""
     like = dict(dtype=dtype, device=device)
-    placement = kin.joint_rotation[1:].to(**like)
-    skew = kin.joint_axis_skew[1:].to(**like)
-    return placement, placement @ skew, placement @ skew @ skew, kin.joint_translation[1:].to(**like)
+    # made outside inference mode (its tensors could not take part in a later autograd graph),
+    # and copied, so no term shares storage with the kinematics' own tensors
+    with torch.inference_mode(False), torch.no_grad():
+        placement = kin.joint_rotation[1:].to(**like).clone()
+        skew = kin.joint_axis_skew[1:].to(**like)
+        return placement, placement @ skew, placement @ skew @ skew, kin.joint_translation[1:].to(**like).clone()
 
 
 def _joint_poses(kin: PandaKinematics, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,5 +1,6 @@
 """How far any point of the Panda's collision geometry can move along a joint-space segment:
-the bound behind the sub-steps of the exact collision check (models.panda_collision).
+the bounds behind the sub-steps of the exact collision check (models.panda_collision, which
+uses the sharper one only on segments the covering spheres prove clear of every object).
 
 A segment is linear in joint space, q(s) = q_a + s dq for s in [0, 1]. Checks evenly spaced
 n to a segment keep every point within `check_step` of the last check when n >= M / check_step,
@@ -16,8 +17,9 @@ one is used:
   p relative to joint i, so |dv_p/ds| <= K = sum_i |dq_i| (2 B_i R_i + sum_(j>=i) |dq_j| r_j),
   B_i = sum_(j<i) |dq_j|, R_i bounding |p - o_i| over the points joint i carries. A speed
   that changes by at most K per unit s is at most (|v(0)| + |v(1)| + K) / 2 in between.
-  The speed is convex in p (v_p is affine in p for a rigid link), so over a convex geometry
-  it peaks at a vertex; each vertex lies within rho'_k of one of the covering spheres
+  The speed, and the sum of a point's speeds at the two ends, are convex in p (v_p is affine in
+  p for a rigid link), so over a convex geometry they peak at a vertex, and the bound is taken
+  per sphere over the sum; each vertex lies within rho'_k of one of the covering spheres
   (models.panda_kinematics, radii grown here to hold every vertex of the convex geometry Coal
   checks), whose points move at most |v_c| + |w| rho'_k (w the link's angular velocity).
 
@@ -35,8 +37,9 @@ from .arrays import batched_paths
 from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
 from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics
 
-# the per-sphere speeds are summed in float32 (half the time of float64); their rounding, a few
-# 1e-7 relative, is covered many times over by this factor
+# the per-sphere speeds are summed in float32 (half the time of float64); their rounding, ~6e-8
+# of |w| |c| (w x c - u cancels), is below 1e-5 of a speed that is at least |w| rho with rho of
+# a centimetre or more, and this factor covers it ten times over
 FLOAT32_MARGIN = 1.0 + 1e-4
 
 __all__ = ["ChainReach", "chain_reach", "joint_reach", "SegmentTravel", "segment_travel"]
@@ -103,8 +106,8 @@ def joint_reach(panda: PandaModel) -> np.ndarray:
 
 def _holding_radii(panda: PandaModel, kin: PandaKinematics) -> np.ndarray:
     """The covering spheres' radii, each grown so that every vertex of the convex collision
-    geometry lies inside the sphere of its joint nearest to holding it (the sphere file covers
-    the vertices to within a millimetre; the bound wants them inside)."""
+    geometry lies inside the sphere of its joint nearest to holding it (the sphere file's radii
+    hold them to within a millimetre; this bound wants them inside)."""
     radii = kin.radii.numpy().copy()
     joint = kin.sphere_joint.numpy()
     local = kin.sphere_local.numpy()

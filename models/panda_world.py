@@ -4,8 +4,8 @@ interfaces the point robots' stages use, over joint configurations instead of po
 - `PandaClearance`, for the polish, the smoothing and the guidance: `count`, `distance(q)` and
   `distance_with_gradient(q)` over configurations (..., 7). The clearance is the covering
   spheres' (`models.panda_kinematics`): min over spheres of sdf(centre) - radius against the
-  world objects' torch signed distance, a lower bound on the arm's own distance (the spheres
-  hold every link). Its gradient in q is the nearest sphere's: the obstacle's unit direction
+  world objects' torch signed distance; less SPHERE_SLACK (models.panda_collision) a lower
+  bound on the arm's own distance (the spheres hold every link's surface to within it). Its gradient in q is the nearest sphere's: the obstacle's unit direction
   at its centre through the centre's Jacobian (an analytic chain rule, no autograd graph).
   Self-collision is not in it: Coal judges that.
 - `PandaChecker`, for the endpoint check and the verdict: `check(q)` -> a
@@ -174,9 +174,11 @@ class PandaChecker:
         return self.exact.configurations_in_collision(points)
 
     def clearance(self, q: np.ndarray) -> np.ndarray:
-        """The covering spheres' clearance (float64) of configurations (..., 7); NaN -> -inf."""
+        """The covering spheres' clearance (float64) of configurations (..., 7); -inf where a
+        configuration is not finite (the spheres' sdf would read it as far from everything)."""
         q = np.asarray(q, dtype=np.float64)
-        return np.nan_to_num(self._clearance.distance(torch.from_numpy(q)).numpy(), nan=-np.inf)
+        out = np.nan_to_num(self._clearance.distance(torch.from_numpy(q)).numpy(), nan=-np.inf)
+        return np.where(np.isfinite(q).all(axis=-1), out, -np.inf)
 
     def check(self, q: np.ndarray, deadline: Deadline = NO_DEADLINE) -> CollisionReport:
         """Coal's report on (N, L, 7) trajectories (every waypoint and sub-step), with the spheres'

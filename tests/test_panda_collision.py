@@ -194,7 +194,6 @@ def test_no_point_moves_more_than_check_step_between_sub_steps(spread):
             worst = max(worst, float(np.linalg.norm(window - window[0], axis=-1).max()))
     assert worst <= checker.check_step
     assert worst > (0.6 if spread < 0.1 else 0.3) * checker.check_step, "the bound is not absurdly loose"
-    assert max(sharper) <= 1.0, "never more checks than the joint-reach bound asks for"
     if spread < 0.1:
         assert np.mean(sharper) < 0.7, "on short segments the ends' speeds give a sharper bound"
     reach = joint_reach(panda)
@@ -218,7 +217,10 @@ def test_the_speed_bound_holds_every_vertex_and_is_nan_where_a_waypoint_is():
     q[0, 3, 2] = np.nan
     bound = travel.bound(q)[0]
     assert bound[0] > 0 and bound[1] == 0 and np.isnan(bound[2])   # joint 1 turning; standing still; nan
-    assert int(PandaCollisionChecker().substeps(q)[0, 2]) == 1
+    checker = PandaCollisionChecker()
+    assert int(checker.substeps(q)[0, 2]) == 1
+    # a clearance that calls the non-finite end far from everything does not thin it either
+    assert int(checker.substeps(q, clearance=np.full((1, 4), np.inf))[0, 2]) == 1
 
 
 def test_non_finite_configurations_are_reported_in_collision():

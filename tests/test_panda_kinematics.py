@@ -142,6 +142,54 @@ def test_spheres_cover_the_surfaces_between_the_vertices():
     assert all(e <= SURFACE_TOLERANCE for e in worst.values()), worst
 
 
+def _hull_triangles(geometry) -> np.ndarray:
+    """(T, 3, 3) triangles of a solid's surface in its own frame: a convex hull's faces, a box's."""
+    if isinstance(geometry, coal.Box):
+        corners = geometry_vertices(geometry)                   # itertools.product order: x, y, z bits
+        faces = []
+        for axis in range(3):
+            for side in (0, 1):
+                quad = [k for k in range(8) if (k >> (2 - axis)) & 1 == side]
+                a, b, c, d = corners[quad]                     # a square, in product order: a-b-d-c round it
+                faces += [(a, b, d), (a, d, c)]
+        return np.array(faces)
+    v = geometry_vertices(geometry)
+    tri = np.array([[geometry.polygons(i)[k] for k in range(3)] for i in range(geometry.num_polygons)])
+    return v[tri]
+
+
+def test_the_spheres_hold_every_solid_surface_within_the_checkers_slack():
+    """A certificate, not a sample: the distance outside the spheres' union is 1-Lipschitz, so over a
+    triangle it is at most its value at the centroid plus the farthest corner's distance from it;
+    triangles where that exceeds SPHERE_SLACK are split in four until it does not (a triangle
+    smaller than 0.1 mm that still exceeds it fails). The solids are what Coal checks (the meshes'
+    hulls, the fingers' boxes), and the spheres those of the joint that carries them, as
+    PandaClearance measures them."""
+    from flowmp.models.panda_collision import SPHERE_SLACK
+
+    panda, kin = panda_model(), panda_kinematics()
+    joint, local, radii = kin.sphere_joint.numpy(), kin.sphere_local.numpy(), kin.radii.numpy()
+    worst_sampled = 0.0
+    for obj in panda.solid_model.geometryObjects:
+        if obj.parentJoint == 0:
+            continue  # the base never moves: PandaClearance leaves it to Coal
+        mine = joint == obj.parentJoint
+        spheres = np.c_[local[mine], radii[mine]]
+        tris = _hull_triangles(obj.geometry) @ obj.placement.rotation.T + obj.placement.translation
+        while len(tris):
+            centroid = tris.mean(axis=1)
+            spread = np.linalg.norm(tris - centroid[:, None], axis=-1).max(axis=1)
+            excess = _excess(centroid, spheres)
+            worst_sampled = max(worst_sampled, float(excess.max()))
+            open_ = excess + spread > SPHERE_SLACK
+            assert not (open_ & (spread < 1e-4)).any(), f"{obj.name}: a point lies {excess[open_].max():.4f} m outside"
+            t = tris[open_]
+            ab, bc, ca = (t[:, 0] + t[:, 1]) / 2, (t[:, 1] + t[:, 2]) / 2, (t[:, 2] + t[:, 0]) / 2
+            tris = np.concatenate([np.stack(x, axis=1) for x in ((t[:, 0], ab, ca), (ab, t[:, 1], bc),
+                                                                  (ca, bc, t[:, 2]), (ab, bc, ca))])
+    assert worst_sampled > 0, "some of the surface lies outside the spheres: the slack is needed"
+
+
 def test_the_sphere_file_reader_rejects_what_it_cannot_read():
     assert read_sphere_file("a:\n- [0, 0, 0, 0.1]  # kept\n#- [1, 1, 1, 1]\nb:\n")["a"].shape == (1, 4)
     with pytest.raises(ValueError):

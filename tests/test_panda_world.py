@@ -114,7 +114,7 @@ def test_checker_reports_coal_and_the_spheres_clearance():
     assert np.all(np.isinf(PandaChecker(PANDA, ()).check(q).min_clearance))
 
 
-def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clear():
+def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clear(monkeypatch):
     """Its premise first: the spheres' clearance, less SPHERE_SLACK, is below Coal's own distance
     from the meshes' hulls. Then: a segment whose ends' clearances cannot cover how far the arm
     moves keeps the joint reach's sub-steps, one far from every object gets fewer."""
@@ -125,12 +125,15 @@ def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clea
     data, gdata = model.createData(), geometry.createData()
     spheres = PandaClearance(OBSTACLES, dtype=torch.float64)
     world = [k for k, p in enumerate(geometry.collisionPairs) if geometry.geometryObjects[p.second].name.startswith("world_")]
+    # near contact, where the bound matters: the free configurations the spheres put closest
+    candidates = random_configurations(400, seed=5)
+    near = candidates[np.argsort(spheres.distance(torch.as_tensor(candidates)).numpy())]
     gaps = []
-    for q in random_configurations(40, seed=5):
+    for q in near[~exact.configurations_in_collision(near)][:30]:
         pin.computeDistances(model, data, geometry, gdata, q)
         coal_distance = min(gdata.distanceResults[k].min_distance for k in world)
         gaps.append(coal_distance - (float(spheres.distance(torch.as_tensor(q))) - SPHERE_SLACK))
-    assert min(gaps) >= 0.0
+    assert len(gaps) == 30 and min(gaps) >= 0.0
     checker = PandaChecker(PANDA, OBSTACLES)
     starts = random_configurations(400, seed=6)
     clear = checker.clearance(starts)
@@ -141,6 +144,21 @@ def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clea
     free = clearance[:, :-1] + clearance[:, 1:] - 2 * SPHERE_SLACK > exact._travel.bound(segments)
     assert free[0].all() and not free[1].any(), "the test's segments are far and near as meant"
     assert (thinned[0] < reach_steps[0]).all()
+    # the checker measures that clearance itself and hands it to Coal's check; a non-finite
+    # waypoint has none
+    handed = []
+    real_check = PandaCollisionChecker.check
+
+    def spy(self, q, clearance=None):
+        handed.append(clearance)
+        return real_check(self, q, clearance)
+
+    monkeypatch.setattr(PandaCollisionChecker, "check", spy)
+    checker.check(segments)
+    np.testing.assert_array_equal(handed[0], clearance)
+    broken = segments.copy()
+    broken[1, 2, 3] = np.nan
+    assert checker.clearance(broken)[1, 2] == -np.inf and np.isfinite(checker.clearance(broken)[0]).all()
     np.testing.assert_array_equal(thinned[1], reach_steps[1])
 
 
