@@ -7,9 +7,11 @@ built once from example-robot-data's URDF and SRDF and shared read-only.
   the two finger boxes touch.
 - Self-collision pairs: every pair of the reduced collision model (Pinocchio skips geometries on
   the same joint), minus those the SRDF disables (`pinocchio.removeCollisionPairs`).
-- The link meshes are convex (each encloses its convex hull's volume), so `solid_model` holds
-  them as coal.Convex: the same vertices, checked as solids (GJK), with signed distances. As
-  triangle meshes, Coal would see surfaces only and miss an object wholly inside a link.
+- The link meshes are convex to within a millimetre (vertices lie up to 1 mm beyond a face's
+  plane; their hulls' volumes are 0.002-0.03% larger), so `solid_model` holds them as coal.Convex:
+  the same vertices and triangles, checked as solids (GJK, whose support function sees, in
+  effect, the vertices' hull), with signed distances. As triangle meshes, Coal would see
+  surfaces only and miss an object wholly inside a link.
 - Joint position limits are the URDF's; velocity, acceleration and jerk limits are Franka's
   published ones (the URDF has velocities only).
 
@@ -59,7 +61,7 @@ class PandaModel:
     model:            Pinocchio model of the 7 arm joints (nq = nv = 7), base at the origin
     collision_model:  the links' collision geometry (meshes; the fingers are boxes), with the
                       SRDF-filtered self-collision pairs
-    solid_model:      the same, each mesh replaced by its convex hull (coal.Convex), same pairs
+    solid_model:      the same, each mesh as a coal.Convex (a solid for GJK), same pairs
     lower, upper:     (7,) URDF position limits (rad)
     max_velocity / max_acceleration / max_jerk: (7,) Franka's limits
     link_names:       the link frames that carry collision geometry, base to fingers
@@ -130,7 +132,7 @@ def panda_model() -> PandaModel:
     for obj in solid.geometryObjects:
         if isinstance(obj.geometry, coal.BVHModelBase):
             mesh = obj.geometry.clone()
-            mesh.buildConvexRepresentation(False)   # the hull of the mesh's vertices
+            mesh.buildConvexRepresentation(False)   # the mesh as a Convex (no hull is computed)
             obj.geometry = mesh.convex
     for obj in geometry.geometryObjects:
         name = model.frames[obj.parentFrame].name

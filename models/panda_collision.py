@@ -46,7 +46,7 @@ __all__ = ["WorldSphere", "WorldBox", "WorldCylinder", "WorldObject", "world_obj
 
 CHECK_STEP = 0.01   # m: the most any point of the arm moves between two checked configurations
 # m: how far outside the covering spheres a point of the solids Coal checks may lie, taken twice
-# over: tests/test_panda_kinematics.py certifies every hull's and box's surface within 1.5 mm
+# over: tests/test_panda_kinematics.py certifies every hull's and box's surface within half of it
 SPHERE_SLACK = 0.003
 # Coal's threads per batched call (Pinocchio's OpenMP loop, one broadphase manager each, ~2 ms to
 # make): the machine's cores, at most MAX_COAL_THREADS, for batches of PARALLEL_FROM configurations
@@ -269,9 +269,11 @@ class PandaCollisionChecker:
 
         Without `clearance`, travel is the joint reach's sum_i |dq_i| r_i. `clearance` (N, L)
         must be the covering spheres' clearance from this checker's own objects at each waypoint
-        (PandaChecker passes PandaClearance's; less SPHERE_SLACK it is a lower bound on the arm's
-        distance; the base's spheres are left out, as the base never moves and the waypoints'
-        checks see it). A point that moves at most M on a segment stays within s M of where it
+        (PandaChecker passes PandaClearance's; less SPHERE_SLACK it is a lower bound on the
+        distance of the arm's surface, certified for the shipped arm and spheres only; the base's
+        spheres are left out, as the base never moves and the waypoints' checks see it). Being
+        about the surface, the argument below relies on Coal checking the waypoints as solids:
+        an object cannot get inside a link without crossing its surface. A point that moves at most M on a segment stays within s M of where it
         started and (1 - s) M of where it ends, so no point can touch an object anywhere on the
         segment when the two ends' clearances add up to more than M. There the sharper bound of
         models.panda_travel sets the sub-steps: they still keep every point within check_step

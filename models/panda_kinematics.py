@@ -126,7 +126,8 @@ def panda_kinematics() -> PandaKinematics:
 def kinematics_of(panda: PandaModel) -> PandaKinematics:
     """The kinematics and covering spheres (the shipped sphere file) of an arm model."""
     text = (resources.files("flowmp.models") / "data" / SPHERE_FILE).read_text()
-    return PandaKinematics.build(panda, read_sphere_file(text))
+    with torch.inference_mode(False):  # cached by its callers: its tensors must take part in gradients
+        return PandaKinematics.build(panda, read_sphere_file(text))
 
 
 @lru_cache(maxsize=16)

@@ -7,6 +7,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import torch
+from scipy.spatial import ConvexHull
 
 from flowmp.models.panda import geometry_vertices, link_vertices, panda_model
 from flowmp.models.panda_kinematics import (link_poses, panda_kinematics, read_sphere_file, sphere_centers,
@@ -153,19 +154,22 @@ def _hull_triangles(geometry) -> np.ndarray:
                 a, b, c, d = corners[quad]                     # a square, in product order: a-b-d-c round it
                 faces += [(a, b, d), (a, d, c)]
         return np.array(faces)
+    # the hull of the vertices, which Coal's support function sees (the "convex" mesh keeps the
+    # mesh's own triangles, and the meshes are not quite convex)
     v = geometry_vertices(geometry)
-    tri = np.array([[geometry.polygons(i)[k] for k in range(3)] for i in range(geometry.num_polygons)])
-    return v[tri]
+    return v[ConvexHull(v).simplices]
 
 
 def test_the_spheres_hold_every_solid_surface_within_the_checkers_slack():
     """A certificate, not a sample: the distance outside the spheres' union is 1-Lipschitz, so over a
     triangle it is at most its value at the centroid plus the farthest corner's distance from it;
-    triangles where that exceeds SPHERE_SLACK are split in four until it does not (a triangle
-    smaller than 0.1 mm that still exceeds it fails). The solids are what Coal checks (the meshes'
-    hulls, the fingers' boxes), and the spheres those of the joint that carries them, as
-    PandaClearance measures them."""
+    triangles where that exceeds half the checker's SPHERE_SLACK (the slack's margin) are split in
+    four until it does not (a triangle smaller than 0.1 mm that still exceeds it fails). The
+    solids are what Coal checks (the hulls of the meshes' vertices, the fingers' boxes), and the
+    spheres those of the joint that carries them, as PandaClearance measures them."""
     from flowmp.models.panda_collision import SPHERE_SLACK
+
+    certified = SPHERE_SLACK / 2
 
     panda, kin = panda_model(), panda_kinematics()
     joint, local, radii = kin.sphere_joint.numpy(), kin.sphere_local.numpy(), kin.radii.numpy()
@@ -181,13 +185,27 @@ def test_the_spheres_hold_every_solid_surface_within_the_checkers_slack():
             spread = np.linalg.norm(tris - centroid[:, None], axis=-1).max(axis=1)
             excess = _excess(centroid, spheres)
             worst_sampled = max(worst_sampled, float(excess.max()))
-            open_ = excess + spread > SPHERE_SLACK
-            assert not (open_ & (spread < 1e-4)).any(), f"{obj.name}: a point lies {excess[open_].max():.4f} m outside"
+            open_ = excess + spread > certified
+            stuck = open_ & (spread < 1e-4)
+            assert not stuck.any(), f"{obj.name}: not certified, a point lies {excess[stuck].max():.4f} m outside"
             t = tris[open_]
             ab, bc, ca = (t[:, 0] + t[:, 1]) / 2, (t[:, 1] + t[:, 2]) / 2, (t[:, 2] + t[:, 0]) / 2
             tris = np.concatenate([np.stack(x, axis=1) for x in ((t[:, 0], ab, ca), (ab, t[:, 1], bc),
                                                                   (ca, bc, t[:, 2]), (ab, bc, ca))])
     assert worst_sampled > 0, "some of the surface lies outside the spheres: the slack is needed"
+
+
+def test_poses_made_first_under_inference_mode_still_take_gradients_later():
+    """The batched Rodrigues terms are cached: made first inside inference mode (as a network call
+    might), they must not poison a later autograd graph."""
+    from flowmp.models import panda_kinematics as pk
+
+    pk._rodrigues_terms.cache_clear()
+    with torch.inference_mode():
+        pk.joint_poses(torch.zeros(2, 7, dtype=torch.float64))
+    q = torch.zeros(3, 7, dtype=torch.float64, requires_grad=True)
+    sphere_centers(q).sum().backward()
+    assert q.grad is not None and torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
 
 
 def test_the_sphere_file_reader_rejects_what_it_cannot_read():

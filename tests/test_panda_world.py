@@ -125,9 +125,11 @@ def test_the_checker_thins_sub_steps_only_where_the_spheres_prove_a_segment_clea
     data, gdata = model.createData(), geometry.createData()
     spheres = PandaClearance(OBSTACLES, dtype=torch.float64)
     world = [k for k, p in enumerate(geometry.collisionPairs) if geometry.geometryObjects[p.second].name.startswith("world_")]
-    # near contact, where the bound matters: the free configurations the spheres put closest
-    candidates = random_configurations(400, seed=5)
-    near = candidates[np.argsort(spheres.distance(torch.as_tensor(candidates)).numpy())]
+    # near contact, where the bound matters: the free configurations the spheres put closest, of
+    # those with a positive clearance (below it the inequality holds whatever Coal says)
+    candidates = random_configurations(2000, seed=5)
+    clear = spheres.distance(torch.as_tensor(candidates)).numpy()
+    near = candidates[np.argsort(np.where(clear > 0, clear, np.inf))][:60]
     gaps = []
     for q in near[~exact.configurations_in_collision(near)][:30]:
         pin.computeDistances(model, data, geometry, gdata, q)
