@@ -20,7 +20,7 @@ import torch
 
 from .panda import PandaModel, joint_axis, panda_model
 
-__all__ = ["PandaKinematics", "panda_kinematics", "kinematics_of", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
+__all__ = ["PandaKinematics", "SphereGroup", "sphere_groups", "panda_kinematics", "kinematics_of", "joint_poses", "link_poses", "sphere_centers", "sphere_radii", "sphere_jacobian_at",
            "sphere_jacobian", "read_sphere_file"]
 
 SPHERE_FILE = "panda_collision_spheres.yaml"
@@ -116,6 +116,32 @@ class PandaKinematics:
             sphere_joint=torch.tensor(s_joint, dtype=torch.long),
             sphere_local=torch.tensor(np.array(s_local), **f64).reshape(-1, 3),
             radii=torch.tensor(s_radius, **f64))
+
+
+@dataclass(frozen=True)
+class SphereGroup:
+    """The covering spheres one joint carries: their indices into the kinematics' order, centres
+    in the joint's frame (S, 3), radii, and the ball (centre, reach) in that frame holding them."""
+
+    joint: int
+    index: torch.Tensor
+    local: torch.Tensor
+    radii: torch.Tensor
+    centre: torch.Tensor
+    reach: float
+
+
+def sphere_groups(kin: PandaKinematics, dtype: torch.dtype) -> tuple[SphereGroup, ...]:
+    """The covering spheres of each moving joint (the base's never move: Coal judges them at the
+    waypoints), in `dtype`."""
+    groups = []
+    for j in sorted(set(kin.sphere_joint.tolist()) - {0}):
+        index = torch.nonzero(kin.sphere_joint == j).flatten()
+        local, radii = kin.sphere_local[index].to(dtype), kin.radii[index].to(dtype)
+        centre = 0.5 * (local.amin(dim=0) + local.amax(dim=0))
+        reach = float(((local - centre).norm(dim=1) + radii).max())
+        groups.append(SphereGroup(j, index, local, radii, centre, reach))
+    return tuple(groups)
 
 
 @lru_cache(maxsize=1)

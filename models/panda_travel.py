@@ -35,7 +35,7 @@ import torch
 
 from .arrays import batched_paths
 from .panda import PandaModel, geometry_vertices, joint_axis, panda_model
-from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics
+from .panda_kinematics import PandaKinematics, SphereGroup, joint_poses, panda_kinematics, sphere_groups
 
 # the per-sphere speeds are summed in float32 (half the time of float64); their rounding, ~6e-8
 # of |w| |c| (w x c - u cancels), is below 1e-5 of a speed that is at least |w| rho with rho of
@@ -138,18 +138,15 @@ class SegmentTravel:
     kinematics: PandaKinematics
     radii: np.ndarray          # (S,) covering radii grown to hold every vertex
     axis_local: torch.Tensor   # (7, 3) each joint's axis in its own frame
-    sphere_groups: tuple[tuple[int, tuple[int, int]], ...]   # (joint J >= 1, sphere slice) of each moving joint
+    groups: tuple[tuple[SphereGroup, torch.Tensor], ...]   # each moving joint's spheres, their grown radii (float32)
 
     @staticmethod
     def build(panda: PandaModel, kin: PandaKinematics) -> "SegmentTravel":
         axis_local = torch.tensor(np.array([joint_axis(panda.model, j) for j in range(1, panda.model.njoints)]))
         radii = _holding_radii(panda, kin)
         radii.setflags(write=False)
-        joint = kin.sphere_joint.numpy()
-        if np.any(np.diff(joint) < 0):
-            raise ValueError("the covering spheres are not sorted by joint")
-        groups = tuple((int(j), (int(np.searchsorted(joint, j)), int(np.searchsorted(joint, j, side="right"))))
-                       for j in np.unique(joint) if j >= 1)
+        grown = torch.tensor(radii, dtype=torch.float32)
+        groups = tuple((g, grown[g.index]) for g in sphere_groups(kin, torch.float64))
         return SegmentTravel(chain_reach(panda), kin, radii, axis_local, groups)
 
     def joint_reach_bound(self, q) -> np.ndarray:
@@ -170,13 +167,11 @@ class SegmentTravel:
             axes = (rotation[:, 1:] @ self.axis_local.unsqueeze(-1)).squeeze(-1).reshape(n, length, dof, 3)
             origins = origin[:, 1:].reshape(n, length, dof, 3)
             dq = torch.from_numpy(np.diff(q, axis=1))                             # (N, L - 1, 7)
-            # the spheres of each moving joint J (sphere_joint is sorted): centres (N, L, S_J, 3)
+            # the spheres of each moving joint J: centres (N, L, S_J, 3)
             groups = []
-            for j, (first, last) in self.sphere_groups:
-                local = kin.sphere_local[first:last]
-                centers = origin[:, j, None] + local @ rotation[:, j].transpose(1, 2)
-                groups.append((j, centers.reshape(n, length, -1, 3).to(torch.float32),
-                               torch.tensor(self.radii[first:last], dtype=torch.float32)))
+            for g, radii in self.groups:
+                centers = origin[:, g.joint, None] + g.local @ rotation[:, g.joint].transpose(1, 2)
+                groups.append((g.joint, centers.reshape(n, length, -1, 3).to(torch.float32), radii))
             speeds = [0] * len(groups)
             for at in (slice(0, -1), slice(1, None)):
                 # joints 1..J turn a sphere on joint J at w = sum_(j<=J) dq_j a_j and move its centre at

@@ -29,7 +29,7 @@ from .arrays import batched_paths
 from .deadline import NO_DEADLINE, Deadline
 from .collision import PAIR_BUDGET, CollisionReport, checked_in_chunks
 from .panda_collision import PandaCollisionChecker, PandaCollisionScratch, inflated, world_objects
-from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_jacobian_at
+from .panda_kinematics import PandaKinematics, joint_poses, panda_kinematics, sphere_groups, sphere_jacobian_at
 from .robots import Robot
 from .scenes import Obstacle, ObstacleTensors, signed_distance, signed_distance_with_gradient
 
@@ -41,30 +41,6 @@ _CHUNK = 4096  # configurations per batch in the clearance, at most
 # the cap above them): beyond it they are equal, and the spheres of a joint whose ball is this far
 # from every object are not measured (at 0.25 m the Panda plans' in-process p50 was 1.5-1.7x)
 POLISH_CAP = 0.06
-
-
-@dataclass(frozen=True)
-class _SphereGroup:
-    """The covering spheres one joint carries: their indices into the kinematics' order, centres
-    in the joint's frame (S, 3), radii, and the ball (centre, reach) in that frame holding them."""
-
-    joint: int
-    index: torch.Tensor
-    local: torch.Tensor
-    radii: torch.Tensor
-    centre: torch.Tensor
-    reach: float
-
-
-def _sphere_groups(kin: PandaKinematics, dtype: torch.dtype) -> tuple[_SphereGroup, ...]:
-    groups = []
-    for j in sorted(set(kin.sphere_joint.tolist()) - {0}):  # the base never moves: Coal judges it, not the polish
-        index = torch.nonzero(kin.sphere_joint == j).flatten()
-        local, radii = kin.sphere_local[index].to(dtype), kin.radii[index].to(dtype)
-        centre = 0.5 * (local.amin(dim=0) + local.amax(dim=0))
-        reach = float(((local - centre).norm(dim=1) + radii).max())
-        groups.append(_SphereGroup(j, index, local, radii, centre, reach))
-    return tuple(groups)
 
 
 def _chunk(spheres: int, obstacles: int) -> int:
@@ -88,7 +64,7 @@ class PandaClearance:
         self.kin = kin or panda_kinematics()
         self.dof = self.kin.dof
         self.cap = float(cap)
-        self.groups = _sphere_groups(self.kin, dtype)
+        self.groups = sphere_groups(self.kin, dtype)
 
     @property
     def count(self) -> int:
